@@ -1,0 +1,1 @@
+"""Benchmarks and the paper-comparison harness (composition root: may import every layer)."""

@@ -1,0 +1,12 @@
+"""``fabloop bench ...``: each benchmark lives in fabloop/bench/<name>.py and registers itself here."""
+
+import typer
+
+from fabloop.bench import compare, optimizer, service, sim
+
+app = typer.Typer(no_args_is_help=True)
+
+optimizer.register(app)  # bench optimizer
+sim.register(app)  # bench sim
+service.register(app)  # bench service
+compare.register(app)  # bench compare, bench report

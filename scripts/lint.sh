@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# Static checks: ruff and the layer rule (import-linter).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+.venv/bin/ruff check .
+.venv/bin/lint-imports
