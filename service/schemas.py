@@ -1,0 +1,681 @@
+"""The wire contract of the fabloop REST API (``/api/v1``), shared by the server and the workers.
+
+This module imports only pydantic and the standard library, so a worker that imports it pulls in
+nothing of the server. Request models forbid extra fields and non-finite floats; strings and lists
+are bounded. Physical quantities travel in physical units, in the order of their space.
+
+Names follow STYLE.md §9.3: ``<Noun>Create`` for requests that create, ``<Noun>Public`` for what the
+server returns, ``<Nouns>Public`` for paginated lists, and verbs (``ClaimRequest``, ``TrialReport``,
+``Heartbeat``) where there is no noun.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+from uuid import UUID
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: Longest accepted name (campaign, worker, parameter, operator, station...).
+NAME_MAX = 200
+#: Longest accepted free-text notes.
+NOTES_MAX = 4000
+#: Most parameters a space may have.
+SPACE_MAX = 64
+#: Most entries of a trial's ``metrics`` mapping.
+METRICS_MAX = 64
+#: Largest page a list route returns.
+PAGE_MAX = 1000
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Name = Annotated[str, Field(min_length=1, max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]+$")]
+ShortText = Annotated[str, Field(max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]*$")]
+Notes = Annotated[str, Field(max_length=NOTES_MAX, pattern=r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$")]
+Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=SPACE_MAX)]
+Index = Annotated[int, Field(ge=0, le=2**31 - 1)]
+Epoch = Annotated[int, Field(ge=1, le=2**31 - 1)]
+
+
+class _Request(BaseModel):
+    """Base of every request body: unknown fields are an error and floats must be finite."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class _Response(BaseModel):
+    """Base of every response body (read from ORM rows by attribute)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+
+# --------------------------------------------------------------------------------------------- enums
+
+
+class Strategy(StrEnum):
+    """How a campaign chooses morphologies and tunes controllers."""
+
+    #: HPC-BBO with one controller GP over [controller, morphology] shared by the campaign.
+    HPC_BBO_CONTEXTUAL = "hpc-bbo-contextual"
+    #: HPC-BBO with one controller GP per robot.
+    HPC_BBO = "hpc-bbo"
+    #: Every wafer a uniform random draw; controllers tuned non-contextually.
+    RANDOM = "random"
+
+
+class CampaignStatus(StrEnum):
+    """Lifecycle of a campaign."""
+
+    #: Wafers are being proposed, fabricated and tested.
+    ACTIVE = "active"
+    #: The wafer budget is spent; the best robot is final.
+    COMPLETE = "complete"
+    #: Stopped by staff before the budget was spent.
+    CANCELLED = "cancelled"
+
+
+class WaferStatus(StrEnum):
+    """Lifecycle of a wafer (one fabrication cycle)."""
+
+    #: Morphologies chosen by the optimizer, awaiting staff review.
+    PROPOSED = "proposed"
+    #: Sent to the fab.
+    ORDERED = "ordered"
+    #: Arrived; per-slot yield recorded; good robots ready to tune.
+    FABRICATED = "fabricated"
+    #: At least one robot claimed by a worker.
+    TESTING = "testing"
+    #: Every robot terminal; the next wafer was proposed (or the campaign completed).
+    COMPLETE = "complete"
+    #: Cancelled by staff; its robots are left out of the model.
+    CANCELLED = "cancelled"
+
+
+class RobotStatus(StrEnum):
+    """Lifecycle of a robot (one morphology in one wafer slot)."""
+
+    #: Its wafer is proposed or ordered.
+    AWAITING_FABRICATION = "awaiting_fabrication"
+    #: Fabricated and good; a worker may claim it.
+    READY = "ready"
+    #: Held by a worker under a lease.
+    CLAIMED = "claimed"
+    #: Tuned; its best reward is final.
+    DONE = "done"
+    #: Came out of fabrication broken; left out of the model.
+    DEFECTIVE = "defective"
+    #: Given up (its wafer was cancelled, or a worker reported it broken).
+    FAILED = "failed"
+    #: Its lease lapsed ``max_attempts`` times; never re-offered automatically.
+    NEEDS_ATTENTION = "needs_attention"
+
+
+class ClaimStatus(StrEnum):
+    """Lifecycle of one claim (lease) on a robot."""
+
+    #: The lease is held (it may have lapsed but not yet been reaped).
+    ACTIVE = "active"
+    #: The worker posted ``complete``.
+    COMPLETED = "completed"
+    #: The worker gave the robot back.
+    RELEASED = "released"
+    #: The lease lapsed and the reaper re-queued the robot.
+    EXPIRED = "expired"
+
+
+class TrialPhase(StrEnum):
+    """Which part of the controller search produced a trial."""
+
+    #: One of the initial random/Sobol controllers.
+    INIT = "init"
+    #: Chosen by GP-UCB.
+    BO = "bo"
+
+
+class Role(StrEnum):
+    """What an API token may do."""
+
+    #: Everything, including tokens.
+    ADMIN = "admin"
+    #: Lab staff: campaigns, wafer orders, fabrication records, manual real-stand trials.
+    STAFF = "staff"
+    #: Worker daemons: claims, heartbeats, trial posts.
+    WORKER = "worker"
+
+
+# --------------------------------------------------------------------------------------------- spaces
+
+
+class ParamSpec(_Request):
+    """One named, bounded parameter of a search space."""
+
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")]
+    low: FiniteFloat
+    high: FiniteFloat
+    unit: Annotated[str, Field(max_length=32, pattern=r"^[^\x00-\x1f\x7f]*$")] = ""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"name": "leg_scale_front", "low": 0.7, "high": 1.4, "unit": ""}]},
+    )
+
+    @model_validator(mode="after")
+    def _check_bounds(self) -> ParamSpec:
+        if not self.low < self.high:
+            raise ValueError(f"parameter {self.name!r}: low ({self.low}) must be below high ({self.high})")
+        if not math.isfinite(self.high - self.low):
+            raise ValueError(f"parameter {self.name!r}: the range is too wide")
+        return self
+
+
+SpaceSpec = Annotated[list[ParamSpec], Field(min_length=1, max_length=SPACE_MAX)]
+
+
+def _paper_morphology_space() -> list[ParamSpec]:
+    return [ParamSpec(name=f"leg_scale_{pair}", low=0.7, high=1.4, unit="") for pair in ("front", "mid", "rear")]
+
+
+def _paper_controller_space() -> list[ParamSpec]:
+    return [
+        ParamSpec(name="cpg_freq", low=1.0, high=45.0, unit="rad/s"),
+        ParamSpec(name="phase_offset", low=-math.pi, high=math.pi, unit="rad"),
+        ParamSpec(name="amp_vert", low=0.0, high=0.4, unit=""),
+        ParamSpec(name="amp_horiz", low=0.0, high=0.4, unit=""),
+        ParamSpec(name="offset_vert", low=0.0, high=0.4, unit=""),
+        ParamSpec(name="offset_horiz", low=0.0, high=0.4, unit=""),
+        ParamSpec(name="gain_left", low=0.5, high=1.0, unit=""),
+        ParamSpec(name="gain_right", low=0.5, high=1.0, unit=""),
+    ]
+
+
+#: The paper's morphology space: 3 leg-pair scales in [0.7, 1.4] (ALGORITHM.md §8.1).
+PAPER_MORPHOLOGY_SPEC: tuple[ParamSpec, ...] = tuple(_paper_morphology_space())
+#: The paper's controller space: the 8 CPG parameters (ALGORITHM.md §8.1).
+PAPER_CONTROLLER_SPEC: tuple[ParamSpec, ...] = tuple(_paper_controller_space())
+
+
+def _check_unique_names(space: list[ParamSpec], label: str) -> list[ParamSpec]:
+    names = [p.name for p in space]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{label}: parameter names must be unique, got {names}")
+    return space
+
+
+class UcbSpec(_Request):
+    """GP-UCB exploration settings (ALGORITHM.md: beta schedule, ``paper_compat``)."""
+
+    beta_schedule: Literal["brochu", "constant"] = "brochu"
+    nu: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 0.1
+    delta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.1
+    #: sqrt(beta) for the ``constant`` schedule (ignored by ``brochu``).
+    sqrt_beta: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 2.0
+    paper_compat: bool = False
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [{"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False}]
+        },
+    )
+
+
+# --------------------------------------------------------------------------------------------- campaigns
+
+
+class CampaignCreate(_Request):
+    """A new co-design campaign. Creating it proposes wafer 0."""
+
+    name: Name
+    strategy: Strategy = Strategy.HPC_BBO_CONTEXTUAL
+    morphology_space: SpaceSpec = Field(default_factory=_paper_morphology_space)
+    controller_space: SpaceSpec = Field(default_factory=_paper_controller_space)
+    #: K, robots per wafer.
+    wafer_capacity: Annotated[int, Field(ge=1, le=64)] = 5
+    #: Wafers (fabrication cycles) the campaign may spend, the first one included.
+    wafer_budget: Annotated[int, Field(ge=1, le=1000)] = 6
+    #: Controller trials per robot (the paper's N_c).
+    trials_per_robot: Annotated[int, Field(ge=1, le=10_000)] = 30
+    #: Initial random controllers before GP-UCB (the paper's init_uc).
+    n_init_controllers: Annotated[int, Field(ge=0, le=10_000)] = 5
+    init_design: Literal["sobol", "random"] = "sobol"
+    ucb: UcbSpec = Field(default_factory=UcbSpec)
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
+    #: Order and fabricate each proposed wafer at once, all good (simulation campaigns).
+    auto_fabricate: bool = False
+    #: Lease L of a claim, seconds; workers heartbeat every L/3.
+    lease_s: Annotated[float, Field(ge=0.5, le=86_400, allow_inf_nan=False)] = 60.0
+    #: Claims a robot may get before it becomes ``needs_attention``.
+    max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
+    notes: Notes = ""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "hexapod-paper-repro",
+                    "strategy": "hpc-bbo-contextual",
+                    "wafer_capacity": 5,
+                    "wafer_budget": 6,
+                    "trials_per_robot": 30,
+                    "n_init_controllers": 5,
+                    "init_design": "sobol",
+                    "seed": 1,
+                    "auto_fabricate": True,
+                    "lease_s": 60,
+                    "max_attempts": 3,
+                    "notes": "paper settings",
+                }
+            ]
+        },
+    )
+
+    @field_validator("morphology_space")
+    @classmethod
+    def _morphology_names(cls, v: list[ParamSpec]) -> list[ParamSpec]:
+        return _check_unique_names(v, "morphology_space")
+
+    @field_validator("controller_space")
+    @classmethod
+    def _controller_names(cls, v: list[ParamSpec]) -> list[ParamSpec]:
+        return _check_unique_names(v, "controller_space")
+
+    @model_validator(mode="after")
+    def _check_budget(self) -> CampaignCreate:
+        if self.n_init_controllers > self.trials_per_robot:
+            raise ValueError(
+                f"n_init_controllers ({self.n_init_controllers}) exceeds trials_per_robot ({self.trials_per_robot})"
+            )
+        return self
+
+
+class BestRobot(_Response):
+    """The best robot of a campaign so far."""
+
+    robot_id: int
+    morphology: list[float]
+    controller: list[float] | None
+    reward: float
+
+
+class CampaignCounts(_Response):
+    """Row counts of a campaign."""
+
+    wafers: int = 0
+    robots: int = 0
+    robots_done: int = 0
+    trials: int = 0
+
+
+class CampaignPublic(_Response):
+    """A campaign as the server reports it."""
+
+    id: int
+    name: str
+    strategy: Strategy
+    status: CampaignStatus
+    morphology_space: list[ParamSpec]
+    controller_space: list[ParamSpec]
+    wafer_capacity: int
+    wafer_budget: int
+    trials_per_robot: int
+    n_init_controllers: int
+    init_design: Literal["sobol", "random"]
+    ucb: UcbSpec
+    seed: int
+    auto_fabricate: bool
+    lease_s: float
+    max_attempts: int
+    notes: str
+    best: BestRobot | None = None
+    counts: CampaignCounts = Field(default_factory=CampaignCounts)
+    created_at: datetime
+    completed_at: datetime | None = None
+
+
+class CampaignsPublic(_Response):
+    """One page of campaigns, newest first; pass ``next_cursor`` as ``after`` for the next page."""
+
+    items: list[CampaignPublic]
+    next_cursor: int | None = None
+
+
+class CampaignSettings(_Response):
+    """What a worker needs to tune a robot of a campaign."""
+
+    id: int
+    strategy: Strategy
+    morphology_space: list[ParamSpec]
+    controller_space: list[ParamSpec]
+    trials_per_robot: int
+    n_init_controllers: int
+    ucb: UcbSpec
+    seed: int
+    #: One controller GP shared by the campaign (``hpc-bbo-contextual``).
+    contextual: bool
+
+
+# --------------------------------------------------------------------------------------------- wafers, robots
+
+
+class RobotPublic(_Response):
+    """One robot: a morphology in a wafer slot."""
+
+    id: int
+    wafer_id: int
+    campaign_id: int
+    slot: int
+    #: Physical units, morphology-space order.
+    morphology: list[float]
+    status: RobotStatus
+    attempts: int
+    #: Max over ``bo`` trials (over all trials if none is ``bo``); the value the morphology GP sees.
+    best_reward: float | None = None
+    #: Max over every trial.
+    best_reward_any: float | None = None
+    best_trial_id: UUID | None = None
+    n_trials: int = 0
+    #: Worker name holding the active claim, if any.
+    claimed_by: str | None = None
+
+
+class WaferPublic(_Response):
+    """One wafer (fabrication cycle) with its robots."""
+
+    id: int
+    campaign_id: int
+    index: int
+    status: WaferStatus
+    robots: list[RobotPublic]
+    notes: str = ""
+    proposed_at: datetime
+    ordered_at: datetime | None = None
+    fabricated_at: datetime | None = None
+    completed_at: datetime | None = None
+    cancelled_at: datetime | None = None
+
+
+class WafersPublic(_Response):
+    """The wafers of a campaign, by index."""
+
+    items: list[WaferPublic]
+    next_cursor: int | None = None
+
+
+class WaferOrder(_Request):
+    """Staff place the order of a proposed wafer."""
+
+    notes: Notes = ""
+
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"notes": "PO 4411, fab run 17"}]}
+    )
+
+
+class FabricationReport(_Request):
+    """Staff record that an ordered wafer arrived, with its per-slot yield."""
+
+    #: Slots (0-based) whose robot came out broken; left out of the model.
+    defective_slots: Annotated[list[Index], Field(max_length=64)] = Field(default_factory=list)
+    notes: Notes = ""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"defective_slots": [3], "notes": "slot 3 leg snapped at release"}]},
+    )
+
+    @field_validator("defective_slots")
+    @classmethod
+    def _unique_slots(cls, v: list[int]) -> list[int]:
+        if len(set(v)) != len(v):
+            raise ValueError("defective_slots must not repeat a slot")
+        return sorted(v)
+
+
+class WaferCancel(_Request):
+    """Staff cancel a wafer that is not complete."""
+
+    reason: Notes = ""
+
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"reason": "fab line down"}]}
+    )
+
+
+# --------------------------------------------------------------------------------------------- trials
+
+
+class Provenance(_Request):
+    """Where a trial's reward came from."""
+
+    kind: Literal["sim", "real"] = "sim"
+    #: Hash of the simulator configuration (``SimConfig``), for sim trials.
+    config_hash: ShortText | None = None
+    #: Test stand, for real trials.
+    station: ShortText | None = None
+    #: Person who ran a real trial.
+    operator: ShortText | None = None
+
+
+Metrics = Annotated[dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat], Field(max_length=METRICS_MAX)]
+
+
+class TrialReport(_Request):
+    """A worker posts one controller trial on its claimed robot (idempotent by ``trial_id``)."""
+
+    #: Fencing epoch of the claim; a stale epoch gets 409.
+    epoch: Epoch
+    #: Client-made idempotency key: a retry with the same key and payload returns the stored row.
+    trial_id: UUID
+    #: 0-based position of the trial within the robot.
+    index: Index
+    #: Physical units, controller-space order.
+    controller: Vector
+    reward: FiniteFloat
+    phase: TrialPhase
+    provenance: Provenance = Field(default_factory=Provenance)
+    #: Extra finite figures (dx, dy, final_height, saturation...).
+    metrics: Metrics = Field(default_factory=dict)
+    wall_s: Annotated[float, Field(ge=0, le=86_400 * 30, allow_inf_nan=False)] = 0.0
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [
+                {
+                    "epoch": 1,
+                    "trial_id": "0b8f7a64-3c1e-4f7e-9a51-2f4f7d7e0c11",
+                    "index": 0,
+                    "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
+                    "reward": 1.23,
+                    "phase": "init",
+                    "provenance": {"kind": "sim", "config_hash": "3f2a9c"},
+                    "metrics": {"dx": 1.23, "dy": -0.04},
+                    "wall_s": 2.1,
+                }
+            ]
+        },
+    )
+
+
+class ManualTrial(_Request):
+    """Staff post a trial run by hand on a real test stand (provenance ``real``)."""
+
+    #: Optional idempotency key; the server makes one when absent.
+    trial_id: UUID | None = None
+    controller: Vector
+    reward: FiniteFloat
+    phase: TrialPhase = TrialPhase.BO
+    operator: Name
+    station: ShortText = ""
+    metrics: Metrics = Field(default_factory=dict)
+    notes: Notes = ""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [
+                {
+                    "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
+                    "reward": 0.41,
+                    "operator": "A. Liao",
+                    "station": "stand-2",
+                    "notes": "tethered, 20 s",
+                }
+            ]
+        },
+    )
+
+
+class TrialPublic(_Response):
+    """One stored controller trial."""
+
+    #: Server row id; also the cursor of ``GET /campaigns/{id}/trials?after=``.
+    id: int
+    trial_id: UUID
+    robot_id: int
+    campaign_id: int
+    index: int
+    controller: list[float]
+    #: The robot's morphology (physical units), so contextual workers need no extra lookup.
+    morphology: list[float]
+    reward: float
+    phase: TrialPhase
+    provenance: dict[str, Any]
+    metrics: dict[str, float]
+    wall_s: float = 0.0
+    worker: str | None = None
+    created_at: datetime
+
+
+class TrialsPage(_Response):
+    """One page of trials in id order; pass ``next_cursor`` as ``after`` for the next page."""
+
+    items: list[TrialPublic]
+    next_cursor: int | None = None
+
+
+# --------------------------------------------------------------------------------------------- claims
+
+
+class ClaimRequest(_Request):
+    """A worker asks for the next ready robot."""
+
+    #: Defaults to the token's name.
+    worker_name: Name | None = None
+    #: Only claim robots of this campaign.
+    campaign_id: Annotated[int, Field(ge=1)] | None = None
+
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"worker_name": "lab-pc-3/1"}]}
+    )
+
+
+class ClaimGranted(_Response):
+    """The answer to a successful claim: the robot, its campaign, the lease and the trials so far."""
+
+    claim_id: int
+    #: Fencing epoch; every later write of this claim carries it.
+    epoch: int
+    lease_expires_at: datetime
+    lease_s: float
+    #: Heartbeat every this many seconds (lease / 3).
+    heartbeat_s: float
+    robot: RobotPublic
+    campaign: CampaignSettings
+    #: This robot's trials already posted (a robot resumes after a worker crash).
+    trials: list[TrialPublic]
+
+
+class Heartbeat(_Request):
+    """Extend the lease of a claim."""
+
+    epoch: Epoch
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]})
+
+
+class LeaseStatus(_Response):
+    """The lease after a heartbeat."""
+
+    claim_id: int
+    epoch: int
+    lease_expires_at: datetime
+
+
+class ClaimComplete(_Request):
+    """Close a claim: the robot is tuned and its best reward becomes final."""
+
+    epoch: Epoch
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]})
+
+
+class ClaimRelease(_Request):
+    """Give a robot back (shutdown, lost stand...). ``failed=True`` marks the robot broken instead."""
+
+    epoch: Epoch
+    reason: Notes = ""
+    failed: bool = False
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"epoch": 1, "reason": "worker shutting down", "failed": False}]},
+    )
+
+
+# --------------------------------------------------------------------------------------------- tokens, errors
+
+
+class TokenCreate(_Request):
+    """Admin creates an API token."""
+
+    role: Role
+    name: Name
+
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"role": "worker", "name": "lab-pc-3"}]}
+    )
+
+
+class TokenPublic(_Response):
+    """A token's metadata (the secret is shown only once, at creation, in ``token``)."""
+
+    id: int
+    name: str
+    role: Role
+    created_at: datetime
+    revoked_at: datetime | None = None
+    token: str | None = None
+
+
+class ErrorBody(BaseModel):
+    """The body of every 4xx (and 5xx) answer."""
+
+    #: Stable snake_case code, e.g. ``stale_epoch``, ``validation_error``, ``not_found``.
+    code: str
+    message: str
+    detail: Any | None = None
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"code": "stale_epoch", "message": "claim 12 is at epoch 3, the request carried 2"}]
+        }
+    )
+
+
+class HealthPublic(_Response):
+    """Liveness and readiness."""
+
+    status: Literal["ok", "degraded"]
+    database: bool
+    version: str
