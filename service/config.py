@@ -1,0 +1,64 @@
+"""Server settings, read from the environment (prefix ``FABLOOP_``) at the edge only.
+
+Every setting is also a keyword of :class:`Settings`, so tests and the CLI build one explicitly and pass
+it to :func:`service.main.create_app`.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Configuration of one server process.
+
+    Attributes:
+        database_url: SQLAlchemy URL; ``sqlite:///fabloop.db`` (embedded) or ``postgresql+psycopg://...``.
+        reaper_enabled: Run the lease reaper thread in this process.
+        reaper_interval_s: Reaper period S; keep it at most a quarter of the shortest campaign lease.
+        body_max_bytes: Request bodies above this size get 413.
+        page_max: Largest ``limit`` a list route accepts.
+        sqlite_busy_timeout_ms: SQLite ``busy_timeout`` (at least 5000).
+        db_retries: Attempts of a transaction that hit a PostgreSQL serialization failure or deadlock.
+        pool_size: Connections kept by the PostgreSQL pool.
+        json_max_depth: Deepest JSON nesting a request body may have.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="FABLOOP_", extra="ignore")
+
+    database_url: SecretStr = SecretStr("sqlite:///fabloop.db")
+    reaper_enabled: bool = True
+    reaper_interval_s: float = Field(default=2.0, gt=0, le=3600)
+    body_max_bytes: int = Field(default=1024 * 1024, ge=1024, le=256 * 1024 * 1024)
+    page_max: int = Field(default=1000, ge=1, le=100_000)
+    sqlite_busy_timeout_ms: int = Field(default=10_000, ge=5000, le=600_000)
+    db_retries: int = Field(default=3, ge=1, le=10)
+    pool_size: int = Field(default=10, ge=1, le=200)
+    json_max_depth: int = Field(default=32, ge=4, le=1000)
+
+    @field_validator("database_url")
+    @classmethod
+    def _known_backend(cls, v: SecretStr) -> SecretStr:
+        url = v.get_secret_value()
+        if not (url.startswith("sqlite") or url.startswith("postgresql")):
+            raise ValueError("database_url must be a sqlite:// or postgresql+psycopg:// URL")
+        return v
+
+    @property
+    def url(self) -> str:
+        """The database URL in clear (never log it)."""
+        return self.database_url.get_secret_value()
+
+    @property
+    def is_sqlite(self) -> bool:
+        """Whether the database is SQLite."""
+        return self.url.startswith("sqlite")
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Return the process-wide settings read from the environment (cached)."""
+    return Settings()

@@ -1,0 +1,132 @@
+"""Engines and transactions: the ONLY module that begins, commits or rolls back.
+
+SQLite (embedded default) gets WAL, ``busy_timeout``, ``foreign_keys=ON`` on every connection, and two
+engines on the same file: writes begin with ``BEGIN IMMEDIATE`` (the write lock is taken at once, so a
+claim is one serialised write transaction and no transaction upgrades from read to write mid-way),
+reads begin with a deferred ``BEGIN`` (WAL readers never block the writer). PostgreSQL runs at READ
+COMMITTED with ``pool_pre_ping``; one engine serves both, and a transaction that fails with a
+serialization failure (40001) or a deadlock (40P01) is retried, up to ``Settings.db_retries`` times.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.config import Settings
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: SQLSTATEs after which the whole transaction may simply be run again.
+RETRYABLE_SQLSTATES = frozenset({"40001", "40P01"})
+
+
+def _sqlite_engine(url: str, settings: Settings, *, begin: str) -> Engine:
+    engine = create_engine(
+        url,
+        connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},
+        pool_size=settings.pool_size,
+        max_overflow=4,
+    )
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        # Let SQLAlchemy's "begin" event (below) emit BEGIN itself (the pysqlite recipe).
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute(f"PRAGMA busy_timeout={int(settings.sqlite_busy_timeout_ms)}")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Any) -> None:
+        conn.exec_driver_sql(begin)
+
+    return engine
+
+
+def make_engines(settings: Settings) -> tuple[Engine, Engine]:
+    """Build the (write, read) engines for ``settings.database_url``.
+
+    Returns:
+        The write engine and the read engine (the same object on PostgreSQL).
+    """
+    url = settings.url
+    if settings.is_sqlite:
+        if url in ("sqlite://", "sqlite:///:memory:"):
+            raise ValueError("an in-memory SQLite database cannot be shared between connections; use a file")
+        return _sqlite_engine(url, settings, begin="BEGIN IMMEDIATE"), _sqlite_engine(url, settings, begin="BEGIN")
+    engine = create_engine(
+        url, pool_pre_ping=True, pool_size=settings.pool_size, max_overflow=10, isolation_level="READ COMMITTED"
+    )
+    return engine, engine
+
+
+def _retryable(exc: DBAPIError) -> bool:
+    orig = getattr(exc, "orig", None)
+    sqlstate = getattr(orig, "sqlstate", None) or getattr(getattr(orig, "diag", None), "sqlstate", None)
+    if sqlstate in RETRYABLE_SQLSTATES:
+        return True
+    # SQLite: busy_timeout already waited; one more try costs little.
+    return "database is locked" in str(orig)
+
+
+class Database:
+    """The two session factories of one process and the transaction runner.
+
+    Args:
+        settings: Where the database is and how to treat it.
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.write_engine, self.read_engine = make_engines(settings)
+        self._writer = sessionmaker(self.write_engine, expire_on_commit=False, autoflush=True)
+        self._reader = sessionmaker(self.read_engine, expire_on_commit=False, autoflush=False)
+
+    @property
+    def dialect(self) -> str:
+        """``sqlite`` or ``postgresql``."""
+        return self.write_engine.dialect.name
+
+    def write(self, fn: Callable[[Session], T]) -> T:
+        """Run ``fn(session)`` in one write transaction; commit on return, roll back on error.
+
+        The transaction is run again (up to ``db_retries`` times in all) after a serialization failure
+        or a deadlock, so ``fn`` must have no effect outside the session.
+        """
+        attempts = self.settings.db_retries
+        for attempt in range(1, attempts + 1):
+            try:
+                with self._writer.begin() as session:
+                    return fn(session)
+            except DBAPIError as exc:
+                if attempt == attempts or not _retryable(exc):
+                    raise
+                log.warning("transaction retried after %s (attempt %d)", type(exc.orig).__name__, attempt)
+                time.sleep(0.005 * attempt)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def read(self, fn: Callable[[Session], T]) -> T:
+        """Run ``fn(session)`` in one read transaction (rolled back at the end: it writes nothing)."""
+        with self._reader() as session:
+            try:
+                return fn(session)
+            finally:
+                session.rollback()
+
+    def dispose(self) -> None:
+        """Close every pooled connection."""
+        self.write_engine.dispose()
+        if self.read_engine is not self.write_engine:
+            self.read_engine.dispose()

@@ -1,0 +1,189 @@
+"""Domain errors of the service. ``main.py`` maps each to its HTTP status once.
+
+Every error carries a stable snake_case ``code`` (the ``ErrorBody.code`` clients switch on), an HTTP
+``status`` and a human message. The class docstring says when it is raised.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+
+class FabloopError(Exception):
+    """Base of every error the service turns into a 4xx answer."""
+
+    status: ClassVar[int] = 400
+    code: ClassVar[str] = "bad_request"
+
+    def __init__(self, message: str, *, detail: Any | None = None, code: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.detail = detail
+        if code is not None:
+            self.code = code  # type: ignore[misc]
+
+
+# ----------------------------------------------------------------------------- 401 / 403
+
+
+class Unauthenticated(FabloopError):
+    """No bearer token, a malformed one, an unknown one or a revoked one."""
+
+    status = 401
+    code = "unauthenticated"
+
+
+class Forbidden(FabloopError):
+    """The token's role may not call this route."""
+
+    status = 403
+    code = "forbidden"
+
+
+class NotClaimOwner(FabloopError):
+    """A worker token acts on a claim another token holds."""
+
+    status = 403
+    code = "not_claim_owner"
+
+
+# ----------------------------------------------------------------------------- 404
+
+
+class NotFound(FabloopError):
+    """An id in the path names no row."""
+
+    status = 404
+    code = "not_found"
+
+
+class CampaignNotFound(NotFound):
+    """No campaign has this id."""
+
+    code = "campaign_not_found"
+
+
+class WaferNotFound(NotFound):
+    """No wafer has this id."""
+
+    code = "wafer_not_found"
+
+
+class RobotNotFound(NotFound):
+    """No robot has this id."""
+
+    code = "robot_not_found"
+
+
+class ClaimNotFound(NotFound):
+    """No claim has this id."""
+
+    code = "claim_not_found"
+
+
+class TokenNotFound(NotFound):
+    """No API token has this id."""
+
+    code = "token_not_found"
+
+
+# ----------------------------------------------------------------------------- 409
+
+
+class Conflict(FabloopError):
+    """The request is well formed but clashes with the current state."""
+
+    status = 409
+    code = "conflict"
+
+
+class InvalidTransition(Conflict):
+    """A lifecycle arrow that does not start at the entity's current state (e.g. ordering a fabricated wafer)."""
+
+    code = "invalid_transition"
+
+
+class CampaignClosed(Conflict):
+    """A change to a campaign that is complete or cancelled."""
+
+    code = "campaign_closed"
+
+
+class ClaimNotActive(Conflict):
+    """A write on a claim that was completed, released or reaped."""
+
+    code = "claim_not_active"
+
+
+class StaleEpoch(Conflict):
+    """A write whose fencing epoch is not the claim's epoch."""
+
+    code = "stale_epoch"
+
+
+class LeaseExpired(Conflict):
+    """A write on a claim whose lease has lapsed (the reaper will re-queue the robot)."""
+
+    code = "lease_expired"
+
+
+class IdempotencyConflict(Conflict):
+    """A trial post reuses a ``trial_id`` with a different payload."""
+
+    code = "idempotency_conflict"
+
+
+class TrialIndexTaken(Conflict):
+    """A trial post with a new ``trial_id`` but an index this robot already has."""
+
+    code = "trial_index_taken"
+
+
+class NoTrials(Conflict):
+    """Completing a claim whose robot has no trial (release it instead)."""
+
+    code = "no_trials"
+
+
+class RobotNotTestable(Conflict):
+    """A manual trial for a robot that was never fabricated or came out defective."""
+
+    code = "robot_not_testable"
+
+
+# ----------------------------------------------------------------------------- 422
+
+
+class InvalidInput(FabloopError):
+    """Input that passes the schema but not the domain rules (e.g. a controller outside its space)."""
+
+    status = 422
+    code = "invalid_input"
+
+
+class ControllerOutOfSpace(InvalidInput):
+    """A controller with the wrong length or a value outside the campaign's controller space."""
+
+    code = "controller_out_of_space"
+
+
+class SlotOutOfRange(InvalidInput):
+    """A defective slot that is not a slot of the wafer."""
+
+    code = "slot_out_of_range"
+
+
+class ImportInvalid(InvalidInput):
+    """A campaign import document that is not a fabloop export or is inconsistent."""
+
+    code = "import_invalid"
+
+
+# ----------------------------------------------------------------------------- 503
+
+
+class ProposalFailed(FabloopError):
+    """The optimizer could not propose the next wafer (the campaign stays as it was; retried by the reaper)."""
+
+    status = 503
+    code = "proposal_failed"
