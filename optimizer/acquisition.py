@@ -1,0 +1,71 @@
+"""GP-UCB acquisition and its exploration schedule (ALGORITHM.md §1.4, §3.3, §8.6).
+
+Pure functions of posterior moments: the model lives in ``gp.py`` and the inner optimiser in
+``maximize.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from optimizer.settings import UcbSettings
+from optimizer.types import FloatArray
+
+#: The authors' ``nu`` (ALGORITHM.md §1.4), used when ``UcbSettings.paper_compat`` is set.
+PAPER_NU = 0.01
+
+
+def beta(t: int, d: int, settings: UcbSettings) -> float:
+    """The GP-UCB exploration weight ``beta_t`` (the acquisition multiplies ``sqrt(beta_t)``).
+
+    ``"brochu"`` (Brochu, Cora & de Freitas 2010, as in the authors' code):
+    ``beta_t = nu * 2 log(t^(d/2 + 2) pi^2 / (3 delta))``; ``"constant"``: ``beta = sqrt_beta^2``;
+    ``paper_compat``: Brochu with ``nu = 0.01``.
+
+    Args:
+        t: Number of real observations in the GP (>= 1).
+        d: Dimension being optimised (3 for the wafer, 8 for the controller).
+        settings: The schedule.
+
+    Returns:
+        ``beta_t >= 0``.
+
+    Raises:
+        ValueError: if ``t < 1`` or ``d < 1``.
+    """
+    if not isinstance(settings, UcbSettings):
+        raise ValueError(f"settings must be UcbSettings, got {type(settings).__name__}")
+    for name, value in (("t", t), ("d", d)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if settings.beta_schedule == "constant" and not settings.paper_compat:
+        return float(settings.sqrt_beta) ** 2
+    nu = PAPER_NU if settings.paper_compat else settings.nu
+    # log(t^(d/2+2) pi^2 / (3 delta)), expanded so large t cannot overflow.
+    tau = 2.0 * ((d / 2.0 + 2.0) * math.log(t) + math.log(math.pi**2 / (3.0 * settings.delta)))
+    return max(nu * tau, 0.0)
+
+
+def ucb(mean: FloatArray, std: FloatArray, beta_t: float, *, variance: bool = False) -> FloatArray:
+    """Upper confidence bound ``mean + sqrt(beta_t) * std`` (or ``* std^2`` with ``variance``).
+
+    Args:
+        mean: ``(m,)`` posterior means.
+        std: ``(m,)`` posterior (latent) standard deviations, same units as ``mean``.
+        beta_t: Exploration weight from :func:`beta`.
+        variance: Multiply the variance instead of the std, as the authors' code does
+            (``UcbSettings.paper_compat``).
+
+    Returns:
+        ``(m,)`` acquisition values (higher is better).
+    """
+    mean = np.asarray(mean, dtype=float)
+    std = np.asarray(std, dtype=float)
+    if mean.shape != std.shape:
+        raise ValueError(f"mean and std must have the same shape, got {mean.shape} and {std.shape}")
+    if not math.isfinite(beta_t) or beta_t < 0:
+        raise ValueError(f"beta_t must be finite and >= 0, got {beta_t!r}")
+    spread = std * std if variance else std
+    return mean + math.sqrt(beta_t) * spread

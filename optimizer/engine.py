@@ -1,0 +1,361 @@
+"""The HPC-BBO ask/tell engine (ALGORITHM.md §8.5): the next wafer, and the next controller of one robot.
+
+No I/O and no state beyond the objects themselves: the service calls :func:`propose_wafer` with the
+campaign's (morphology, best reward) pairs; a worker builds one :class:`ControllerSearch` per robot
+from the trials the service hands it and loops ``ask`` -> evaluate -> ``tell``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+
+from optimizer.acquisition import beta
+from optimizer.acquisition import ucb as upper_confidence_bound
+from optimizer.batch import propose_batch
+from optimizer.gp import GaussianProcess, GpHyperparameters
+from optimizer.maximize import maximize_acquisition
+from optimizer.settings import ControllerSearchSettings, GpFitSettings, UcbSettings
+from optimizer.space import Space, initial_design
+from optimizer.training_set import select_training_set
+from optimizer.types import FloatArray
+
+
+def propose_wafer(
+    *,
+    space: Space,
+    X_done: FloatArray | None,
+    y_done: FloatArray | None,
+    K: int,
+    rng: np.random.Generator,
+    X_pending: FloatArray | None = None,
+    init_design: Literal["sobol", "random"] = "sobol",
+    ucb: UcbSettings | None = None,
+) -> FloatArray:
+    """The morphologies of the next wafer.
+
+    Args:
+        space: Morphology space.
+        X_done: ``(n, d)`` morphologies of the campaign's finished robots (physical units); ``None``
+            or ``n = 0`` for the first wafer. Defective robots are simply not passed.
+        y_done: ``(n,)`` their best rewards, finite.
+        K: Robots per wafer (>= 1).
+        rng: Source of randomness.
+        X_pending: ``(m, d)`` morphologies of robots still being tuned (hallucinated, never repeated).
+        init_design: First wafer: ``"sobol"`` (scrambled Sobol) or ``"random"`` (uniform, as the
+            authors' code).
+        ucb: GP-UCB schedule (``t`` = n, ``d`` = space.dim).
+
+    Returns:
+        ``(K, d)`` morphologies, physical units, inside the space.
+
+    Raises:
+        ValueError: on a NaN/inf reward, an out-of-bounds morphology, mismatched shapes, bad ``K`` or
+            an unknown ``init_design``.
+    """
+    if not isinstance(space, Space):
+        raise ValueError(f"space must be a Space, got {type(space).__name__}")
+    if isinstance(K, bool) or not isinstance(K, int | np.integer) or K < 1:
+        raise ValueError(f"K (robots per wafer) must be a positive integer, got {K!r}")
+    if init_design not in ("sobol", "random"):
+        raise ValueError(f"init_design must be 'sobol' or 'random', got {init_design!r}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    X, y = _done_data(space, X_done, y_done)
+    pending = None
+    if X_pending is not None and np.size(X_pending) > 0:
+        pending = np.atleast_2d(space.validate(X_pending))
+    if X.shape[0] == 0:
+        return space.from_unit(initial_design(int(K), space.dim, rng, kind=init_design))
+    return propose_batch(X, y, space.bounds, int(K), rng, pending=pending, ucb=ucb)
+
+
+def _done_data(space: Space, X_done: Any, y_done: Any) -> tuple[FloatArray, FloatArray]:
+    if X_done is None or np.size(X_done) == 0:
+        if y_done is not None and np.size(y_done) > 0:
+            raise ValueError(f"y_done has {np.size(y_done)} rewards but X_done is empty")
+        return np.zeros((0, space.dim)), np.zeros(0)
+    X = np.atleast_2d(space.validate(X_done))
+    try:
+        y = np.asarray(y_done, dtype=float).reshape(-1) if y_done is not None else np.zeros(0)
+    except (TypeError, ValueError) as exc:
+        raise ValueError("y_done must be numeric") from exc
+    if y.shape != (X.shape[0],):
+        raise ValueError(f"y_done must have one reward per morphology ({X.shape[0]}), got {y.size}")
+    bad = ~np.isfinite(y)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"reward of morphology #{i} is {y[i]}; rewards must be finite")
+    return X, y
+
+
+class ControllerSearch:
+    """Per-robot controller BO, optionally contextual over the campaign's morphologies (§8.5).
+
+    Non-contextual: a GP over the robot's own trials (controller, 8 dims). Contextual: one GP over
+    ``[controller (unit), morphology (unit)]`` (11 dims) with the campaign's other trials, the
+    acquisition maximised over the controller with the morphology fixed at this robot's.
+
+    Random initialisation (as the authors' code): non-contextual, uniform random controllers while
+    the robot has fewer than ``n_init`` own trials; contextual, while own + shared trials number fewer
+    than ``n_init`` (so only the campaign's first robot gets random ones).
+
+    Scale: the model uses a bounded training set (``ControllerSearchSettings``, see
+    ``optimizer.training_set``). It is re-selected and the hyperparameters refitted (warm-started)
+    at the first model-based ``ask`` and then every ``refit_every`` own trials; in between, new own
+    trials enter by an O(n^2) Cholesky extension, and shared trials told in between wait for the next
+    refit.
+
+    Args:
+        controller_space: Controller space (``d_c`` dims).
+        morphology_space: Morphology space (``d_m`` dims).
+        morphology: ``(d_m,)`` this robot's morphology, physical units.
+        contextual: Share one model across morphologies.
+        n_init: Random initial controllers (see above).
+        ucb: GP-UCB schedule; ``t`` is the number of real observations in the GP, ``d = d_c``.
+        rng: Source of randomness.
+        settings: Training-set caps and refit schedule.
+        warm_start: Hyperparameters to start the first fit from (e.g. the previous robot's).
+    """
+
+    def __init__(
+        self,
+        *,
+        controller_space: Space,
+        morphology_space: Space,
+        morphology: FloatArray,
+        contextual: bool,
+        n_init: int = 5,
+        ucb: UcbSettings | None = None,
+        rng: np.random.Generator,
+        settings: ControllerSearchSettings | None = None,
+        warm_start: GpHyperparameters | None = None,
+    ) -> None:
+        for name, sp in (("controller_space", controller_space), ("morphology_space", morphology_space)):
+            if not isinstance(sp, Space):
+                raise ValueError(f"{name} must be a Space, got {type(sp).__name__}")
+        if not isinstance(contextual, bool):
+            raise ValueError(f"contextual must be a bool, got {contextual!r}")
+        if isinstance(n_init, bool) or not isinstance(n_init, int | np.integer) or n_init < 0:
+            raise ValueError(f"n_init must be a non-negative integer, got {n_init!r}")
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        self.ucb = ucb if ucb is not None else UcbSettings()
+        self.settings = settings if settings is not None else ControllerSearchSettings()
+        if not isinstance(self.ucb, UcbSettings):
+            raise ValueError(f"ucb must be UcbSettings, got {type(self.ucb).__name__}")
+        if not isinstance(self.settings, ControllerSearchSettings):
+            raise ValueError(f"settings must be ControllerSearchSettings, got {type(self.settings).__name__}")
+        if warm_start is not None and not isinstance(warm_start, GpHyperparameters):
+            raise ValueError(f"warm_start must be GpHyperparameters, got {type(warm_start).__name__}")
+        if np.ndim(morphology) != 1:
+            raise ValueError(
+                f"morphology must be one ({morphology_space.dim},) vector, got shape {np.shape(morphology)}"
+            )
+        self.controller_space = controller_space
+        self.morphology_space = morphology_space
+        self.morphology = morphology_space.validate(morphology)
+        self.contextual = contextual
+        self.n_init = int(n_init)
+        self._rng = rng
+        self._u_morph = morphology_space.to_unit(self.morphology)
+        d_c, d_m = controller_space.dim, morphology_space.dim
+        self._own_X = np.zeros((0, d_c))  # unit controllers
+        self._own_y = np.zeros(0)
+        self._sh_X = np.zeros((0, d_c))
+        self._sh_M = np.zeros((0, d_m))  # unit morphologies
+        self._sh_y = np.zeros(0)
+        self._model: GaussianProcess | None = None
+        self._hyper = warm_start
+        self._own_in_model = 0  # own trials already in the model (or deliberately left out)
+        self._own_at_refit = 0
+        self.n_refits = 0
+
+    # -- data ---------------------------------------------------------------------------------------
+    @property
+    def n_own(self) -> int:
+        """Trials of this robot told so far."""
+        return int(self._own_y.size)
+
+    @property
+    def n_shared(self) -> int:
+        """Other robots' trials kept (always 0 when not contextual)."""
+        return int(self._sh_y.size)
+
+    @property
+    def model(self) -> GaussianProcess | None:
+        """The current GP (``None`` until the first model-based ``ask``)."""
+        return self._model
+
+    @property
+    def hyperparameters(self) -> GpHyperparameters | None:
+        """The latest fitted hyperparameters (or the warm start)."""
+        return self._hyper
+
+    def tell(self, x_c: FloatArray, y: float | FloatArray, *, morphology: FloatArray | None = None) -> None:
+        """Record trial results.
+
+        Args:
+            x_c: ``(d_c,)`` or ``(n, d_c)`` controllers, physical units, inside the space.
+            y: Reward(s), one per controller, finite.
+            morphology: ``None`` for this robot's own trials; otherwise the ``(d_m,)`` or
+                ``(n, d_m)`` morphologies of another robot's trials (kept only when contextual).
+
+        Raises:
+            ValueError: on out-of-bounds or non-finite values or mismatched lengths.
+        """
+        X = np.atleast_2d(self.controller_space.validate(x_c))
+        try:
+            yv = np.asarray(y, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"reward must be numeric, got {y!r:.80}") from exc
+        if yv.size != X.shape[0]:
+            raise ValueError(f"got {X.shape[0]} controllers but {yv.size} rewards")
+        bad = ~np.isfinite(yv)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"reward #{i} is {yv[i]}; rewards must be finite")
+        U = self.controller_space.to_unit(X)
+        if morphology is None:
+            self._own_X = np.vstack([self._own_X, U])
+            self._own_y = np.concatenate([self._own_y, yv])
+            return
+        M = np.atleast_2d(self.morphology_space.validate(morphology))
+        if M.shape[0] == 1 and X.shape[0] > 1:
+            M = np.repeat(M, X.shape[0], axis=0)
+        if M.shape[0] != X.shape[0]:
+            raise ValueError(f"got {X.shape[0]} controllers but {M.shape[0]} morphologies")
+        if not self.contextual:
+            return  # another robot's data has no place in a per-morphology model
+        self._sh_X = np.vstack([self._sh_X, U])
+        self._sh_M = np.vstack([self._sh_M, self.morphology_space.to_unit(M)])
+        self._sh_y = np.concatenate([self._sh_y, yv])
+
+    def best(self) -> tuple[FloatArray, float] | None:
+        """This robot's best own trial ``(x_c (d_c,) physical, reward)``, or ``None`` before any."""
+        if self.n_own == 0:
+            return None
+        i = int(np.argmax(self._own_y))
+        return self.controller_space.from_unit(self._own_X[i]), float(self._own_y[i])
+
+    # -- suggestions --------------------------------------------------------------------------------
+    def in_random_phase(self) -> bool:
+        """Whether the next ``ask`` returns a random initial controller."""
+        seen = self.n_own + (self.n_shared if self.contextual else 0)
+        return seen < self.n_init or seen == 0
+
+    def ask(self) -> FloatArray:
+        """The next controller to evaluate on this robot.
+
+        Returns:
+            ``(d_c,)`` controller, physical units, inside the space.
+        """
+        d_c = self.controller_space.dim
+        if self.in_random_phase():
+            return self.controller_space.from_unit(self._rng.random(d_c))
+        self._update_model()
+        model = self._model
+        assert model is not None
+        beta_t = beta(model.n_train, d_c, self.ucb)
+        scale, paper = model.y_std_, self.ucb.paper_compat
+
+        def acq(P: FloatArray) -> FloatArray:
+            mean, std = model.predict(P)
+            return upper_confidence_bound(mean, std, beta_t, variance=paper) / scale
+
+        fixed = {d_c + j: float(v) for j, v in enumerate(self._u_morph)} if self.contextual else None
+        s = self.settings
+        u = maximize_acquisition(
+            acq,
+            model.X_train_.shape[1],
+            self._rng,
+            fixed=fixed,
+            n_candidates=s.n_candidates,
+            n_polish=s.n_polish,
+            x_seeds=self._seeds(model),
+        )
+        return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
+
+    def _seeds(self, model: GaussianProcess) -> FloatArray | None:
+        """Best own trials, then the model's best points (their morphology is overwritten)."""
+        k = self.settings.n_seed_points
+        if k == 0:
+            return None
+        X, y = model.X_train_, model.y_train_
+        assert X is not None and y is not None
+        own = np.argsort(-self._own_y, kind="stable")[:k]
+        top = np.argsort(-y, kind="stable")[:k]
+        return np.vstack([self._inputs(self._own_X[own], None), X[top]])
+
+    def _inputs(self, U_c: FloatArray, U_m: FloatArray | None) -> FloatArray:
+        if not self.contextual:
+            return U_c
+        if U_m is None:
+            U_m = np.repeat(self._u_morph[None, :], U_c.shape[0], axis=0)
+        return np.hstack([U_c, U_m])
+
+    def _update_model(self) -> None:
+        s = self.settings
+        due = s.refit_every > 0 and self.n_own - self._own_at_refit >= s.refit_every
+        if self._model is None or due:
+            self.refit()
+            return
+        if self.n_own > self._own_in_model:
+            # Between refits: extend the Cholesky factor by the new own trials (no refit, O(n^2)).
+            new = slice(self._own_in_model, self.n_own)
+            self._model = self._model.condition_on(self._inputs(self._own_X[new], None), self._own_y[new])
+            self._own_in_model = self.n_own
+
+    def refit(self) -> GaussianProcess:
+        """Re-select the training set and refit the hyperparameters now (warm-started).
+
+        Returns:
+            The new model (also kept as :attr:`model`).
+
+        Raises:
+            RuntimeError: if there is no data at all.
+        """
+        s = self.settings
+        n_sh = self.n_shared if self.contextual else 0
+        if self.n_own + n_sh == 0:
+            raise RuntimeError("ControllerSearch has no trials to fit a model on")
+        sel = select_training_set(
+            own_y=self._own_y,
+            shared_context=self._sh_M[:n_sh],
+            shared_y=self._sh_y[:n_sh],
+            context=self._u_morph,
+            max_points=s.max_points,
+            fit_max_points=s.fit_max_points,
+            nearest_fraction=s.nearest_fraction,
+            best_fraction=s.best_fraction,
+            rng=self._rng,
+        )
+        X_own = self._inputs(self._own_X[sel.own], None)
+        X = X_own
+        y = self._own_y[sel.own]
+        if self.contextual and sel.shared.size:
+            X = np.vstack([X_own, self._inputs(self._sh_X[sel.shared], self._sh_M[sel.shared])])
+            y = np.concatenate([y, self._sh_y[sel.shared]])
+        restarts = s.n_restarts_start if self.n_refits == 0 else s.n_restarts_refit
+        gp = GaussianProcess(self._hyper, settings=GpFitSettings(n_restarts=restarts, maxiter=s.maxiter))
+        gp.fit(X, y, rng=self._rng, fit_subset=sel.fit_subset)
+        self._model = gp
+        self._hyper = gp.hyperparameters
+        # Own trials left out by the cap (more own trials than max_points) are not appended later.
+        self._own_in_model = self.n_own
+        self._own_at_refit = self.n_own
+        self.n_refits += 1
+        return gp
+
+    def model_info(self) -> dict[str, Any]:
+        """JSON-ready summary: points in the model, points the last MAP saw, refits, hyperparameters."""
+        m = self._model
+        return {
+            "n_own": self.n_own,
+            "n_shared": self.n_shared,
+            "n_model_points": 0 if m is None else m.n_train,
+            "n_fit_points": 0 if m is None else m.fit_info_.get("n_fit", 0),
+            "n_refits": self.n_refits,
+            "hyperparameters": None if self._hyper is None else self._hyper.to_dict(),
+        }

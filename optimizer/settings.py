@@ -1,0 +1,207 @@
+"""Frozen settings records of the optimizer (all defaults of ALGORITHM.md §8 live here).
+
+Each record validates itself on construction and round-trips through ``to_dict``/``from_dict``
+(JSON-ready, unknown keys rejected), so a run is reproducible from ``(settings, seed)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar
+
+_T = TypeVar("_T")
+
+
+def _from_dict(cls: type[_T], data: Mapping[str, Any]) -> _T:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{cls.__name__}.from_dict expects a mapping, got {type(data).__name__}")
+    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}; known keys are {sorted(fields)}")
+    return cls(**dict(data))
+
+
+def _positive(name: str, value: Any, *, integer: bool = False, allow_zero: bool = False) -> None:
+    kinds = (int,) if integer else (int, float)
+    ok = isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        kind = "integer" if integer else "number"
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite {kind} {bound}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class UcbSettings:
+    """GP-UCB exploration schedule (ALGORITHM.md §3.3, §8.6).
+
+    Attributes:
+        beta_schedule: ``"brochu"``: ``beta_t = nu * 2 log(t^(d/2+2) pi^2 / (3 delta))``;
+            ``"constant"``: ``sqrt(beta) = sqrt_beta``.
+        nu: Scale of the Brochu schedule (0.1 gives sqrt(beta) of about 1.5-3).
+        delta: Confidence parameter of the Brochu schedule, in (0, 1).
+        sqrt_beta: The constant ``sqrt(beta)`` of the ``"constant"`` schedule.
+        paper_compat: Reproduce the authors' code (§1.4): Brochu schedule with ``nu = 0.01`` (the
+            ``nu`` and ``beta_schedule`` fields are then ignored), the *variance* multiplied instead of
+            the standard deviation, and hyperparameters refitted after every hallucinated point.
+    """
+
+    beta_schedule: Literal["brochu", "constant"] = "brochu"
+    nu: float = 0.1
+    delta: float = 0.1
+    sqrt_beta: float = 2.0
+    paper_compat: bool = False
+
+    def __post_init__(self) -> None:
+        if self.beta_schedule not in ("brochu", "constant"):
+            raise ValueError(f"beta_schedule must be 'brochu' or 'constant', got {self.beta_schedule!r}")
+        _positive("nu", self.nu)
+        _positive("sqrt_beta", self.sqrt_beta, allow_zero=True)
+        if not (
+            isinstance(self.delta, int | float) and not isinstance(self.delta, bool) and 0 < self.delta < 1
+        ):
+            raise ValueError(f"delta must be in (0, 1), got {self.delta!r}")
+        if not isinstance(self.paper_compat, bool):
+            raise ValueError(f"paper_compat must be a bool, got {self.paper_compat!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready field mapping."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> UcbSettings:
+        """Inverse of :meth:`to_dict`; raises ValueError on unknown keys or bad values."""
+        return _from_dict(cls, data)
+
+
+@dataclass(frozen=True)
+class GpFitSettings:
+    """Hyperparameter fit of :class:`optimizer.gp.GaussianProcess` (ALGORITHM.md §8.6).
+
+    Bounds are on the *values* (the optimiser works on their logs); the signal and noise variances are
+    in standardised output units, lengthscales in unit-cube input units.
+
+    Attributes:
+        lengthscale_bounds: ``(low, high)`` for every ARD lengthscale.
+        signal_variance_bounds: ``(low, high)`` for ``sigma_f^2``.
+        noise_variance_bounds: ``(low, high)`` for ``sigma_n^2``.
+        lengthscale_prior: Gamma ``(concentration, rate)`` on each lengthscale, or ``None``.
+        noise_prior: Gamma ``(concentration, rate)`` on ``sigma_n^2``, or ``None``.
+        n_restarts: Log-uniform random starts in addition to the warm start.
+        maxiter: L-BFGS-B iteration cap per start.
+    """
+
+    lengthscale_bounds: tuple[float, float] = (0.01, 10.0)
+    signal_variance_bounds: tuple[float, float] = (0.05, 20.0)
+    noise_variance_bounds: tuple[float, float] = (1e-6, 0.5)
+    lengthscale_prior: tuple[float, float] | None = (3.0, 6.0)
+    noise_prior: tuple[float, float] | None = (1.1, 0.05)
+    n_restarts: int = 4
+    maxiter: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("lengthscale_bounds", "signal_variance_bounds", "noise_variance_bounds"):
+            pair = tuple(getattr(self, name))
+            if len(pair) != 2 or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in pair
+            ):
+                raise ValueError(f"{name} must be a (low, high) pair of numbers, got {getattr(self, name)!r}")
+            if not (0 < pair[0] < pair[1] < math.inf):
+                raise ValueError(f"{name} must satisfy 0 < low < high < inf, got {pair}")
+            object.__setattr__(self, name, (float(pair[0]), float(pair[1])))
+        for name in ("lengthscale_prior", "noise_prior"):
+            prior = getattr(self, name)
+            if prior is None:
+                continue
+            prior = tuple(prior)
+            if len(prior) != 2 or not all(isinstance(v, int | float) and v > 0 for v in prior):
+                raise ValueError(
+                    f"{name} must be None or a Gamma (concentration, rate) pair > 0, got {prior!r}"
+                )
+            object.__setattr__(self, name, (float(prior[0]), float(prior[1])))
+        _positive("n_restarts", self.n_restarts, integer=True, allow_zero=True)
+        _positive("maxiter", self.maxiter, integer=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready field mapping (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> GpFitSettings:
+        """Inverse of :meth:`to_dict`; raises ValueError on unknown keys or bad values."""
+        return _from_dict(cls, data)
+
+
+@dataclass(frozen=True)
+class ControllerSearchSettings:
+    """Bounded training set and refit schedule of :class:`optimizer.engine.ControllerSearch`.
+
+    A campaign reaches 21 wafers x 5 robots x 50 trials = 5,250 trials; an exact GP on all of them
+    costs minutes per refit, so the contextual model uses at most ``max_points`` of them, chosen at
+    every refit in this order: all of the robot's own trials, the trials of the nearest morphologies
+    (``nearest_fraction`` of the cap), the best trials of the campaign (``best_fraction``), then a
+    uniform random fill. Hyperparameters are optimised on at most ``fit_max_points`` of those (own
+    trials first, then a random subset), and the posterior conditions on all of them.
+
+    Attributes:
+        max_points: Cap on the GP's training set (posterior), points.
+        fit_max_points: Cap on the points the hyperparameter MAP sees.
+        nearest_fraction: Share of ``max_points`` for trials of the nearest morphologies.
+        best_fraction: Share of ``max_points`` for the campaign's best trials.
+        refit_every: Own trials between hyperparameter refits (0: only at robot start); in between,
+            new own trials are added by an O(n^2) Cholesky extension.
+        n_restarts_start: Random restarts of the refit at robot start (plus the warm start).
+        n_restarts_refit: Random restarts of the periodic refits (plus the warm start).
+        maxiter: L-BFGS-B iterations per start of the hyperparameter fit.
+        n_candidates: Scrambled-Sobol candidates of the acquisition maximiser.
+        n_polish: L-BFGS-B polish starts of the acquisition maximiser.
+        n_seed_points: Best observed points at the current morphology added as candidates.
+    """
+
+    max_points: int = 700
+    fit_max_points: int = 300
+    nearest_fraction: float = 0.5
+    best_fraction: float = 0.1
+    refit_every: int = 5
+    n_restarts_start: int = 4
+    n_restarts_refit: int = 1
+    maxiter: int = 200
+    n_candidates: int = 2048
+    n_polish: int = 10
+    n_seed_points: int = 5
+
+    def __post_init__(self) -> None:
+        _positive("max_points", self.max_points, integer=True)
+        _positive("fit_max_points", self.fit_max_points, integer=True)
+        if self.fit_max_points > self.max_points:
+            raise ValueError(
+                f"fit_max_points ({self.fit_max_points}) must not exceed max_points ({self.max_points})"
+            )
+        for name in ("nearest_fraction", "best_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+        if self.nearest_fraction + self.best_fraction > 1:
+            raise ValueError(
+                f"nearest_fraction + best_fraction must be <= 1, got {self.nearest_fraction + self.best_fraction}"
+            )
+        _positive("refit_every", self.refit_every, integer=True, allow_zero=True)
+        _positive("n_restarts_start", self.n_restarts_start, integer=True, allow_zero=True)
+        _positive("n_restarts_refit", self.n_restarts_refit, integer=True, allow_zero=True)
+        _positive("maxiter", self.maxiter, integer=True)
+        _positive("n_candidates", self.n_candidates, integer=True)
+        _positive("n_polish", self.n_polish, integer=True, allow_zero=True)
+        _positive("n_seed_points", self.n_seed_points, integer=True, allow_zero=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready field mapping."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ControllerSearchSettings:
+        """Inverse of :meth:`to_dict`; raises ValueError on unknown keys or bad values."""
+        return _from_dict(cls, data)
