@@ -1,0 +1,300 @@
+"""HTTP client of the worker protocol (``/api/v1``), coded to the wire contract in ``service.schemas``.
+
+:class:`ServiceClient` wraps an injected :class:`httpx.Client`: production builds one with
+:meth:`ServiceClient.connect`; tests pass FastAPI's ``TestClient(app)`` (an ``httpx.Client``) or a client
+on an ``httpx.MockTransport``. Each method makes exactly one request; retrying is the caller's choice
+(:mod:`workers.retry`), because only requests that carry an idempotency key may be repeated.
+
+Status codes become typed errors, once, here:
+
+====================  ==========================================================================
+status                error
+====================  ==========================================================================
+network error, 5xx    :class:`ServerUnavailable` (also 429, 408): safe to retry idempotent calls
+401                   :class:`Unauthorized`
+403                   :class:`Forbidden`
+404                   :class:`NotFound`
+409                   :class:`LeaseLost`: the claim's lease or epoch is gone; stop the robot
+other 4xx             :class:`RequestRejected`: the request itself is wrong; never retried
+====================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+from pydantic import ValidationError
+
+from service.schemas import (
+    ClaimComplete,
+    ClaimGranted,
+    ClaimRelease,
+    ClaimRequest,
+    Heartbeat,
+    LeaseStatus,
+    TrialPublic,
+    TrialReport,
+    TrialsPage,
+)
+
+API = "/api/v1"
+
+
+class ClientError(Exception):
+    """Base of every error the service client raises.
+
+    Attributes:
+        status: HTTP status code (``None`` for a network error).
+        code: The server's stable error code (``ErrorBody.code``), if it sent one.
+        message: Human-readable message.
+    """
+
+    def __init__(self, message: str, *, status: int | None = None, code: str | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+class ServerUnavailable(ClientError):
+    """The server could not be reached, timed out, or answered 5xx/429/408; an idempotent call may be retried.
+
+    Attributes:
+        retry_after_s: The server's ``Retry-After`` hint, seconds, if it sent one.
+    """
+
+    def __init__(self, message: str, *, status: int | None = None, code: str | None = None,
+                 retry_after_s: float | None = None) -> None:
+        super().__init__(message, status=status, code=code)
+        self.retry_after_s = retry_after_s
+
+
+class LeaseLost(ClientError):
+    """409: the claim expired, was reaped, was re-claimed (stale epoch) or is closed; stop the robot."""
+
+
+class Unauthorized(ClientError):
+    """401: the token is missing, malformed, expired or revoked."""
+
+
+class Forbidden(ClientError):
+    """403: the token may not do this (wrong role, or another worker's claim)."""
+
+
+class NotFound(ClientError):
+    """404: the claim, campaign or route does not exist."""
+
+
+class RequestRejected(ClientError):
+    """Another 4xx (400, 413, 415, 422...): the request is invalid and must not be retried."""
+
+
+class ProtocolError(ClientError):
+    """A 2xx answer whose body does not match the wire contract."""
+
+
+def _error_for(response: httpx.Response) -> ClientError:
+    """The typed error of a non-2xx response."""
+    status = response.status_code
+    code: str | None = None
+    message = response.reason_phrase or f"HTTP {status}"
+    try:
+        body = response.json()
+        if isinstance(body, dict):
+            code = body.get("code") if isinstance(body.get("code"), str) else None
+            if isinstance(body.get("message"), str):
+                message = body["message"]
+            elif body.get("detail") is not None:
+                message = str(body["detail"])[:500]
+    except ValueError:
+        pass
+    text = f"{response.request.method} {response.request.url.path} -> {status}: {message}"
+    if status >= 500 or status in (408, 429):
+        retry_after: float | None = None
+        try:
+            retry_after = float(response.headers.get("Retry-After", ""))
+        except ValueError:
+            retry_after = None
+        return ServerUnavailable(text, status=status, code=code, retry_after_s=retry_after)
+    cls: type[ClientError] = {401: Unauthorized, 403: Forbidden, 404: NotFound, 409: LeaseLost}.get(
+        status, RequestRejected
+    )
+    return cls(text, status=status, code=code)
+
+
+class ServiceClient:
+    """The worker's view of the fabloop REST API.
+
+    Args:
+        http: The HTTP client; its ``base_url`` is the server root (``/api/v1`` is added here).
+        token: Bearer token to send with every request (omit it if ``http`` already sends one).
+        timeout_s: Default per-request timeout, s. Keep it below the lease (see :meth:`with_timeout`).
+    """
+
+    def __init__(self, http: httpx.Client, *, token: str | None = None, timeout_s: float = 10.0) -> None:
+        self.http = http
+        self._headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.timeout_s = float(timeout_s)
+
+    @classmethod
+    def connect(cls, server_url: str, token: str, *, timeout_s: float = 10.0) -> ServiceClient:
+        """Build a client with its own connection pool to ``server_url``."""
+        http = httpx.Client(
+            base_url=server_url.rstrip("/"),
+            timeout=_timeout(timeout_s),
+            headers={"User-Agent": "fabloop-worker"},
+            follow_redirects=False,
+        )
+        return cls(http, token=token, timeout_s=timeout_s)
+
+    def close(self) -> None:
+        """Close the underlying connection pool."""
+        self.http.close()
+
+    # ------------------------------------------------------------------------------------------- plumbing
+
+    def _request(self, method: str, path: str, *, json: Any = None, params: dict[str, Any] | None = None,
+                 timeout_s: float | None = None) -> httpx.Response:
+        try:
+            response = self.http.request(
+                method,
+                API + path,
+                json=json,
+                params=params,
+                headers=self._headers,
+                timeout=_timeout(timeout_s if timeout_s is not None else self.timeout_s),
+            )
+        except httpx.TimeoutException as exc:
+            raise ServerUnavailable(f"{method} {API}{path}: timed out ({type(exc).__name__})") from exc
+        except httpx.TransportError as exc:
+            raise ServerUnavailable(f"{method} {API}{path}: {type(exc).__name__}: {exc}") from exc
+        if response.status_code >= 300:
+            raise _error_for(response)
+        return response
+
+    @staticmethod
+    def _parse(model: Any, response: httpx.Response) -> Any:
+        try:
+            return model.model_validate(response.json())
+        except (ValueError, ValidationError) as exc:
+            raise ProtocolError(
+                f"{response.request.method} {response.request.url.path}: answer does not match "
+                f"{model.__name__}: {exc}",
+                status=response.status_code,
+            ) from exc
+
+    @staticmethod
+    def _json_or_empty(response: httpx.Response) -> dict[str, Any]:
+        if not response.content:
+            return {}
+        try:
+            body = response.json()
+        except ValueError:
+            return {}
+        return body if isinstance(body, dict) else {"body": body}
+
+    # ------------------------------------------------------------------------------------------- protocol
+
+    def claim(self, *, worker_name: str | None = None, campaign_id: int | None = None,
+              timeout_s: float | None = None) -> ClaimGranted | None:
+        """``POST /claims``: lease the next ready robot.
+
+        Returns:
+            The grant (robot, campaign settings, lease, epoch, posted trials), or ``None`` on 204
+            (nothing is ready).
+
+        Raises:
+            ServerUnavailable, Unauthorized, Forbidden, RequestRejected, ProtocolError.
+        """
+        body = ClaimRequest(worker_name=worker_name, campaign_id=campaign_id).model_dump(
+            mode="json", exclude_none=True
+        )
+        response = self._request("POST", "/claims", json=body, timeout_s=timeout_s)
+        if response.status_code == 204 or not response.content:
+            return None
+        return self._parse(ClaimGranted, response)
+
+    def heartbeat(self, claim_id: int, epoch: int, *, timeout_s: float | None = None) -> LeaseStatus:
+        """``POST /claims/{id}/heartbeat``: extend the lease.
+
+        Raises:
+            LeaseLost: the lease lapsed or the epoch is stale.
+            ServerUnavailable, Unauthorized, Forbidden, NotFound, ProtocolError.
+        """
+        body = Heartbeat(epoch=epoch).model_dump(mode="json")
+        response = self._request("POST", f"/claims/{claim_id}/heartbeat", json=body, timeout_s=timeout_s)
+        return self._parse(LeaseStatus, response)
+
+    def post_trial(self, claim_id: int, report: TrialReport, *, timeout_s: float | None = None) -> TrialPublic:
+        """``POST /claims/{id}/trials``: record one trial (idempotent by ``report.trial_id``).
+
+        Re-sending the same report after a lost answer returns the stored row.
+
+        Raises:
+            LeaseLost: stale epoch or lapsed lease; nothing was stored.
+            RequestRejected: invalid report, or the same ``trial_id`` with a different payload.
+            ServerUnavailable, Unauthorized, Forbidden, NotFound, ProtocolError.
+        """
+        response = self._request(
+            "POST", f"/claims/{claim_id}/trials", json=report.model_dump(mode="json"), timeout_s=timeout_s
+        )
+        return self._parse(TrialPublic, response)
+
+    def complete(self, claim_id: int, epoch: int, *, timeout_s: float | None = None) -> dict[str, Any]:
+        """``POST /claims/{id}/complete``: the robot is tuned; its best reward becomes final.
+
+        Returns:
+            The server's answer as a mapping (the robot, typically).
+
+        Raises:
+            LeaseLost, ServerUnavailable, Unauthorized, Forbidden, NotFound, RequestRejected.
+        """
+        body = ClaimComplete(epoch=epoch).model_dump(mode="json")
+        return self._json_or_empty(
+            self._request("POST", f"/claims/{claim_id}/complete", json=body, timeout_s=timeout_s)
+        )
+
+    def release(self, claim_id: int, epoch: int, *, reason: str = "", failed: bool = False,
+                timeout_s: float | None = None) -> dict[str, Any]:
+        """``POST /claims/{id}/release``: give the robot back (or mark it broken with ``failed``).
+
+        Raises:
+            LeaseLost, ServerUnavailable, Unauthorized, Forbidden, NotFound, RequestRejected.
+        """
+        body = ClaimRelease(epoch=epoch, reason=reason[:4000], failed=failed).model_dump(mode="json")
+        return self._json_or_empty(
+            self._request("POST", f"/claims/{claim_id}/release", json=body, timeout_s=timeout_s)
+        )
+
+    def campaign_trials(self, campaign_id: int, *, after: int | None = None, limit: int | None = None,
+                        timeout_s: float | None = None) -> TrialsPage:
+        """``GET /campaigns/{id}/trials?after=``: one page of the campaign's trials in id order.
+
+        Raises:
+            ServerUnavailable, Unauthorized, Forbidden, NotFound, ProtocolError.
+        """
+        params: dict[str, Any] = {}
+        if after is not None:
+            params["after"] = after
+        if limit is not None:
+            params["limit"] = limit
+        response = self._request("GET", f"/campaigns/{campaign_id}/trials", params=params, timeout_s=timeout_s)
+        return self._parse(TrialsPage, response)
+
+    def iter_campaign_trials(self, campaign_id: int, *, after: int | None = None, limit: int | None = None,
+                             timeout_s: float | None = None) -> Iterator[TrialPublic]:
+        """Every trial of the campaign with id above ``after``, following ``next_cursor`` page by page."""
+        cursor = after
+        while True:
+            page = self.campaign_trials(campaign_id, after=cursor, limit=limit, timeout_s=timeout_s)
+            yield from page.items
+            if page.next_cursor is None or not page.items or page.next_cursor == cursor:
+                return
+            cursor = page.next_cursor
+
+
+def _timeout(total_s: float) -> httpx.Timeout:
+    """A request timeout of ``total_s`` for reads/writes, with a shorter connect timeout."""
+    return httpx.Timeout(total_s, connect=min(total_s, 5.0))

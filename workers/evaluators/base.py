@@ -1,0 +1,112 @@
+"""What every trial evaluator shares: the trial it is given, the outcome it returns, its errors.
+
+An evaluator turns one (morphology, controller) pair into a reward with its provenance: the simulator
+(:mod:`workers.evaluators.sim`), an operator at a real test stand (:mod:`workers.evaluators.manual`) or a
+user program driving a real robot (:mod:`workers.evaluators.command`). It extends the sim's
+``Evaluator`` seam (``evaluate(morphology, controller)``) with the parameter names and units a human or
+a driver program needs, and a ``cancel`` event the worker sets when the lease is lost or it must stop.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from service.schemas import METRICS_MAX, ParamSpec, Provenance
+
+
+class TrialAborted(Exception):
+    """The trial was abandoned before it produced a reward (operator quit, cancel, shutdown); post nothing."""
+
+
+class EvaluationFailed(Exception):
+    """The evaluation ran but produced no usable reward (program crashed, timed out, printed garbage)."""
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial to run.
+
+    Attributes:
+        campaign_id: Campaign of the robot.
+        robot_id: Robot being tuned.
+        index: 0-based trial index within the robot.
+        n_trials: The robot's trial budget.
+        morphology: ``(d_m,)`` physical values, ``morphology_space`` order.
+        controller: ``(d_c,)`` physical values, ``controller_space`` order.
+        morphology_space: Names, bounds and units of the morphology parameters.
+        controller_space: Names, bounds and units of the controller parameters.
+    """
+
+    campaign_id: int
+    robot_id: int
+    index: int
+    n_trials: int
+    morphology: tuple[float, ...]
+    controller: tuple[float, ...]
+    morphology_space: tuple[ParamSpec, ...]
+    controller_space: tuple[ParamSpec, ...]
+
+    def named_morphology(self) -> dict[str, float]:
+        """``{name: value}`` of the morphology."""
+        return {p.name: v for p, v in zip(self.morphology_space, self.morphology, strict=True)}
+
+    def named_controller(self) -> dict[str, float]:
+        """``{name: value}`` of the controller."""
+        return {p.name: v for p, v in zip(self.controller_space, self.controller, strict=True)}
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """The result of one evaluation, ready to post.
+
+    Attributes:
+        reward: Finite reward (distance walked, m, for the hexapod).
+        provenance: Where the reward came from.
+        metrics: Extra finite figures (dx, dy, saturation...).
+        wall_s: Wall-clock time of the evaluation, s.
+    """
+
+    reward: float
+    provenance: Provenance
+    metrics: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.reward, bool) or not isinstance(self.reward, int | float) or not math.isfinite(self.reward):
+            raise EvaluationFailed(f"reward must be a finite number, got {self.reward!r}")
+
+
+class TrialEvaluator(Protocol):
+    """Anything that runs a trial. One instance per worker thread (the sim's clients are not shared)."""
+
+    def evaluate(self, trial: TrialSpec, *, cancel: threading.Event) -> TrialOutcome:
+        """Run ``trial`` and return its outcome.
+
+        Raises:
+            TrialAborted: the trial was abandoned (``cancel`` set, operator quit).
+            EvaluationFailed: the evaluation produced no usable reward.
+        """
+        ...
+
+    def close(self) -> None:
+        """Free the evaluator's resources (physics client, subprocess)."""
+        ...
+
+
+def finite_metrics(values: Mapping[str, Any], *, skip: Sequence[str] = ()) -> dict[str, float]:
+    """The finite numeric entries of ``values`` (bools as 0/1), at most ``METRICS_MAX``, keys ≤ 64 chars."""
+    out: dict[str, float] = {}
+    for key, value in values.items():
+        if key in skip or not isinstance(key, str) or not 1 <= len(key) <= 64:
+            continue
+        if isinstance(value, bool):
+            value = float(value)
+        if isinstance(value, int | float) and math.isfinite(float(value)):
+            out[key] = float(value)
+        if len(out) >= METRICS_MAX:
+            break
+    return out

@@ -1,0 +1,469 @@
+"""The worker loop: claim a robot → tune it trial by trial → complete → claim the next.
+
+One :class:`Worker` runs ``concurrency`` slots, each a thread with its own evaluator (PyBullet clients are
+not shared). A slot claims (``204`` → idle wait with jitter), then a :class:`RobotRun` tunes the robot:
+
+1. start the :class:`~workers.lease.Heartbeater` (every ``heartbeat_s`` = lease / 3);
+2. build the :class:`~workers.controller_search.RobotTuner`: the robot's posted trials are told first and
+   count toward the budget; contextual campaigns also tell the campaign's earlier trials;
+3. for each remaining trial: make sure the lease is valid (renewed recently, else a synchronous
+   heartbeat) *before* starting the experiment → ask → evaluate → post (client-made ``trial_id``; the
+   same payload is retried on network errors/5xx with capped exponential backoff and jitter; a 409 is
+   never retried) → tell; contextual campaigns take in siblings' new trials every ``sync_every`` trials;
+4. ``complete``.
+
+A 409 on a heartbeat or a post means the lease is lost: the robot stops at once (nothing more is
+posted) and the slot goes back to claiming. A first SIGTERM/SIGINT lets the current trial finish and be
+posted, then releases the claim; a second one (or ``shutdown_grace_s`` later) abandons the trial
+unposted. A trial the server acknowledged is never lost: it is in the DB and a re-claim resumes after it.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import signal
+import threading
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+from service.schemas import ClaimGranted, TrialReport
+from workers.client import (
+    ClientError,
+    Forbidden,
+    LeaseLost,
+    NotFound,
+    ProtocolError,
+    RequestRejected,
+    ServerUnavailable,
+    ServiceClient,
+    Unauthorized,
+)
+from workers.config import WorkerSettings
+from workers.controller_search import RobotTuner
+from workers.evaluators import EvaluationFailed, TrialAborted, TrialEvaluator, TrialSpec
+from workers.lease import Heartbeater, Lease
+from workers.logs import emit
+from workers.progress import SlotProgress
+from workers.retry import call_with_retry
+
+EvaluatorFactory = Callable[[], TrialEvaluator]
+
+#: Exit codes of :meth:`Worker.run`.
+EXIT_OK = 0
+EXIT_FATAL = 2
+
+
+class RobotOutcome(StrEnum):
+    """How a :class:`RobotRun` ended."""
+
+    #: Every trial posted and ``complete`` acknowledged.
+    COMPLETED = "completed"
+    #: Given back to the server (shutdown, aborted trial).
+    RELEASED = "released"
+    #: Given back after an evaluation failure (the robot is offered again, up to ``max_attempts``).
+    FAILED = "failed"
+    #: The lease was lost (409); the robot stopped without further writes.
+    LEASE_LOST = "lease_lost"
+    #: The worker stopped with the claim still held (e.g. server down during shutdown); the reaper frees it.
+    ABANDONED = "abandoned"
+
+
+class StopSignal:
+    """Graceful then forced shutdown, shared by every slot.
+
+    The first :meth:`request` sets :attr:`graceful` (finish and post the current trial, release, exit);
+    a second one, or ``grace_s`` later, sets :attr:`abort` (abandon the current trial unposted) and fires
+    every subscribed event (evaluator cancels, retry waits).
+
+    Args:
+        grace_s: Seconds after the first request before it escalates to an abort.
+    """
+
+    def __init__(self, grace_s: float = 15.0) -> None:
+        self.graceful = threading.Event()
+        self.abort = threading.Event()
+        self.grace_s = grace_s
+        self._lock = threading.Lock()
+        self._subscribers: set[threading.Event] = set()
+        self._timer: threading.Timer | None = None
+
+    def request(self, reason: str = "") -> None:
+        """Ask the worker to stop (call twice to abandon the current trials)."""
+        if self.graceful.is_set():
+            self.force(reason or "second stop request")
+            return
+        emit(logging.WARNING, "stop_requested", reason=reason, mode="graceful", grace_s=self.grace_s)
+        self.graceful.set()
+        self._timer = threading.Timer(self.grace_s, self.force, args=("shutdown grace period over",))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def force(self, reason: str = "") -> None:
+        """Abandon the current trials now."""
+        with self._lock:
+            if self.abort.is_set():
+                return
+            self.graceful.set()
+            self.abort.set()
+            subscribers = list(self._subscribers)
+        emit(logging.WARNING, "stop_requested", reason=reason, mode="abort")
+        for event in subscribers:
+            event.set()
+
+    def subscribe(self, event: threading.Event) -> None:
+        """Set ``event`` on abort (at once if already aborting)."""
+        with self._lock:
+            self._subscribers.add(event)
+            aborting = self.abort.is_set()
+        if aborting:
+            event.set()
+
+    def unsubscribe(self, event: threading.Event) -> None:
+        """Stop tracking ``event``."""
+        with self._lock:
+            self._subscribers.discard(event)
+
+    def cancel_timer(self) -> None:
+        """Stop the escalation timer (the worker exited)."""
+        if self._timer is not None:
+            self._timer.cancel()
+
+
+@dataclass
+class SlotStats:
+    """What one slot did (returned by :meth:`Worker.run` for tests and the CLI's ``--json``)."""
+
+    robots: dict[str, int] = field(default_factory=lambda: {o.value: 0 for o in RobotOutcome})
+    trials_posted: int = 0
+    claims: int = 0
+
+
+class RobotRun:
+    """Tunes one claimed robot to the end of its budget (or until stopped / the lease is lost).
+
+    Args:
+        client: The service client.
+        claim: The server's grant.
+        evaluator: This slot's evaluator.
+        settings: Worker settings.
+        stop: The worker's stop signal.
+        worker_name: Name of this slot (for logs).
+        progress: Live display.
+        slot: Slot number (for the display).
+        stats: Counters to update.
+    """
+
+    def __init__(self, *, client: ServiceClient, claim: ClaimGranted, evaluator: TrialEvaluator,
+                 settings: WorkerSettings, stop: StopSignal, worker_name: str, progress: SlotProgress,
+                 slot: int, stats: SlotStats) -> None:
+        self.client = client
+        self.claim = claim
+        self.evaluator = evaluator
+        self.settings = settings
+        self.stop = stop
+        self.worker_name = worker_name
+        self.progress = progress
+        self.slot = slot
+        self.stats = stats
+        self.cancel = threading.Event()
+        self.lease = Lease(claim_id=claim.claim_id, epoch=claim.epoch, lease_s=claim.lease_s,
+                           heartbeat_s=claim.heartbeat_s, cancel=self.cancel)
+        # Requests of this claim must answer well inside the lease.
+        self.timeout_s = max(0.5, min(settings.request_timeout_s, claim.lease_s / 2))
+        self._cursor: int | None = None
+
+    # ------------------------------------------------------------------------------------------ helpers
+
+    def _fields(self) -> dict[str, object]:
+        c = self.claim
+        return {"worker": self.worker_name, "claim_id": c.claim_id, "epoch": c.epoch, "robot_id": c.robot.id,
+                "campaign_id": c.campaign.id}
+
+    def _retry(self, fn: Callable[[], object], what: str, *, deadline_s: float | None = None) -> object:
+        return call_with_retry(fn, what=what, backoff_max_s=self.settings.backoff_max_s, interrupt=self.cancel,
+                               deadline_s=deadline_s, extra=self._fields())
+
+    def _ensure_lease(self, heartbeater: Heartbeater) -> None:
+        """Confirm the lease before an experiment starts (a synchronous heartbeat unless just renewed).
+
+        Raises:
+            LeaseLost: the lease is gone.
+            ServerUnavailable: interrupted while the server was down.
+        """
+        if self.lease.lost.is_set():
+            raise LeaseLost(self.lease.lost_reason)
+        if self.lease.fresh():
+            return
+        self._retry(heartbeater.beat, "heartbeat")
+
+    def _sync_shared(self, tuner: RobotTuner) -> int:
+        """Tell the campaign's trials posted since the cursor (contextual campaigns)."""
+        if not tuner.contextual:
+            return 0
+        campaign_id = self.claim.campaign.id
+
+        def fetch() -> list[object]:
+            return list(self.client.iter_campaign_trials(campaign_id, after=self._cursor, timeout_s=self.timeout_s))
+
+        items = self._retry(fetch, "campaign_trials")
+        assert isinstance(items, list)
+        if items:
+            self._cursor = max(t.id for t in items)  # type: ignore[attr-defined]
+        new = tuner.tell_shared(items)  # type: ignore[arg-type]
+        if new:
+            emit(logging.INFO, "shared_trials", **self._fields(), new=new, cursor=self._cursor)
+        return new
+
+    def _show(self, tuner: RobotTuner | None, status: str) -> None:
+        if tuner is None:
+            self.progress.update(self.slot, status=status)
+        else:
+            self.progress.update(self.slot, status=status, done=tuner.n_done, total=tuner.budget,
+                                 best=tuner.best_reward)
+
+    def _release(self, reason: str, *, failed: bool = False) -> RobotOutcome:
+        """Give the robot back; returns RELEASED/FAILED, or ABANDONED if the server could not be told.
+
+        Retried for at most ``shutdown_grace_s`` (2 s when aborting); after that the reaper frees the robot
+        once its lease lapses.
+        """
+        deadline_s = min(2.0, self.settings.shutdown_grace_s) if self.stop.abort.is_set() else self.settings.shutdown_grace_s
+        try:
+            call_with_retry(
+                lambda: self.client.release(self.claim.claim_id, self.claim.epoch, reason=reason[:1000],
+                                            failed=failed, timeout_s=self.timeout_s),
+                what="release", backoff_max_s=self.settings.backoff_max_s, deadline_s=deadline_s,
+                extra=self._fields(),
+            )
+        except LeaseLost:
+            emit(logging.WARNING, "release_refused", **self._fields(), reason="lease already lost")
+            return RobotOutcome.LEASE_LOST
+        except ClientError as exc:
+            emit(logging.ERROR, "release_failed", **self._fields(), error=str(exc)[:300])
+            return RobotOutcome.ABANDONED
+        emit(logging.INFO, "released", **self._fields(), reason=reason[:300], failed=failed)
+        return RobotOutcome.FAILED if failed else RobotOutcome.RELEASED
+
+    # ------------------------------------------------------------------------------------------ the run
+
+    def run(self) -> RobotOutcome:
+        """Tune the robot; never raises for protocol or evaluation errors (they end the run)."""
+        self.stop.subscribe(self.cancel)
+        heartbeater = Heartbeater(self.client, self.lease, timeout_s=min(self.timeout_s, self.lease.heartbeat_s))
+        heartbeater.start()
+        tuner: RobotTuner | None = None
+        try:
+            tuner = RobotTuner(self.claim)
+            emit(logging.INFO, "claimed", **self._fields(), lease_s=self.claim.lease_s,
+                 heartbeat_s=self.claim.heartbeat_s, contextual=tuner.contextual, posted=tuner.n_done,
+                 budget=tuner.budget, attempts=self.claim.robot.attempts)
+            self._sync_shared(tuner)
+            since_sync = 0
+            while tuner.remaining > 0:
+                if self.stop.graceful.is_set():
+                    return self._release("worker shutting down")
+                self._ensure_lease(heartbeater)
+                self._show(tuner, f"robot {self.claim.robot.id} ")
+                self._one_trial(tuner)
+                since_sync += 1
+                if since_sync >= self.settings.sync_every and tuner.remaining > 0:
+                    self._sync_shared(tuner)
+                    since_sync = 0
+            self._retry(lambda: self.client.complete(self.claim.claim_id, self.claim.epoch, timeout_s=self.timeout_s),
+                        "complete")
+            emit(logging.INFO, "completed", **self._fields(), trials=tuner.n_done, best_reward=tuner.best_reward)
+            return RobotOutcome.COMPLETED
+        except LeaseLost as exc:
+            self.lease.lose(str(exc))
+            return RobotOutcome.LEASE_LOST
+        except TrialAborted as exc:
+            if self.lease.lost.is_set():
+                return RobotOutcome.LEASE_LOST
+            emit(logging.WARNING, "trial_abandoned", **self._fields(), reason=str(exc)[:300])
+            return self._release(f"trial abandoned: {exc}")
+        except EvaluationFailed as exc:
+            emit(logging.ERROR, "evaluation_failed", **self._fields(), error=str(exc)[:500])
+            released = self._release(f"evaluation failed: {exc}")
+            return RobotOutcome.FAILED if released is RobotOutcome.RELEASED else released
+        except ServerUnavailable as exc:
+            # Only raised when a retry loop was interrupted (abort or lease lost).
+            if self.lease.lost.is_set():
+                return RobotOutcome.LEASE_LOST
+            emit(logging.WARNING, "robot_abandoned", **self._fields(), error=str(exc)[:300])
+            return self._release("worker stopping while the server was unreachable")
+        except (Unauthorized, Forbidden, NotFound, RequestRejected, ProtocolError) as exc:
+            emit(logging.ERROR, "robot_error", **self._fields(), error=str(exc)[:500])
+            if isinstance(exc, Unauthorized | Forbidden | NotFound):
+                self.lease.lose(str(exc))
+                return RobotOutcome.LEASE_LOST
+            return self._release(f"worker error: {exc}")
+        except Exception as exc:  # a bug in the tuner or evaluator: give the robot back, keep the daemon alive
+            logging.getLogger("fabloop.worker").exception("robot_crashed", extra={"fields": self._fields()})
+            return self._release(f"worker error: {type(exc).__name__}: {exc}")
+        finally:
+            heartbeater.stop()
+            self.stop.unsubscribe(self.cancel)
+            self._show(None, "idle")
+
+    def _one_trial(self, tuner: RobotTuner) -> None:
+        """Ask → evaluate → post → tell one trial.
+
+        Raises:
+            LeaseLost: the lease was lost during the trial (it is not posted).
+            TrialAborted, EvaluationFailed: from the evaluator.
+            ServerUnavailable: the post was interrupted.
+        """
+        claim = self.claim
+        controller, phase = tuner.ask()
+        index = tuner.next_index
+        spec = TrialSpec(
+            campaign_id=claim.campaign.id, robot_id=claim.robot.id, index=index, n_trials=tuner.budget,
+            morphology=tuple(claim.robot.morphology), controller=tuple(controller),
+            morphology_space=tuple(claim.campaign.morphology_space),
+            controller_space=tuple(claim.campaign.controller_space),
+        )
+        # After a graceful stop request the trial in progress still finishes; only an abort cancels it.
+        outcome = self.evaluator.evaluate(spec, cancel=self.cancel)
+        if self.lease.lost.is_set():
+            raise LeaseLost(self.lease.lost_reason or "lease lost during the trial")
+        report = TrialReport(
+            epoch=claim.epoch, trial_id=uuid.uuid4(), index=index, controller=controller, reward=outcome.reward,
+            phase=phase, provenance=outcome.provenance, metrics=outcome.metrics, wall_s=round(outcome.wall_s, 6),
+        )
+        fields = {**self._fields(), "trial_id": str(report.trial_id), "index": index}
+        emit(logging.DEBUG, "trial_posting", **fields, reward=outcome.reward)
+        try:
+            stored = self._retry(lambda: self.client.post_trial(claim.claim_id, report, timeout_s=self.timeout_s),
+                                 "post_trial")
+        except LeaseLost as exc:
+            emit(logging.WARNING, "trial_rejected", **fields, status=exc.status, error=str(exc)[:300])
+            raise
+        self.stats.trials_posted += 1
+        tuner.tell_own([stored])  # type: ignore[list-item]
+        emit(logging.INFO, "trial_posted", **fields, reward=outcome.reward, phase=phase.value,
+             server_id=getattr(stored, "id", None), n_done=tuner.n_done, budget=tuner.budget,
+             best_reward=tuner.best_reward, wall_s=round(outcome.wall_s, 3))
+
+
+class Worker:
+    """The daemon: ``settings.concurrency`` slots of claim → tune → complete.
+
+    Args:
+        client: The service client (shared by the slots; httpx clients are thread-safe).
+        settings: Worker settings.
+        evaluator_factory: Makes one evaluator per slot (called in the slot's thread).
+        stop: Stop signal (a new one by default; :meth:`install_signal_handlers` wires it to SIGTERM/SIGINT).
+        progress: Live display (off by default).
+    """
+
+    def __init__(self, client: ServiceClient, settings: WorkerSettings, evaluator_factory: EvaluatorFactory, *,
+                 stop: StopSignal | None = None, progress: SlotProgress | None = None) -> None:
+        self.client = client
+        self.settings = settings
+        self.evaluator_factory = evaluator_factory
+        self.stop = stop or StopSignal(settings.shutdown_grace_s)
+        self.progress = progress or SlotProgress(settings.concurrency, enabled=False)
+        self.stats = [SlotStats() for _ in range(settings.concurrency)]
+        self.exit_code = EXIT_OK
+        self._lock = threading.Lock()
+
+    def slot_name(self, slot: int) -> str:
+        """Worker name of ``slot`` as sent with claims."""
+        return self.settings.name if self.settings.concurrency == 1 else f"{self.settings.name}/{slot}"
+
+    def install_signal_handlers(self) -> None:
+        """SIGTERM and SIGINT request a graceful stop (twice: abandon the current trials)."""
+
+        def handler(signum: int, _frame: object) -> None:
+            self.stop.request(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    def _fatal(self, slot: int, exc: Exception) -> None:
+        emit(logging.ERROR, "worker_fatal", worker=self.slot_name(slot), error=str(exc)[:500])
+        with self._lock:
+            self.exit_code = EXIT_FATAL
+        self.stop.force(f"fatal: {type(exc).__name__}")
+
+    def _idle(self, base_s: float) -> None:
+        self.stop.graceful.wait(random.uniform(0.5, 1.5) * base_s)
+
+    def _claim(self, slot: int) -> ClaimGranted | None:
+        return call_with_retry(  # type: ignore[return-value]
+            lambda: self.client.claim(worker_name=self.slot_name(slot), campaign_id=self.settings.campaign_id,
+                                      timeout_s=self.settings.request_timeout_s),
+            what="claim", backoff_max_s=self.settings.backoff_max_s, interrupt=self.stop.graceful,
+            extra={"worker": self.slot_name(slot)},
+        )
+
+    def run_slot(self, slot: int) -> None:
+        """Body of one slot's thread."""
+        stats = self.stats[slot]
+        try:
+            evaluator = self.evaluator_factory()
+        except Exception as exc:
+            self._fatal(slot, exc)
+            return
+        try:
+            while not self.stop.graceful.is_set():
+                try:
+                    claim = self._claim(slot)
+                except ServerUnavailable:
+                    break  # interrupted by the stop signal
+                except (Unauthorized, Forbidden, RequestRejected, NotFound, ProtocolError) as exc:
+                    self._fatal(slot, exc)
+                    break
+                if claim is None:
+                    emit(logging.DEBUG, "idle", worker=self.slot_name(slot))
+                    if self.settings.once:
+                        break
+                    self._idle(self.settings.idle_s)
+                    continue
+                stats.claims += 1
+                outcome = RobotRun(client=self.client, claim=claim, evaluator=evaluator, settings=self.settings,
+                                   stop=self.stop, worker_name=self.slot_name(slot), progress=self.progress,
+                                   slot=slot, stats=stats).run()
+                stats.robots[outcome.value] += 1
+                if self.settings.once:
+                    break
+                if outcome in (RobotOutcome.FAILED, RobotOutcome.RELEASED):
+                    self._idle(self.settings.idle_s)  # do not hot-loop on a robot that keeps failing
+        finally:
+            try:
+                evaluator.close()
+            except Exception as exc:
+                emit(logging.WARNING, "evaluator_close_failed", worker=self.slot_name(slot), error=repr(exc)[:300])
+
+    def run(self) -> int:
+        """Run every slot until they finish (``once``) or the stop signal; returns the exit code."""
+        emit(logging.INFO, "worker_started", worker=self.settings.name, server=self.settings.server_url,
+             concurrency=self.settings.concurrency, evaluator=self.settings.evaluator)
+        threads = [threading.Thread(target=self.run_slot, args=(slot,), name=f"slot-{slot}", daemon=True)
+                   for slot in range(self.settings.concurrency)]
+        self.progress.start()
+        try:
+            for t in threads:
+                t.start()
+            while any(t.is_alive() for t in threads):
+                for t in threads:
+                    t.join(timeout=0.2)  # short joins keep the main thread responsive to signals
+        finally:
+            self.progress.stop()
+            self.stop.cancel_timer()
+        total = {o.value: sum(s.robots[o.value] for s in self.stats) for o in RobotOutcome}
+        emit(logging.INFO, "worker_stopped", worker=self.settings.name, exit_code=self.exit_code,
+             trials_posted=sum(s.trials_posted for s in self.stats), robots=total)
+        return self.exit_code
+
+    def summary(self) -> dict[str, object]:
+        """Counts of what the worker did (JSON-ready)."""
+        return {
+            "claims": sum(s.claims for s in self.stats),
+            "trials_posted": sum(s.trials_posted for s in self.stats),
+            "robots": {o.value: sum(s.robots[o.value] for s in self.stats) for o in RobotOutcome},
+            "exit_code": self.exit_code,
+        }
