@@ -65,9 +65,15 @@ def make_engines(settings: Settings) -> tuple[Engine, Engine]:
     if settings.is_sqlite:
         if url in ("sqlite://", "sqlite:///:memory:"):
             raise ValueError("an in-memory SQLite database cannot be shared between connections; use a file")
-        return _sqlite_engine(url, settings, begin="BEGIN IMMEDIATE"), _sqlite_engine(url, settings, begin="BEGIN")
+        return _sqlite_engine(url, settings, begin="BEGIN IMMEDIATE"), _sqlite_engine(
+            url, settings, begin="BEGIN"
+        )
     engine = create_engine(
-        url, pool_pre_ping=True, pool_size=settings.pool_size, max_overflow=10, isolation_level="READ COMMITTED"
+        url,
+        pool_pre_ping=True,
+        pool_size=settings.pool_size,
+        max_overflow=10,
+        isolation_level="READ COMMITTED",
     )
     return engine, engine
 

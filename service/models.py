@@ -193,7 +193,10 @@ class Wafer(Base):
     def complete(self, now: datetime) -> None:
         """fabricated | testing → complete (every robot is terminal)."""
         _transition(
-            f"wafer {self.id}", self.status, WaferStatus.COMPLETE, {WaferStatus.FABRICATED, WaferStatus.TESTING}
+            f"wafer {self.id}",
+            self.status,
+            WaferStatus.COMPLETE,
+            {WaferStatus.FABRICATED, WaferStatus.TESTING},
         )
         self.status = WaferStatus.COMPLETE.value
         self.completed_at = now
@@ -226,7 +229,9 @@ class Robot(Base):
         CheckConstraint("slot >= 0", name="slot"),
         CheckConstraint("attempts >= 0", name="attempts"),
         CheckConstraint("epoch >= 0", name="epoch"),
-        CheckConstraint(f"best_reward IS NULL OR best_reward BETWEEN {-REWARD_MAX} AND {REWARD_MAX}", name="best"),
+        CheckConstraint(
+            f"best_reward IS NULL OR best_reward BETWEEN {-REWARD_MAX} AND {REWARD_MAX}", name="best"
+        ),
         Index("ix_robot_status_id", "status", "id"),
     )
 
@@ -371,7 +376,9 @@ class Claim(Base):
     robot_id: Mapped[int] = mapped_column(ForeignKey("robot.id", ondelete="CASCADE"))
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaign.id", ondelete="CASCADE"), index=True)
     worker: Mapped[str] = mapped_column(String(200))
-    token_id: Mapped[int | None] = mapped_column(ForeignKey("api_token.id", ondelete="SET NULL"), nullable=True)
+    token_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_token.id", ondelete="SET NULL"), nullable=True
+    )
     epoch: Mapped[int] = mapped_column(Integer)
     attempt: Mapped[int] = mapped_column(Integer)
     status: Mapped[str] = mapped_column(String(16), default=ClaimStatus.ACTIVE.value)
@@ -416,7 +423,9 @@ class Worker(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
-    token_id: Mapped[int | None] = mapped_column(ForeignKey("api_token.id", ondelete="SET NULL"), nullable=True)
+    token_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_token.id", ondelete="SET NULL"), nullable=True
+    )
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     last_seen_at: Mapped[datetime] = mapped_column(UtcDateTime)
 

@@ -175,7 +175,9 @@ SpaceSpec = Annotated[list[ParamSpec], Field(min_length=1, max_length=SPACE_MAX)
 
 
 def _paper_morphology_space() -> list[ParamSpec]:
-    return [ParamSpec(name=f"leg_scale_{pair}", low=0.7, high=1.4, unit="") for pair in ("front", "mid", "rear")]
+    return [
+        ParamSpec(name=f"leg_scale_{pair}", low=0.7, high=1.4, unit="") for pair in ("front", "mid", "rear")
+    ]
 
 
 def _paper_controller_space() -> list[ParamSpec]:
@@ -218,7 +220,9 @@ class UcbSpec(_Request):
         extra="forbid",
         allow_inf_nan=False,
         json_schema_extra={
-            "examples": [{"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False}]
+            "examples": [
+                {"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False}
+            ]
         },
     )
 
@@ -413,7 +417,9 @@ class WaferOrder(_Request):
     notes: Notes = ""
 
     model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"notes": "PO 4411, fab run 17"}]}
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"notes": "PO 4411, fab run 17"}]},
     )
 
 
@@ -463,7 +469,9 @@ class Provenance(_Request):
     operator: ShortText | None = None
 
 
-Metrics = Annotated[dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat], Field(max_length=METRICS_MAX)]
+Metrics = Annotated[
+    dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat], Field(max_length=METRICS_MAX)
+]
 
 
 class TrialReport(_Request):
@@ -600,7 +608,9 @@ class Heartbeat(_Request):
 
     epoch: Epoch
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]})
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]}
+    )
 
 
 class LeaseStatus(_Response):
@@ -616,7 +626,9 @@ class ClaimComplete(_Request):
 
     epoch: Epoch
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]})
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]}
+    )
 
 
 class ClaimRelease(_Request):
@@ -643,7 +655,9 @@ class TokenCreate(_Request):
     name: Name
 
     model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"role": "worker", "name": "lab-pc-3"}]}
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"role": "worker", "name": "lab-pc-3"}]},
     )
 
 

@@ -1,0 +1,1 @@
+"""HTTP routers of the fabloop API (``/api/v1``) and ``/health``."""

@@ -1,0 +1,79 @@
+"""FastAPI dependencies: the runtime, the calling principal by role, path ids and pagination.
+
+Routes never open sessions: they hand a use case the :class:`~service.context.ServiceContext`, whose
+``db.write``/``db.read`` own each transaction (commit before the response is sent, retried on
+PostgreSQL serialization failures and deadlocks).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import Depends, Path, Query, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service import auth
+from service.auth import Principal
+from service.context import ServiceContext
+from service.schemas import PAGE_MAX, ErrorBody, Role
+
+_bearer = HTTPBearer(auto_error=False, description="API token: `Authorization: Bearer fbl_...`")
+
+
+def get_ctx(request: Request) -> ServiceContext:
+    """The runtime built by ``create_app``."""
+    return request.app.state.ctx
+
+
+CtxDep = Annotated[ServiceContext, Depends(get_ctx)]
+
+
+def get_principal(
+    request: Request,
+    ctx: CtxDep,
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
+) -> Principal:
+    """Authenticate the ``Authorization: Bearer`` header (401 otherwise)."""
+    header = request.headers.get("authorization")
+    return ctx.db.read(lambda s: auth.authenticate(s, header))
+
+
+def _role(*roles: Role) -> Any:
+    def dependency(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+        return auth.require(principal, *roles)
+
+    return Depends(dependency)
+
+
+#: Any valid token.
+AnyRole = Annotated[Principal, Depends(get_principal)]
+#: Lab staff (or admin): campaigns, wafer actions, manual trials.
+StaffRole = Annotated[Principal, _role(Role.STAFF, Role.ADMIN)]
+#: Worker daemons (or admin, audited in the event log): the claim protocol.
+WorkerRole = Annotated[Principal, _role(Role.WORKER, Role.ADMIN)]
+#: Admin only: tokens.
+AdminRole = Annotated[Principal, _role(Role.ADMIN)]
+
+ID_MAX = 2**63 - 1
+CampaignId = Annotated[int, Path(ge=1, le=ID_MAX, description="Campaign id")]
+WaferId = Annotated[int, Path(ge=1, le=ID_MAX, description="Wafer id")]
+RobotId = Annotated[int, Path(ge=1, le=ID_MAX, description="Robot id")]
+ClaimId = Annotated[int, Path(ge=1, le=ID_MAX, description="Claim id")]
+TokenId = Annotated[int, Path(ge=1, le=ID_MAX, description="Token id")]
+Limit = Annotated[int, Query(ge=1, le=PAGE_MAX, description=f"Page size (at most {PAGE_MAX})")]
+After = Annotated[int, Query(ge=0, le=ID_MAX, description="Cursor: the previous page's next_cursor")]
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries documenting ErrorBody answers."""
+    text = {
+        401: "Missing, malformed or revoked token",
+        403: "Role not allowed, or another worker's claim",
+        404: "Unknown id",
+        409: "Conflicts with the current state (stale epoch, lapsed lease, illegal transition...)",
+        413: "Body above the size cap",
+        415: "Body is not application/json",
+        422: "Invalid input",
+        503: "Database or optimizer unavailable",
+    }
+    return {c: {"model": ErrorBody, "description": text[c]} for c in (401, 422, *codes)}

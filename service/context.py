@@ -1,0 +1,24 @@
+"""What every use case needs: the database, the clock and the settings of this process."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from service.clock import Clock
+from service.config import Settings
+from service.db import Database
+
+
+@dataclass(frozen=True)
+class ServiceContext:
+    """The runtime of one server process (built once by ``create_app``).
+
+    Attributes:
+        db: Transaction runner over the (write, read) engines.
+        clock: Time source (a :class:`~service.clock.FakeClock` in lease tests).
+        settings: The process settings.
+    """
+
+    db: Database
+    clock: Clock
+    settings: Settings

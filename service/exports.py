@@ -1,0 +1,569 @@
+"""Whole-campaign export (versioned JSON, or CSV per level) and import.
+
+The JSON document holds the campaign's config, seed and code version, every wafer, robot, trial and
+claim, and the event log, with rows referring to each other by position (wafer ``index``, robot
+``slot``, claim ``epoch``) rather than by database id. Importing it creates a new campaign whose export
+equals the original one except for:
+
+- the ``id`` fields (new rows get new ids) and ``exported_at``;
+- ``trial_id``/``best_trial_id``, only when the importing database already holds those trial ids (an
+  import into the database it came from): they are then remapped with ``uuid5(original, campaign id)``.
+
+Claims are imported without their token, so an active claim of an export can only lapse and be reaped.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import uuid
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service import campaigns, repository
+from service.auth import Principal
+from service.context import ServiceContext
+from service.errors import ImportInvalid, InvalidInput
+from service.models import Campaign, Claim, ControllerTrial, Event, Robot, Wafer
+from service.schemas import (
+    CampaignCreate,
+    CampaignPublic,
+    CampaignStatus,
+    ClaimStatus,
+    RobotStatus,
+    TrialPhase,
+    WaferStatus,
+)
+
+EXPORT_FORMAT = "fabloop-campaign"
+EXPORT_VERSION = 1
+
+_Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class TrialExport(BaseModel):
+    """One trial of an exported robot."""
+
+    model_config = _Strict
+    id: int | None = None
+    trial_id: uuid.UUID
+    index: int = Field(ge=0, le=2**31 - 1)
+    controller: list[float] = Field(max_length=64)
+    reward: float
+    phase: TrialPhase
+    provenance: dict[str, Any]
+    metrics: dict[str, float] = Field(max_length=64)
+    wall_s: float = Field(ge=0)
+    worker: str | None = Field(default=None, max_length=200)
+    notes: str = Field(default="", max_length=4000)
+    claim_epoch: int | None = None
+    created_at: datetime
+
+
+class RobotExport(BaseModel):
+    """One exported robot with its trials."""
+
+    model_config = _Strict
+    id: int | None = None
+    slot: int = Field(ge=0, le=1000)
+    morphology: list[float] = Field(max_length=64)
+    status: RobotStatus
+    attempts: int = Field(ge=0, le=10_000)
+    epoch: int = Field(ge=0, le=2**31 - 1)
+    best_reward: float | None
+    best_reward_any: float | None
+    best_trial_id: uuid.UUID | None
+    n_trials: int = Field(ge=0)
+    claimed_by: str | None = Field(default=None, max_length=200)
+    ready_at: datetime | None
+    done_at: datetime | None
+    trials: list[TrialExport]
+
+
+class WaferExport(BaseModel):
+    """One exported wafer with its robots."""
+
+    model_config = _Strict
+    id: int | None = None
+    index: int = Field(ge=0, le=100_000)
+    status: WaferStatus
+    notes: str = Field(max_length=100_000)
+    proposed_at: datetime
+    ordered_at: datetime | None
+    fabricated_at: datetime | None
+    completed_at: datetime | None
+    cancelled_at: datetime | None
+    robots: list[RobotExport] = Field(max_length=64)
+
+
+class ClaimExport(BaseModel):
+    """One exported claim (lease history)."""
+
+    model_config = _Strict
+    id: int | None = None
+    wafer_index: int
+    slot: int
+    worker: str = Field(max_length=200)
+    epoch: int = Field(ge=1)
+    attempt: int = Field(ge=1)
+    status: ClaimStatus
+    claimed_at: datetime
+    lease_expires_at: datetime
+    heartbeat_at: datetime | None
+    ended_at: datetime | None
+    end_reason: str = Field(max_length=4000)
+
+
+class EventExport(BaseModel):
+    """One exported event of the audit log."""
+
+    model_config = _Strict
+    id: int | None = None
+    at: datetime
+    kind: str = Field(max_length=48)
+    wafer_index: int | None
+    slot: int | None
+    actor: str = Field(max_length=200)
+    data: dict[str, Any]
+
+
+class CampaignConfigExport(BaseModel):
+    """The exported campaign row."""
+
+    model_config = _Strict
+    id: int | None = None
+    name: str
+    strategy: str
+    status: CampaignStatus
+    morphology_space: list[dict[str, Any]]
+    controller_space: list[dict[str, Any]]
+    ucb: dict[str, Any]
+    wafer_capacity: int
+    wafer_budget: int
+    trials_per_robot: int
+    n_init_controllers: int
+    init_design: str
+    seed: int
+    auto_fabricate: bool
+    lease_s: float
+    max_attempts: int
+    notes: str
+    code_version: str
+    created_at: datetime
+    completed_at: datetime | None
+
+
+class CampaignExport(BaseModel):
+    """A whole campaign, as ``GET /campaigns/{id}/export`` returns it and ``POST /campaigns/import`` takes it."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": []})
+    format: Literal["fabloop-campaign"] = EXPORT_FORMAT
+    version: Literal[1] = EXPORT_VERSION
+    code_version: str
+    exported_at: datetime
+    campaign: CampaignConfigExport
+    wafers: list[WaferExport]
+    claims: list[ClaimExport]
+    events: list[EventExport]
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def build_export(session: Session, campaign_id: int, now: datetime | None = None) -> CampaignExport:
+    """Gather a campaign into its export document.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    c = repository.get_campaign(session, campaign_id)
+    wafers = repository.list_wafers(session, campaign_id)
+    robots = repository.robots_of_wafers(session, [w.id for w in wafers])
+    where: dict[int, tuple[int, int]] = {}
+    wafer_index = {w.id: w.index for w in wafers}
+    trials_by_robot: dict[int, list[ControllerTrial]] = {}
+    stmt = (
+        select(ControllerTrial)
+        .where(ControllerTrial.campaign_id == campaign_id)
+        .order_by(ControllerTrial.robot_id, ControllerTrial.index)
+    )
+    for t in session.scalars(stmt):
+        trials_by_robot.setdefault(t.robot_id, []).append(t)
+    claims = repository.campaign_claims(session, campaign_id)
+    claim_epoch = {cl.id: cl.epoch for cl in claims}
+    wafer_docs = []
+    for w in wafers:
+        robot_docs = []
+        for r in robots[w.id]:
+            where[r.id] = (w.index, r.slot)
+            trials = [
+                TrialExport(
+                    id=t.id,
+                    trial_id=t.trial_id,
+                    index=t.index,
+                    controller=t.controller,
+                    reward=t.reward,
+                    phase=t.phase,
+                    provenance=t.provenance,
+                    metrics=t.metrics,
+                    wall_s=t.wall_s,
+                    worker=t.worker,
+                    notes=t.notes,
+                    claim_epoch=claim_epoch.get(t.claim_id) if t.claim_id else None,
+                    created_at=t.created_at,
+                )
+                for t in trials_by_robot.get(r.id, [])
+            ]
+            robot_docs.append(
+                RobotExport(
+                    id=r.id,
+                    slot=r.slot,
+                    morphology=r.morphology,
+                    status=r.status,
+                    attempts=r.attempts,
+                    epoch=r.epoch,
+                    best_reward=r.best_reward,
+                    best_reward_any=r.best_reward_any,
+                    best_trial_id=r.best_trial_id,
+                    n_trials=r.n_trials,
+                    claimed_by=r.claimed_by,
+                    ready_at=r.ready_at,
+                    done_at=r.done_at,
+                    trials=trials,
+                )
+            )
+        wafer_docs.append(
+            WaferExport(
+                id=w.id,
+                index=w.index,
+                status=w.status,
+                notes=w.notes,
+                proposed_at=w.proposed_at,
+                ordered_at=w.ordered_at,
+                fabricated_at=w.fabricated_at,
+                completed_at=w.completed_at,
+                cancelled_at=w.cancelled_at,
+                robots=robot_docs,
+            )
+        )
+    claim_docs = [
+        ClaimExport(
+            id=cl.id,
+            wafer_index=where[cl.robot_id][0],
+            slot=where[cl.robot_id][1],
+            worker=cl.worker,
+            epoch=cl.epoch,
+            attempt=cl.attempt,
+            status=cl.status,
+            claimed_at=cl.claimed_at,
+            lease_expires_at=cl.lease_expires_at,
+            heartbeat_at=cl.heartbeat_at,
+            ended_at=cl.ended_at,
+            end_reason=cl.end_reason,
+        )
+        for cl in claims
+    ]
+    event_docs = [
+        EventExport(
+            id=e.id,
+            at=e.at,
+            kind=e.kind,
+            wafer_index=wafer_index.get(e.wafer_id) if e.wafer_id else None,
+            slot=where[e.robot_id][1] if e.robot_id in where else None,
+            actor=e.actor,
+            data=e.data,
+        )
+        for e in repository.campaign_events(session, campaign_id)
+    ]
+    config = CampaignConfigExport(
+        id=c.id,
+        name=c.name,
+        strategy=c.strategy,
+        status=c.status,
+        morphology_space=c.morphology_space,
+        controller_space=c.controller_space,
+        ucb=c.ucb,
+        wafer_capacity=c.wafer_capacity,
+        wafer_budget=c.wafer_budget,
+        trials_per_robot=c.trials_per_robot,
+        n_init_controllers=c.n_init_controllers,
+        init_design=c.init_design,
+        seed=c.seed,
+        auto_fabricate=c.auto_fabricate,
+        lease_s=c.lease_s,
+        max_attempts=c.max_attempts,
+        notes=c.notes,
+        code_version=c.code_version,
+        created_at=c.created_at,
+        completed_at=c.completed_at,
+    )
+    return CampaignExport(
+        code_version=campaigns.code_version(),
+        exported_at=now or datetime.now(UTC),
+        campaign=config,
+        wafers=wafer_docs,
+        claims=claim_docs,
+        events=event_docs,
+    )
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _csv_level(doc: CampaignExport, level: str) -> str:
+    m_names = [p["name"] for p in doc.campaign.morphology_space]
+    c_names = [p["name"] for p in doc.campaign.controller_space]
+    rows: list[dict[str, Any]] = []
+    if level == "wafers":
+        for w in doc.wafers:
+            rows.append(
+                {
+                    "wafer_index": w.index,
+                    "status": w.status.value,
+                    "robots": len(w.robots),
+                    "proposed_at": w.proposed_at.isoformat(),
+                    "completed_at": w.completed_at.isoformat() if w.completed_at else "",
+                    "notes": w.notes,
+                }
+            )
+    elif level == "robots":
+        for w in doc.wafers:
+            for r in w.robots:
+                row = {
+                    "wafer_index": w.index,
+                    "slot": r.slot,
+                    "status": r.status.value,
+                    "attempts": r.attempts,
+                }
+                row |= {f"m_{n}": repr(v) for n, v in zip(m_names, r.morphology)}
+                row |= {
+                    "best_reward": "" if r.best_reward is None else repr(r.best_reward),
+                    "best_reward_any": "" if r.best_reward_any is None else repr(r.best_reward_any),
+                    "n_trials": r.n_trials,
+                }
+                rows.append(row)
+    elif level == "trials":
+        for w in doc.wafers:
+            for r in w.robots:
+                for t in r.trials:
+                    row = {
+                        "wafer_index": w.index,
+                        "slot": r.slot,
+                        "index": t.index,
+                        "trial_id": str(t.trial_id),
+                        "phase": t.phase.value,
+                        "reward": repr(t.reward),
+                    }
+                    row |= {f"m_{n}": repr(v) for n, v in zip(m_names, r.morphology)}
+                    row |= {f"c_{n}": repr(v) for n, v in zip(c_names, t.controller)}
+                    row |= {
+                        "provenance": t.provenance.get("kind", ""),
+                        "worker": t.worker or "",
+                        "wall_s": repr(t.wall_s),
+                        "metrics": json.dumps(t.metrics, sort_keys=True),
+                        "created_at": t.created_at.isoformat(),
+                    }
+                    rows.append(row)
+    elif level == "claims":
+        for cl in doc.claims:
+            rows.append(
+                {
+                    k: (v.isoformat() if isinstance(v, datetime) else v if v is not None else "")
+                    for k, v in cl.model_dump(exclude={"id"}).items()
+                }
+            )
+    elif level == "events":
+        for e in doc.events:
+            rows.append(
+                {
+                    "at": e.at.isoformat(),
+                    "kind": e.kind,
+                    "wafer_index": "" if e.wafer_index is None else e.wafer_index,
+                    "slot": "" if e.slot is None else e.slot,
+                    "actor": e.actor,
+                    "data": json.dumps(e.data, sort_keys=True),
+                }
+            )
+    else:
+        raise InvalidInput(f"unknown export level {level!r}", code="invalid_level")
+    return _csv(rows)
+
+
+def export_campaign(session: Session, campaign_id: int, *, fmt: str, level: str) -> tuple[str, str]:
+    """The export as ``(body, media_type)``: the JSON document, or one level as CSV.
+
+    Raises:
+        CampaignNotFound, InvalidInput.
+    """
+    doc = build_export(session, campaign_id)
+    if fmt == "json":
+        return doc.model_dump_json(), "application/json"
+    if fmt == "csv":
+        return _csv_level(doc, level), "text/csv"
+    raise InvalidInput(f"format must be json or csv, got {fmt!r}", code="invalid_format")
+
+
+# ----------------------------------------------------------------------------- import
+
+
+def _check_document(doc: CampaignExport) -> None:
+    """Domain checks an export document must pass before anything is written."""
+    c = doc.campaign
+    try:
+        CampaignCreate(
+            name=c.name,
+            strategy=c.strategy,
+            morphology_space=c.morphology_space,
+            controller_space=c.controller_space,
+            wafer_capacity=c.wafer_capacity,
+            wafer_budget=c.wafer_budget,
+            trials_per_robot=c.trials_per_robot,
+            n_init_controllers=c.n_init_controllers,
+            init_design=c.init_design,
+            ucb=c.ucb,
+            seed=c.seed,
+            auto_fabricate=c.auto_fabricate,
+            lease_s=c.lease_s,
+            max_attempts=c.max_attempts,
+            notes=c.notes,
+        )
+    except ValidationError as exc:
+        raise ImportInvalid(f"campaign config is invalid: {exc.errors()[0]['msg']}") from None
+    d_m, d_c = len(c.morphology_space), len(c.controller_space)
+    indices = [w.index for w in doc.wafers]
+    if len(set(indices)) != len(indices):
+        raise ImportInvalid("wafer indices repeat")
+    slots: set[tuple[int, int]] = set()
+    trial_ids: set[uuid.UUID] = set()
+    for w in doc.wafers:
+        for r in w.robots:
+            if (w.index, r.slot) in slots:
+                raise ImportInvalid(f"wafer {w.index} repeats slot {r.slot}")
+            slots.add((w.index, r.slot))
+            if len(r.morphology) != d_m:
+                raise ImportInvalid(
+                    f"wafer {w.index} slot {r.slot}: morphology has {len(r.morphology)} values"
+                )
+            seen = set()
+            for t in r.trials:
+                if len(t.controller) != d_c or t.index in seen or t.trial_id in trial_ids:
+                    raise ImportInvalid(f"wafer {w.index} slot {r.slot}: trial {t.index} is inconsistent")
+                seen.add(t.index)
+                trial_ids.add(t.trial_id)
+    for cl in doc.claims:
+        if (cl.wafer_index, cl.slot) not in slots:
+            raise ImportInvalid(f"claim of unknown robot (wafer {cl.wafer_index}, slot {cl.slot})")
+    for e in doc.events:
+        if e.slot is not None and (e.wafer_index, e.slot) not in slots:
+            raise ImportInvalid(f"event of unknown robot (wafer {e.wafer_index}, slot {e.slot})")
+        if e.wafer_index is not None and e.wafer_index not in set(indices):
+            raise ImportInvalid(f"event of unknown wafer {e.wafer_index}")
+
+
+def _write_import(session: Session, doc: CampaignExport) -> int:
+    c = doc.campaign
+    campaign = Campaign(**c.model_dump(exclude={"id"}) | {"status": c.status.value})
+    session.add(campaign)
+    session.flush()
+    all_ids = [t.trial_id for w in doc.wafers for r in w.robots for t in r.trials]
+    clash = bool(all_ids) and any(
+        session.scalars(
+            select(ControllerTrial.id).where(ControllerTrial.trial_id.in_(all_ids[i : i + 500]))
+        ).first()
+        for i in range(0, len(all_ids), 500)
+    )
+
+    def tid(value: uuid.UUID | None) -> uuid.UUID | None:
+        if value is None or not clash:
+            return value
+        return uuid.uuid5(value, f"fabloop-import:{campaign.id}")
+
+    robot_ids: dict[tuple[int, int], int] = {}
+    wafer_ids: dict[int, int] = {}
+    pending_trials: list[tuple[Robot, TrialExport]] = []
+    for w in doc.wafers:
+        wafer = Wafer(
+            campaign_id=campaign.id, **w.model_dump(exclude={"id", "robots"}) | {"status": w.status.value}
+        )
+        session.add(wafer)
+        session.flush()
+        wafer_ids[w.index] = wafer.id
+        for r in w.robots:
+            robot = Robot(
+                wafer_id=wafer.id,
+                campaign_id=campaign.id,
+                **r.model_dump(exclude={"id", "trials", "best_trial_id"}) | {"status": r.status.value},
+                best_trial_id=tid(r.best_trial_id),
+            )
+            session.add(robot)
+            session.flush()
+            robot_ids[(w.index, r.slot)] = robot.id
+            pending_trials.extend((robot, t) for t in r.trials)
+    claim_ids: dict[tuple[int, int], int] = {}
+    for cl in doc.claims:
+        rid = robot_ids[(cl.wafer_index, cl.slot)]
+        claim = Claim(
+            robot_id=rid,
+            campaign_id=campaign.id,
+            token_id=None,
+            **cl.model_dump(exclude={"id", "wafer_index", "slot"}) | {"status": cl.status.value},
+        )
+        session.add(claim)
+        session.flush()
+        claim_ids[(rid, cl.epoch)] = claim.id
+    for robot, t in pending_trials:
+        session.add(
+            ControllerTrial(
+                robot_id=robot.id,
+                campaign_id=campaign.id,
+                trial_id=tid(t.trial_id),
+                claim_id=claim_ids.get((robot.id, t.claim_epoch)) if t.claim_epoch else None,
+                provenance_kind=str(t.provenance.get("kind", "sim")),
+                **t.model_dump(exclude={"id", "trial_id", "claim_epoch"}) | {"phase": t.phase.value},
+            )
+        )
+    for e in doc.events:
+        session.add(
+            Event(
+                campaign_id=campaign.id,
+                at=e.at,
+                kind=e.kind,
+                actor=e.actor,
+                data=e.data,
+                wafer_id=wafer_ids.get(e.wafer_index) if e.wafer_index is not None else None,
+                robot_id=robot_ids.get((e.wafer_index, e.slot)) if e.slot is not None else None,
+            )
+        )
+    session.flush()
+    return campaign.id
+
+
+def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Principal) -> CampaignPublic:
+    """Create a new campaign from an export document (one transaction; nothing written on error).
+
+    Raises:
+        ImportInvalid: if the document is inconsistent or breaks a database constraint.
+    """
+    _check_document(doc)
+
+    def write(session: Session) -> int:
+        try:
+            with session.begin_nested():
+                return _write_import(session, doc)
+        except IntegrityError as exc:
+            raise ImportInvalid(f"the document breaks a constraint: {type(exc.orig).__name__}") from None
+
+    campaign_id = ctx.db.write(write)
+    return ctx.db.read(lambda s: campaigns.campaign_public(s, campaign_id))

@@ -1,0 +1,64 @@
+"""The lease reaper: a daemon thread of the server that re-queues lapsed claims every S seconds.
+
+Every ``plan_every`` passes it also plans campaigns left without an open wafer (a crash between a
+wafer's completion and the next proposal, or an optimizer failure). Several replicas may each run one:
+reaping is one conditional UPDATE per claim and planning re-checks under the campaign lock.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from service import campaigns, claims
+from service.context import ServiceContext
+
+log = logging.getLogger(__name__)
+
+
+class Reaper:
+    """Background reaper.
+
+    Args:
+        ctx: The server's runtime.
+        interval_s: Period S between passes (keep S at most a quarter of the shortest lease).
+        plan_every: Passes between two planning sweeps.
+    """
+
+    def __init__(self, ctx: ServiceContext, *, interval_s: float, plan_every: int = 10) -> None:
+        self.ctx = ctx
+        self.interval_s = interval_s
+        self.plan_every = plan_every
+        self.passes = 0
+        self.reaped = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def run_once(self) -> int:
+        """One pass: reap lapsed claims, and every ``plan_every`` passes plan stuck campaigns."""
+        reaped = claims.reap_expired(self.ctx)
+        self.passes += 1
+        self.reaped += reaped
+        if self.passes % self.plan_every == 1:
+            campaigns.plan_stuck_campaigns(self.ctx)
+        return reaped
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self.run_once()
+            except Exception:  # keep reaping after a transient DB outage
+                log.exception("reaper pass failed")
+
+    def start(self) -> None:
+        """Start the daemon thread."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._loop, name="fabloop-reaper", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Ask the thread to stop and wait for it."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None

@@ -1,0 +1,412 @@
+"""Query functions over a :class:`~sqlalchemy.orm.Session`. They never commit (``service.db`` does).
+
+Row locks (``FOR UPDATE``) are taken on PostgreSQL; SQLite ignores them, and its write transactions
+(``BEGIN IMMEDIATE``) already hold the database's single write lock.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Sequence
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.errors import CampaignNotFound, ClaimNotFound, RobotNotFound, TokenNotFound, WaferNotFound
+from service.models import (
+    TERMINAL_ROBOT_STATES,
+    ApiToken,
+    Campaign,
+    Claim,
+    ControllerTrial,
+    Event,
+    Robot,
+    Wafer,
+    Worker,
+)
+from service.schemas import CampaignStatus, ClaimStatus, RobotStatus, TrialPhase, WaferStatus
+
+#: Wafer states in which a wafer still has work ahead of it.
+OPEN_WAFER_STATES = (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
+
+
+# ----------------------------------------------------------------------------- single rows
+
+
+def get_campaign(session: Session, campaign_id: int, *, lock: bool = False) -> Campaign:
+    """Return the campaign, optionally locking its row (the planning lock).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    stmt = select(Campaign).where(Campaign.id == campaign_id)
+    if lock:
+        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+    row = session.scalars(stmt).first()
+    if row is None:
+        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
+    return row
+
+
+def get_wafer(session: Session, wafer_id: int, *, lock: bool = False) -> Wafer:
+    """Return the wafer, optionally locking its row.
+
+    Raises:
+        WaferNotFound: if there is no such wafer.
+    """
+    stmt = select(Wafer).where(Wafer.id == wafer_id)
+    if lock:
+        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+    row = session.scalars(stmt).first()
+    if row is None:
+        raise WaferNotFound(f"wafer {wafer_id} does not exist")
+    return row
+
+
+def get_robot(session: Session, robot_id: int, *, lock: bool = False) -> Robot:
+    """Return the robot, optionally locking its row.
+
+    Raises:
+        RobotNotFound: if there is no such robot.
+    """
+    stmt = select(Robot).where(Robot.id == robot_id)
+    if lock:
+        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+    row = session.scalars(stmt).first()
+    if row is None:
+        raise RobotNotFound(f"robot {robot_id} does not exist")
+    return row
+
+
+def get_claim(session: Session, claim_id: int, *, lock: bool = False) -> Claim:
+    """Return the claim, optionally locking its row (every fenced write does).
+
+    Raises:
+        ClaimNotFound: if there is no such claim.
+    """
+    stmt = select(Claim).where(Claim.id == claim_id)
+    if lock:
+        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+    row = session.scalars(stmt).first()
+    if row is None:
+        raise ClaimNotFound(f"claim {claim_id} does not exist")
+    return row
+
+
+def get_token(session: Session, token_id: int) -> ApiToken:
+    """Return the API token row.
+
+    Raises:
+        TokenNotFound: if there is no such token.
+    """
+    row = session.get(ApiToken, token_id)
+    if row is None:
+        raise TokenNotFound(f"token {token_id} does not exist")
+    return row
+
+
+def find_token_by_hash(session: Session, token_hash: str) -> ApiToken | None:
+    """Return the token whose sha256 is ``token_hash``, if any."""
+    return session.scalars(select(ApiToken).where(ApiToken.token_hash == token_hash)).first()
+
+
+# ----------------------------------------------------------------------------- lists
+
+
+def list_campaigns(session: Session, *, before: int | None, limit: int) -> Sequence[Campaign]:
+    """Campaigns newest first, with id below ``before`` when given."""
+    stmt = select(Campaign).order_by(Campaign.id.desc()).limit(limit)
+    if before is not None:
+        stmt = stmt.where(Campaign.id < before)
+    return session.scalars(stmt).all()
+
+
+def list_tokens(session: Session) -> Sequence[ApiToken]:
+    """Every API token, oldest first."""
+    return session.scalars(select(ApiToken).order_by(ApiToken.id)).all()
+
+
+def list_wafers(session: Session, campaign_id: int) -> Sequence[Wafer]:
+    """The campaign's wafers by index."""
+    return session.scalars(select(Wafer).where(Wafer.campaign_id == campaign_id).order_by(Wafer.index)).all()
+
+
+def robots_of_wafers(session: Session, wafer_ids: Sequence[int]) -> dict[int, list[Robot]]:
+    """Robots grouped by wafer id, each list by slot."""
+    out: dict[int, list[Robot]] = {w: [] for w in wafer_ids}
+    if not wafer_ids:
+        return out
+    stmt = select(Robot).where(Robot.wafer_id.in_(wafer_ids)).order_by(Robot.wafer_id, Robot.slot)
+    for robot in session.scalars(stmt):
+        out[robot.wafer_id].append(robot)
+    return out
+
+
+def robots_of_campaign(session: Session, campaign_id: int) -> Sequence[Robot]:
+    """Every robot of a campaign, by id."""
+    return session.scalars(select(Robot).where(Robot.campaign_id == campaign_id).order_by(Robot.id)).all()
+
+
+def robot_trials(session: Session, robot_id: int) -> Sequence[ControllerTrial]:
+    """A robot's trials by index."""
+    stmt = select(ControllerTrial).where(ControllerTrial.robot_id == robot_id).order_by(ControllerTrial.index)
+    return session.scalars(stmt).all()
+
+
+def campaign_trials(
+    session: Session, campaign_id: int, *, after: int, limit: int
+) -> list[tuple[ControllerTrial, list[Any]]]:
+    """One page of a campaign's trials in id order (id > ``after``), each with its robot's morphology."""
+    stmt = (
+        select(ControllerTrial, Robot.morphology)
+        .join(Robot, Robot.id == ControllerTrial.robot_id)
+        .where(ControllerTrial.campaign_id == campaign_id, ControllerTrial.id > after)
+        .order_by(ControllerTrial.id)
+        .limit(limit)
+    )
+    return [(t, m) for t, m in session.execute(stmt).all()]
+
+
+def campaign_claims(session: Session, campaign_id: int) -> Sequence[Claim]:
+    """Every claim of a campaign, by id."""
+    return session.scalars(select(Claim).where(Claim.campaign_id == campaign_id).order_by(Claim.id)).all()
+
+
+def campaign_events(session: Session, campaign_id: int) -> Sequence[Event]:
+    """The campaign's event log, by id."""
+    return session.scalars(select(Event).where(Event.campaign_id == campaign_id).order_by(Event.id)).all()
+
+
+def campaign_counts(session: Session, campaign_id: int) -> dict[str, int]:
+    """Numbers of wafers, robots, done robots and trials of a campaign."""
+    wafers = session.scalar(select(func.count()).where(Wafer.campaign_id == campaign_id)) or 0
+    robots = session.scalar(select(func.count()).where(Robot.campaign_id == campaign_id)) or 0
+    done = (
+        session.scalar(
+            select(func.count()).where(
+                Robot.campaign_id == campaign_id, Robot.status == RobotStatus.DONE.value
+            )
+        )
+        or 0
+    )
+    trials = session.scalar(select(func.count()).where(ControllerTrial.campaign_id == campaign_id)) or 0
+    return {"wafers": wafers, "robots": robots, "robots_done": done, "trials": trials}
+
+
+def best_robot(session: Session, campaign_id: int) -> Robot | None:
+    """The done robot with the highest best reward (ties: the earliest)."""
+    stmt = (
+        select(Robot)
+        .where(
+            Robot.campaign_id == campaign_id,
+            Robot.status == RobotStatus.DONE.value,
+            Robot.best_reward.is_not(None),
+        )
+        .order_by(Robot.best_reward.desc(), Robot.id)
+        .limit(1)
+    )
+    return session.scalars(stmt).first()
+
+
+def find_trial(session: Session, trial_id: uuid.UUID) -> ControllerTrial | None:
+    """The trial stored under a client ``trial_id``, if any."""
+    return session.scalars(select(ControllerTrial).where(ControllerTrial.trial_id == trial_id)).first()
+
+
+def trial_index_taken(session: Session, robot_id: int, index: int) -> bool:
+    """Whether the robot already has a trial at ``index``."""
+    stmt = select(ControllerTrial.id).where(
+        ControllerTrial.robot_id == robot_id, ControllerTrial.index == index
+    )
+    return session.scalars(stmt).first() is not None
+
+
+def next_trial_index(session: Session, robot_id: int) -> int:
+    """One past the robot's highest trial index (0 when it has none)."""
+    top = session.scalar(select(func.max(ControllerTrial.index)).where(ControllerTrial.robot_id == robot_id))
+    return 0 if top is None else int(top) + 1
+
+
+def done_observations(session: Session, campaign_id: int) -> tuple[list[list[float]], list[float]]:
+    """(morphologies, best rewards) of the campaign's done robots: what the morphology GP is fitted on."""
+    stmt = (
+        select(Robot.morphology, Robot.best_reward)
+        .where(
+            Robot.campaign_id == campaign_id,
+            Robot.status == RobotStatus.DONE.value,
+            Robot.best_reward.is_not(None),
+        )
+        .order_by(Robot.id)
+    )
+    X, y = [], []
+    for morphology, reward in session.execute(stmt).all():
+        X.append([float(v) for v in morphology])
+        y.append(float(reward))
+    return X, y
+
+
+def open_wafer_count(session: Session, campaign_id: int) -> int:
+    """Wafers of the campaign that are proposed, ordered, fabricated or testing."""
+    stmt = select(func.count()).where(
+        Wafer.campaign_id == campaign_id, Wafer.status.in_([s.value for s in OPEN_WAFER_STATES])
+    )
+    return session.scalar(stmt) or 0
+
+
+def complete_wafer_count(session: Session, campaign_id: int) -> int:
+    """Wafers of the campaign that completed (cancelled ones do not count against the budget)."""
+    stmt = select(func.count()).where(
+        Wafer.campaign_id == campaign_id, Wafer.status == WaferStatus.COMPLETE.value
+    )
+    return session.scalar(stmt) or 0
+
+
+def next_wafer_index(session: Session, campaign_id: int) -> int:
+    """One past the campaign's highest wafer index (0 when it has none)."""
+    top = session.scalar(select(func.max(Wafer.index)).where(Wafer.campaign_id == campaign_id))
+    return 0 if top is None else int(top) + 1
+
+
+def unfinished_robot_count(session: Session, wafer_id: int) -> int:
+    """Robots of the wafer that are not in a terminal state."""
+    stmt = select(func.count()).where(
+        Robot.wafer_id == wafer_id, Robot.status.not_in([s.value for s in TERMINAL_ROBOT_STATES])
+    )
+    return session.scalar(stmt) or 0
+
+
+def active_campaigns_needing_plan(session: Session) -> list[int]:
+    """Active campaigns with no open wafer (a crash between a wafer's completion and the next proposal)."""
+    open_states = [s.value for s in OPEN_WAFER_STATES]
+    has_open = (
+        select(Wafer.id).where(Wafer.campaign_id == Campaign.id, Wafer.status.in_(open_states)).exists()
+    )
+    stmt = (
+        select(Campaign.id)
+        .where(Campaign.status == CampaignStatus.ACTIVE.value, ~has_open)
+        .order_by(Campaign.id)
+    )
+    return list(session.scalars(stmt).all())
+
+
+def active_claims_of_wafer(session: Session, wafer_id: int) -> Sequence[Claim]:
+    """Active claims on robots of the wafer (locked)."""
+    stmt = (
+        select(Claim)
+        .join(Robot, Robot.id == Claim.robot_id)
+        .where(Robot.wafer_id == wafer_id, Claim.status == ClaimStatus.ACTIVE.value)
+        .order_by(Claim.id)
+        .with_for_update(of=Claim)
+    )
+    return session.scalars(stmt).all()
+
+
+def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
+    """The robot's active claim, if any."""
+    stmt = select(Claim).where(Claim.robot_id == robot_id, Claim.status == ClaimStatus.ACTIVE.value)
+    return session.scalars(stmt).first()
+
+
+# ----------------------------------------------------------------------------- the worker protocol
+
+
+def claim_next_robot(session: Session, *, campaign_id: int | None = None) -> Robot | None:
+    """Lock the next ready robot (oldest first), skipping rows other transactions hold.
+
+    PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent claimers never wait on each other
+    and never get the same robot. SQLite drops the clause, and the write transaction's lock serialises
+    the claimers instead. Returns ``None`` when nothing is ready.
+    """
+    stmt = (
+        select(Robot)
+        .join(Campaign, Campaign.id == Robot.campaign_id)
+        .where(Robot.status == RobotStatus.READY.value, Campaign.status == CampaignStatus.ACTIVE.value)
+        .order_by(Robot.id)
+        .limit(1)
+        .with_for_update(skip_locked=True, of=Robot)
+    )
+    if campaign_id is not None:
+        stmt = stmt.where(Robot.campaign_id == campaign_id)
+    return session.scalars(stmt).first()
+
+
+def expired_claim_ids(session: Session, *, now: datetime, limit: int = 100) -> list[int]:
+    """Ids of active claims whose lease ended before ``now``."""
+    stmt = (
+        select(Claim.id)
+        .where(Claim.status == ClaimStatus.ACTIVE.value, Claim.lease_expires_at < now)
+        .order_by(Claim.lease_expires_at)
+        .limit(limit)
+    )
+    return list(session.scalars(stmt).all())
+
+
+def expire_claim_if_lapsed(session: Session, *, claim_id: int, now: datetime) -> bool:
+    """One conditional UPDATE: mark the claim expired if it is still active and its lease has lapsed.
+
+    Returns:
+        Whether this call expired it (False if a heartbeat, a completion or another reaper got there first).
+    """
+    stmt = (
+        update(Claim)
+        .where(Claim.id == claim_id, Claim.status == ClaimStatus.ACTIVE.value, Claim.lease_expires_at < now)
+        .values(status=ClaimStatus.EXPIRED.value, ended_at=now, end_reason="lease expired")
+        .execution_options(synchronize_session=False)
+    )
+    return session.execute(stmt).rowcount == 1  # type: ignore[attr-defined]
+
+
+def best_of_trials(trials: Sequence[ControllerTrial]) -> tuple[float | None, uuid.UUID | None, float | None]:
+    """A robot's best reward as the morphology model sees it.
+
+    Returns:
+        ``(best_reward, best_trial_id, best_reward_any)``: the max over ``bo`` trials (over all trials
+        when none is ``bo``; the paper excludes the random initial controllers), the trial that reached
+        it (the earliest on ties), and the max over every trial.
+    """
+    if not trials:
+        return None, None, None
+    bo = [t for t in trials if t.phase == TrialPhase.BO.value]
+    pool = bo or list(trials)
+    best = max(pool, key=lambda t: (t.reward, -t.index))
+    return float(best.reward), best.trial_id, float(max(t.reward for t in trials))
+
+
+def touch_worker(session: Session, *, name: str, token_id: int | None, now: datetime) -> None:
+    """Record that worker ``name`` was seen now (insert it the first time)."""
+    stmt = update(Worker).where(Worker.name == name).values(last_seen_at=now, token_id=token_id)
+    if session.execute(stmt.execution_options(synchronize_session=False)).rowcount:  # type: ignore[attr-defined]
+        return
+    try:
+        with session.begin_nested():
+            session.add(Worker(name=name, token_id=token_id, created_at=now, last_seen_at=now))
+    except IntegrityError:
+        pass  # another request inserted it first; last_seen is as good as ours
+
+
+def add_event(
+    session: Session,
+    *,
+    campaign_id: int,
+    kind: str,
+    at: datetime,
+    actor: str = "",
+    wafer_id: int | None = None,
+    robot_id: int | None = None,
+    **data: Any,
+) -> Event:
+    """Append one row to the campaign's event log."""
+    row = Event(
+        campaign_id=campaign_id,
+        kind=kind,
+        at=at,
+        actor=actor,
+        wafer_id=wafer_id,
+        robot_id=robot_id,
+        data=data,
+    )
+    session.add(row)
+    return row

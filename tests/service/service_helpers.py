@@ -1,0 +1,108 @@
+"""Helpers of the service tests: the :class:`Api` handle and a simulated worker speaking HTTP."""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from service.clock import FakeClock
+
+
+@dataclass
+class Api:
+    """A running app with a client and one token per role (``admin``, ``staff``, ``worker``, ``worker_b``)."""
+
+    client: TestClient
+    app: Any
+    clock: FakeClock
+    tokens: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ctx(self) -> Any:
+        """The app's ServiceContext."""
+        return self.app.state.ctx
+
+    def h(self, role: str) -> dict[str, str]:
+        """Authorization headers of a role's token."""
+        return {"Authorization": f"Bearer {self.tokens[role]}"}
+
+    def get(self, path: str, role: str = "staff", **kw: Any) -> Any:
+        """GET as ``role``."""
+        return self.client.get(path, headers=self.h(role), **kw)
+
+    def post(self, path: str, json: Any = None, role: str = "staff", **kw: Any) -> Any:
+        """POST JSON as ``role``."""
+        return self.client.post(path, json=json, headers=self.h(role), **kw)
+
+
+def small_campaign(**overrides: Any) -> dict[str, Any]:
+    """A quick campaign body: K=3, 2 wafers, 4 trials per robot, auto-fabricated."""
+    body: dict[str, Any] = {
+        "name": "test-campaign",
+        "strategy": "hpc-bbo-contextual",
+        "wafer_capacity": 3,
+        "wafer_budget": 2,
+        "trials_per_robot": 4,
+        "n_init_controllers": 2,
+        "seed": 7,
+        "auto_fabricate": True,
+        "lease_s": 2.0,
+        "max_attempts": 3,
+    }
+    body.update(overrides)
+    return body
+
+
+def controller_for(settings: dict[str, Any], u: float) -> list[float]:
+    """A controller inside the campaign's space, at fraction ``u`` of each range."""
+    return [p["low"] + u * (p["high"] - p["low"]) for p in settings["controller_space"]]
+
+
+def trial_body(
+    grant: dict[str, Any], index: int, reward: float, *, phase: str = "bo", u: float = 0.5
+) -> dict[str, Any]:
+    """A valid TrialReport for a claim grant."""
+    return {
+        "epoch": grant["epoch"],
+        "trial_id": str(uuid.uuid4()),
+        "index": index,
+        "controller": controller_for(grant["campaign"], u),
+        "reward": reward,
+        "phase": phase,
+        "provenance": {"kind": "sim", "config_hash": "test"},
+        "metrics": {"dx": reward},
+        "wall_s": 0.01,
+    }
+
+
+def tune_robot(
+    api: Api, grant: dict[str, Any], *, role: str = "worker", n: int | None = None
+) -> dict[str, Any]:
+    """Post ``n`` trials (default: the campaign's budget) for a grant, then complete; return the robot."""
+    n = grant["campaign"]["trials_per_robot"] if n is None else n
+    morph = sum(grant["robot"]["morphology"])
+    start = len(grant["trials"])
+    for i in range(start, n):
+        phase = "init" if i < grant["campaign"]["n_init_controllers"] else "bo"
+        r = api.post(f"/api/v1/claims/{grant['claim_id']}/trials", trial_body(grant, i, morph + 0.1 * i, phase=phase,
+                     u=(i % 5) / 5), role=role)  # fmt: skip
+        assert r.status_code == 201, r.text
+    r = api.post(f"/api/v1/claims/{grant['claim_id']}/complete", {"epoch": grant["epoch"]}, role=role)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def run_worker(api: Api, *, role: str = "worker", max_claims: int = 1000) -> int:
+    """Claim and tune robots until nothing is ready; return how many were tuned."""
+    tuned = 0
+    for _ in range(max_claims):
+        r = api.post("/api/v1/claims", {"worker_name": f"{role}-1"}, role=role)
+        if r.status_code == 204:
+            return tuned
+        assert r.status_code == 201, r.text
+        tune_robot(api, r.json(), role=role)
+        tuned += 1
+    raise AssertionError("worker did not run out of robots")
