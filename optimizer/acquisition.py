@@ -7,6 +7,7 @@ Pure functions of posterior moments: the model lives in ``gp.py`` and the inner 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -69,3 +70,40 @@ def ucb(mean: FloatArray, std: FloatArray, beta_t: float, *, variance: bool = Fa
         raise ValueError(f"beta_t must be finite and >= 0, got {beta_t!r}")
     spread = std * std if variance else std
     return mean + math.sqrt(beta_t) * spread
+
+
+class UcbAcquisition:
+    """Vectorised GP-UCB on a fitted GP, for ``maximize_acquisition(acq, d, rng, f_grad=acq.value_and_grad)``.
+
+    Values are divided by the GP's output std ``y_std_`` (a positive constant: the argmax is the same,
+    and the polish sees well-scaled gradients whatever the reward units).
+
+    Args:
+        model: A fitted ``optimizer.gp.GaussianProcess`` (anything with ``predict``,
+            ``predict_with_grad`` and ``y_std_``).
+        beta_t: Exploration weight from :func:`beta`.
+        variance: Multiply the variance (``UcbSettings.paper_compat``).
+    """
+
+    def __init__(self, model: Any, beta_t: float, *, variance: bool = False) -> None:
+        if not math.isfinite(beta_t) or beta_t < 0:
+            raise ValueError(f"beta_t must be finite and >= 0, got {beta_t!r}")
+        self.model = model
+        self.beta_t = float(beta_t)
+        self.variance = variance
+        self._scale = float(model.y_std_)
+
+    def __call__(self, X: FloatArray) -> FloatArray:
+        """``(m,)`` acquisition values of ``(m, d)`` unit-cube points."""
+        mean, std = self.model.predict(X)
+        return ucb(mean, std, self.beta_t, variance=self.variance) / self._scale
+
+    def value_and_grad(self, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Values ``(m,)`` and gradients ``(m, d)`` in the points."""
+        mean, std, dmean, dstd = self.model.predict_with_grad(X)
+        k = math.sqrt(self.beta_t)
+        if self.variance:
+            value, grad = mean + k * std * std, dmean + (2.0 * k * std)[:, None] * dstd
+        else:
+            value, grad = mean + k * std, dmean + k * dstd
+        return value / self._scale, grad / self._scale

@@ -16,8 +16,7 @@ from typing import Any
 import cma
 import numpy as np
 
-from optimizer.acquisition import beta
-from optimizer.acquisition import ucb as upper_confidence_bound
+from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.gp import GaussianProcess
 from optimizer.maximize import maximize_acquisition
 from optimizer.settings import UcbSettings
@@ -221,15 +220,11 @@ class StandardBo(_AskTell):
         if self.n_told < self.n_init:
             return self.space.from_unit(self._rng.random(d))
         gp = self._gp.fit(self._X, self._y, rng=self._rng)
-        beta_t = beta(self.n_told, d, self.ucb)
-        scale, paper = gp.y_std_, self.ucb.paper_compat
-
-        def acq(P: FloatArray) -> FloatArray:
-            mean, std = gp.predict(P)
-            return upper_confidence_bound(mean, std, beta_t, variance=paper) / scale
-
+        acq = UcbAcquisition(gp, beta(self.n_told, d, self.ucb), variance=self.ucb.paper_compat)
         seeds = self._X[np.argsort(-self._y, kind="stable")[:5]]
-        u = maximize_acquisition(acq, d, self._rng, n_candidates=self.n_candidates, x_seeds=seeds)
+        u = maximize_acquisition(
+            acq, d, self._rng, n_candidates=self.n_candidates, x_seeds=seeds, f_grad=acq.value_and_grad
+        )
         return self.space.from_unit(u)
 
     def tell(self, x: FloatArray, y: float) -> None:

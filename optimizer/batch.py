@@ -13,8 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from optimizer.acquisition import beta
-from optimizer.acquisition import ucb as upper_confidence_bound
+from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.gp import GaussianProcess
 from optimizer.maximize import ranked_maxima
 from optimizer.settings import UcbSettings
@@ -105,8 +104,16 @@ def propose_batch(
     taken = [*U_pend]
     picks: list[FloatArray] = []
     for _ in range(q):
-        acq = _acquisition(model, beta_t, settings)
-        points, _ = ranked_maxima(acq, d, rng, n_candidates=n_candidates, n_polish=n_polish, x_seeds=seeds)
+        acq = UcbAcquisition(model, beta_t, variance=settings.paper_compat)
+        points, _ = ranked_maxima(
+            acq,
+            d,
+            rng,
+            n_candidates=n_candidates,
+            n_polish=n_polish,
+            x_seeds=seeds,
+            f_grad=acq.value_and_grad,
+        )
         pick = next((p for p in points if not _near_any(p, taken)), None)
         if pick is None:  # every candidate collides: fall back to a fresh uniform point
             pick = next(p for p in rng.random((64, d)) if not _near_any(p, taken))
@@ -114,20 +121,6 @@ def propose_batch(
         taken.append(pick)
         model = hallucinate(model, pick[None, :])
     return np.clip(lo + np.array(picks) * span, lo, lo + span)
-
-
-def _acquisition(model: GaussianProcess, beta_t: float, settings: UcbSettings) -> Any:
-    """Vectorised UCB on ``model``, divided by the output scale (same argmax, well-scaled gradients)."""
-    scale = model.y_std_
-
-    def acq(P: FloatArray) -> FloatArray:
-        mean, std = model.predict(P)
-        if settings.paper_compat:
-            # The authors' code: mu + alpha * var, in the raw reward units.
-            return upper_confidence_bound(mean, std, beta_t, variance=True) / scale
-        return upper_confidence_bound(mean, std, beta_t) / scale
-
-    return acq
 
 
 def _near_any(p: FloatArray, others: list[FloatArray]) -> bool:

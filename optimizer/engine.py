@@ -11,8 +11,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from optimizer.acquisition import beta
-from optimizer.acquisition import ucb as upper_confidence_bound
+from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.batch import propose_batch
 from optimizer.gp import GaussianProcess, GpHyperparameters
 from optimizer.maximize import maximize_acquisition
@@ -163,9 +162,7 @@ class ControllerSearch:
         d_c, d_m = controller_space.dim, morphology_space.dim
         self._own_X = np.zeros((0, d_c))  # unit controllers
         self._own_y = np.zeros(0)
-        self._sh_X = np.zeros((0, d_c))
-        self._sh_M = np.zeros((0, d_m))  # unit morphologies
-        self._sh_y = np.zeros(0)
+        self._shared = _RowBuffer(d_c + d_m + 1)  # [unit controller, unit morphology, reward] rows
         self._model: GaussianProcess | None = None
         self._hyper = warm_start
         self._own_in_model = 0  # own trials already in the model (or deliberately left out)
@@ -181,7 +178,7 @@ class ControllerSearch:
     @property
     def n_shared(self) -> int:
         """Other robots' trials kept (always 0 when not contextual)."""
-        return int(self._sh_y.size)
+        return len(self._shared)
 
     @property
     def model(self) -> GaussianProcess | None:
@@ -228,9 +225,11 @@ class ControllerSearch:
             raise ValueError(f"got {X.shape[0]} controllers but {M.shape[0]} morphologies")
         if not self.contextual:
             return  # another robot's data has no place in a per-morphology model
-        self._sh_X = np.vstack([self._sh_X, U])
-        self._sh_M = np.vstack([self._sh_M, self.morphology_space.to_unit(M)])
-        self._sh_y = np.concatenate([self._sh_y, yv])
+        self._shared.append(np.hstack([U, self.morphology_space.to_unit(M), yv[:, None]]))
+
+    def own_trials(self) -> tuple[FloatArray, FloatArray]:
+        """This robot's trials: controllers ``(n_own, d_c)`` physical units and rewards ``(n_own,)``."""
+        return self.controller_space.from_unit(self._own_X), self._own_y.copy()
 
     def best(self) -> tuple[FloatArray, float] | None:
         """This robot's best own trial ``(x_c (d_c,) physical, reward)``, or ``None`` before any."""
@@ -257,13 +256,7 @@ class ControllerSearch:
         self._update_model()
         model = self._model
         assert model is not None
-        beta_t = beta(model.n_train, d_c, self.ucb)
-        scale, paper = model.y_std_, self.ucb.paper_compat
-
-        def acq(P: FloatArray) -> FloatArray:
-            mean, std = model.predict(P)
-            return upper_confidence_bound(mean, std, beta_t, variance=paper) / scale
-
+        acq = UcbAcquisition(model, beta(model.n_train, d_c, self.ucb), variance=self.ucb.paper_compat)
         fixed = {d_c + j: float(v) for j, v in enumerate(self._u_morph)} if self.contextual else None
         s = self.settings
         u = maximize_acquisition(
@@ -274,6 +267,7 @@ class ControllerSearch:
             n_candidates=s.n_candidates,
             n_polish=s.n_polish,
             x_seeds=self._seeds(model),
+            f_grad=acq.value_and_grad,
         )
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
 
@@ -295,10 +289,14 @@ class ControllerSearch:
             U_m = np.repeat(self._u_morph[None, :], U_c.shape[0], axis=0)
         return np.hstack([U_c, U_m])
 
-    def _update_model(self) -> None:
+    @property
+    def refit_due(self) -> bool:
+        """Whether the next model-based ``ask`` re-selects the training set and refits."""
         s = self.settings
-        due = s.refit_every > 0 and self.n_own - self._own_at_refit >= s.refit_every
-        if self._model is None or due:
+        return self._model is None or (s.refit_every > 0 and self.n_own - self._own_at_refit >= s.refit_every)
+
+    def _update_model(self) -> None:
+        if self.refit_due:
             self.refit()
             return
         if self.n_own > self._own_in_model:
@@ -317,13 +315,15 @@ class ControllerSearch:
             RuntimeError: if there is no data at all.
         """
         s = self.settings
-        n_sh = self.n_shared if self.contextual else 0
-        if self.n_own + n_sh == 0:
+        if self.n_own + self.n_shared == 0:
             raise RuntimeError("ControllerSearch has no trials to fit a model on")
+        d_c = self.controller_space.dim
+        rows = self._shared.array()
+        sh_X, sh_M, sh_y = rows[:, :d_c], rows[:, d_c:-1], rows[:, -1]
         sel = select_training_set(
             own_y=self._own_y,
-            shared_context=self._sh_M[:n_sh],
-            shared_y=self._sh_y[:n_sh],
+            shared_context=sh_M,
+            shared_y=sh_y,
             context=self._u_morph,
             max_points=s.max_points,
             fit_max_points=s.fit_max_points,
@@ -334,9 +334,9 @@ class ControllerSearch:
         X_own = self._inputs(self._own_X[sel.own], None)
         X = X_own
         y = self._own_y[sel.own]
-        if self.contextual and sel.shared.size:
-            X = np.vstack([X_own, self._inputs(self._sh_X[sel.shared], self._sh_M[sel.shared])])
-            y = np.concatenate([y, self._sh_y[sel.shared]])
+        if sel.shared.size:
+            X = np.vstack([X_own, self._inputs(sh_X[sel.shared], sh_M[sel.shared])])
+            y = np.concatenate([y, sh_y[sel.shared]])
         restarts = s.n_restarts_start if self.n_refits == 0 else s.n_restarts_refit
         gp = GaussianProcess(self._hyper, settings=GpFitSettings(n_restarts=restarts, maxiter=s.maxiter))
         gp.fit(X, y, rng=self._rng, fit_subset=sel.fit_subset)
@@ -359,3 +359,29 @@ class ControllerSearch:
             "n_refits": self.n_refits,
             "hyperparameters": None if self._hyper is None else self._hyper.to_dict(),
         }
+
+
+class _RowBuffer:
+    """Append-only ``(n, width)`` float rows with amortised O(1) appends (trials arrive one by one)."""
+
+    def __init__(self, width: int) -> None:
+        self._data = np.zeros((64, width))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, rows: FloatArray) -> None:
+        k = rows.shape[0]
+        if self._n + k > self._data.shape[0]:
+            grown = np.zeros((max(2 * self._data.shape[0], self._n + k), self._data.shape[1]))
+            grown[: self._n] = self._data[: self._n]
+            self._data = grown
+        self._data[self._n : self._n + k] = rows
+        self._n += k
+
+    def array(self) -> FloatArray:
+        """A read-only view of the rows."""
+        view = self._data[: self._n]
+        view.flags.writeable = False
+        return view

@@ -386,6 +386,36 @@ class GaussianProcess:
         var = self._kernel.signal_variance - np.einsum("ij,ij->j", V, V)
         return mean, self.y_std_ * np.sqrt(np.maximum(var, 0.0))
 
+    def predict_with_grad(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Posterior mean and latent std with their gradients in the query points (original units).
+
+        Args:
+            X: ``(m, d)`` query points in the unit cube.
+
+        Returns:
+            ``mean`` ``(m,)``, ``std`` ``(m,)``, ``dmean`` ``(m, d)``, ``dstd`` ``(m, d)`` (``dstd`` is 0
+            where the std vanishes).
+        """
+        X = self._check_query(X)
+        assert self._kernel is not None and self.X_train_ is not None
+        Xt, ls2 = self.X_train_, self._kernel.lengthscales**2
+        Ks, G = self._kernel.cross_with_grad(Xt, X)
+        mean = self.y_mean_ + self.y_std_ * (Ks.T @ self.alpha_)
+        V = scipy.linalg.solve_triangular(self.L_, Ks, lower=True, check_finite=False)
+        var = np.maximum(self._kernel.signal_variance - np.einsum("ij,ij->j", V, V), 0.0)
+        Wk = scipy.linalg.solve_triangular(self.L_, V, lower=True, trans="T", check_finite=False)  # K^-1 k
+
+        def contract(C: FloatArray) -> FloatArray:
+            # sum_i C_ia (X_aj - Xt_ij) / l_j^2, for every query a and dimension j: (m, d)
+            return (X * C.sum(axis=0)[:, None] - C.T @ Xt) / ls2
+
+        dmean = self.y_std_ * contract(G * self.alpha_[:, None])
+        dvar = -2.0 * contract(G * Wk)
+        sd = np.sqrt(var)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dsd = np.where(sd[:, None] > 1e-12, dvar / (2.0 * sd[:, None]), 0.0)
+        return mean, self.y_std_ * sd, dmean, self.y_std_ * dsd
+
     def predict_mean(self, X: FloatArray) -> FloatArray:
         """Posterior mean only, ``(m,)``, original units (skips the O(n^2 m) variance)."""
         X = self._check_query(X)

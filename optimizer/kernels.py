@@ -90,6 +90,26 @@ class Matern52:
         r = np.sqrt(r2)
         return self.signal_variance * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r2) * np.exp(-_SQRT5 * r)
 
+    def cross_with_grad(self, X: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Cross-covariances and the factor of their gradient in the query points.
+
+        ``dk(X_i, P_a)/dP_aj = G_ia (P_aj - X_ij) / l_j^2`` with
+        ``G = -(5/3) sigma_f^2 (1 + sqrt5 r) exp(-sqrt5 r)``.
+
+        Args:
+            X: ``(n, d)`` training inputs.
+            P: ``(m, d)`` query points.
+
+        Returns:
+            ``K`` ``(n, m)`` and ``G`` ``(n, m)``.
+        """
+        r2 = self.scaled_sqdist(X, P)
+        r = np.sqrt(r2)
+        e = np.exp(-_SQRT5 * r)
+        K = self.signal_variance * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r2) * e
+        G = -(5.0 / 3.0) * self.signal_variance * (1.0 + _SQRT5 * r) * e
+        return K, G
+
     def diag(self, X: FloatArray) -> FloatArray:
         """``(n,)`` prior variances ``k(x, x) = sigma_f^2``."""
         X = self._check(X, "X")

@@ -33,6 +33,7 @@ def maximize_acquisition(
     n_polish: int = 10,
     x_seeds: FloatArray | None = None,
     maxiter: int = 100,
+    f_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
 ) -> FloatArray:
     """Maximise ``f`` over the unit cube with some coordinates held fixed.
 
@@ -47,6 +48,8 @@ def maximize_acquisition(
         x_seeds: ``(k, d)`` extra candidates (e.g. the best observed points); their fixed coordinates
             are overwritten and they are clipped into the cube.
         maxiter: L-BFGS-B iteration cap.
+        f_grad: Optional ``(m, d) -> ((m,), (m, d))`` values and gradients of ``f``; the polish then
+            uses them instead of forward differences (about ``d`` times fewer kernel evaluations).
 
     Returns:
         ``(d,)`` the best point found, in the unit cube, with the fixed coordinates set.
@@ -55,7 +58,15 @@ def maximize_acquisition(
         ValueError: on bad ``d``, ``fixed`` or ``x_seeds``, or if ``f`` returns the wrong shape.
     """
     points, _ = ranked_maxima(
-        f, d, rng, fixed=fixed, n_candidates=n_candidates, n_polish=n_polish, x_seeds=x_seeds, maxiter=maxiter
+        f,
+        d,
+        rng,
+        fixed=fixed,
+        n_candidates=n_candidates,
+        n_polish=n_polish,
+        x_seeds=x_seeds,
+        maxiter=maxiter,
+        f_grad=f_grad,
     )
     return points[0]
 
@@ -70,6 +81,7 @@ def ranked_maxima(
     n_polish: int = 10,
     x_seeds: FloatArray | None = None,
     maxiter: int = 100,
+    f_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Like :func:`maximize_acquisition`, but return every evaluated point ranked best first.
 
@@ -133,7 +145,18 @@ def ranked_maxima(
         return full(cands[order]), values[order]
 
     starts, start_vals = cands[order[:n_start]], values[order[:n_start]]
-    polished, polished_vals = _polish(evaluate, full, starts, maxiter)
+    value_and_grad = None
+    if f_grad is not None:
+
+        def value_and_grad(P: FloatArray) -> tuple[FloatArray, FloatArray]:
+            v, g = f_grad(P)
+            v, g = np.asarray(v, dtype=float), np.asarray(g, dtype=float)
+            if v.shape != (P.shape[0],) or g.shape != P.shape:
+                raise ValueError(f"f_grad returned shapes {v.shape}, {g.shape} for points of shape {P.shape}")
+            ok = np.isfinite(v) & np.all(np.isfinite(g), axis=1)
+            return np.where(ok, v, _VERY_LOW), np.where(ok[:, None], g, 0.0)[:, free]
+
+    polished, polished_vals = _polish(evaluate, full, starts, maxiter, value_and_grad)
     better = polished_vals > start_vals  # the joint search may trade one start for another
     polished = np.where(better[:, None], polished, starts)
     polished_vals = np.where(better, polished_vals, start_vals)
@@ -148,6 +171,7 @@ def _polish(
     full: Callable[[FloatArray], FloatArray],
     starts: FloatArray,
     maxiter: int,
+    value_and_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Joint L-BFGS-B on ``-sum_j f(x_j)`` over ``p`` starts ``(p, k)``; returns points and values."""
     p, k = starts.shape
@@ -155,6 +179,9 @@ def _polish(
 
     def objective(v: FloatArray) -> tuple[float, FloatArray]:
         X = np.clip(v.reshape(p, k), 0.0, 1.0)
+        if value_and_grad is not None:
+            f0, g = value_and_grad(full(X))
+            return -float(f0.sum()), -g.ravel()
         step = np.where(X + FD_STEP > 1.0, -FD_STEP, FD_STEP)  # stay inside at the upper bound
         pert = X[:, None, :] + step[:, None, :] * eye[None, :, :]  # (p, k, k)
         vals = evaluate(full(np.vstack([X, pert.reshape(p * k, k)])))
