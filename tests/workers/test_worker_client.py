@@ -1,0 +1,128 @@
+"""ServiceClient against the in-memory service: status codes become typed errors; pagination; retries."""
+
+from __future__ import annotations
+
+import uuid
+
+import httpx
+import pytest
+from worker_fakes import FakeService
+
+from service.schemas import TrialPhase, TrialReport
+from workers.client import (
+    LeaseLost,
+    NotFound,
+    ProtocolError,
+    RequestRejected,
+    ServerUnavailable,
+    ServiceClient,
+    Unauthorized,
+)
+from workers.retry import call_with_retry
+
+CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
+
+
+def _report(epoch: int, index: int = 0, reward: float = 0.5, trial_id: uuid.UUID | None = None) -> TrialReport:
+    return TrialReport(epoch=epoch, trial_id=trial_id or uuid.uuid4(), index=index, controller=CTRL, reward=reward,
+                       phase=TrialPhase.INIT)
+
+
+def test_claim_grant_and_nothing_ready(service: FakeService, client: ServiceClient) -> None:
+    grant = client.claim(worker_name="w")
+    assert grant is not None and grant.robot.id == 1 and grant.epoch == 1
+    assert grant.heartbeat_s == pytest.approx(service.lease_s / 3)
+    assert client.claim(worker_name="w") is None  # 204
+
+
+def test_status_codes_become_typed_errors(service: FakeService, client: ServiceClient) -> None:
+    grant = client.claim()
+    assert grant is not None
+    with pytest.raises(LeaseLost) as err:
+        client.heartbeat(grant.claim_id, grant.epoch + 5)
+    assert err.value.status == 409 and err.value.code == "stale_epoch"
+    with pytest.raises(NotFound):
+        client.heartbeat(999, 1)
+    with pytest.raises(Unauthorized):
+        ServiceClient(service.client(), token="wrong").claim()
+    service.go_down(60)
+    with pytest.raises(ServerUnavailable) as down:
+        client.claim()
+    assert down.value.status == 503
+    service.down_as_connect_error = True
+    with pytest.raises(ServerUnavailable) as refused:
+        client.claim()
+    assert refused.value.status is None
+
+
+def test_other_4xx_and_bad_bodies() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/heartbeat"):
+            return httpx.Response(422, json={"code": "validation_error", "message": "epoch must be >= 1"})
+        return httpx.Response(201, json={"unexpected": True})
+
+    c = ServiceClient(httpx.Client(transport=httpx.MockTransport(handler), base_url="http://x"), token="t")
+    with pytest.raises(RequestRejected) as rejected:
+        c.heartbeat(1, 1)
+    assert rejected.value.code == "validation_error" and "epoch" in rejected.value.message
+    with pytest.raises(ProtocolError):
+        c.claim()
+
+
+def test_timeouts_are_server_unavailable() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("slow", request=request)
+
+    c = ServiceClient(httpx.Client(transport=httpx.MockTransport(handler), base_url="http://x"), token="t")
+    with pytest.raises(ServerUnavailable, match="timed out"):
+        c.claim()
+
+
+def test_post_is_idempotent_across_a_lost_answer(service: FakeService, client: ServiceClient) -> None:
+    grant = client.claim()
+    assert grant is not None
+    report = _report(grant.epoch)
+    service.lose_answers = 2  # stored, but the answer never arrives (twice)
+    stored = call_with_retry(lambda: client.post_trial(grant.claim_id, report), what="post", backoff_max_s=0.05)
+    assert stored.trial_id == report.trial_id
+    assert len(service.trials) == 1  # three attempts, one row
+    assert service.count("POST", "/trials") == 3
+    # The same key with a different payload is refused, never stored twice.
+    changed = report.model_copy(update={"reward": 9.0})
+    with pytest.raises(RequestRejected):
+        client.post_trial(grant.claim_id, changed)
+    assert len(service.trials) == 1
+
+
+def test_409_is_never_retried(service: FakeService, client: ServiceClient) -> None:
+    grant = client.claim()
+    assert grant is not None
+    service.steal(1)
+    with pytest.raises(LeaseLost):
+        call_with_retry(lambda: client.post_trial(grant.claim_id, _report(grant.epoch)), what="post", backoff_max_s=0.05)
+    assert service.count("POST", "/trials") == 1 and not service.trials
+
+
+def test_retry_carries_on_when_the_server_returns(service: FakeService, client: ServiceClient) -> None:
+    service.go_down(0.6)
+    grant = call_with_retry(lambda: client.claim(), what="claim", backoff_max_s=0.1)
+    assert grant is not None
+    assert service.count("POST", "/claims", 503) >= 2
+
+
+def test_retry_stops_at_its_deadline(service: FakeService, client: ServiceClient) -> None:
+    service.go_down(60)
+    with pytest.raises(ServerUnavailable):
+        call_with_retry(lambda: client.claim(), what="claim", backoff_max_s=0.05, deadline_s=0.3)
+
+
+def test_campaign_trials_follow_the_cursor(service: FakeService, client: ServiceClient) -> None:
+    service.add_robot(2)
+    for i in range(7):
+        service.add_trial(2, i, CTRL, float(i))
+    page = client.campaign_trials(1)
+    assert len(page.items) == service.page_size and page.next_cursor is not None
+    every = list(client.iter_campaign_trials(1))
+    assert [t.index for t in every] == list(range(7))
+    later = list(client.iter_campaign_trials(1, after=every[4].id))
+    assert [t.index for t in later] == [5, 6]
