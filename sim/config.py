@@ -1,0 +1,171 @@
+"""Every physics and episode setting of the simulator, in one frozen, hashable record.
+
+A result is reproducible from ``(morphology, controller, SimConfig)``: the same three give a
+bit-identical :class:`~sim.rollout.RolloutResult` (on the same pybullet build). Distances depend
+strongly on the physics settings (changing the time step alone moves them by tens of percent), so
+:meth:`SimConfig.config_hash` goes with every result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Literal
+
+from sim.cpg import STROKE_POLARITIES
+from sim.morphology import HexapodGeometry
+
+RewardMode = Literal["forward", "paper_code"]
+StrokePolarity = Literal["power_stroke", "literal"]
+REWARD_MODES: tuple[str, ...] = ("forward", "paper_code")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of one simulated episode (ALGORITHM.md §8.3, §8.4). SI units in the field names.
+
+    Timing follows the source: the CPG and the motor targets change once per 50 ms control step, the
+    physics advances ``substeps = control_period_s / time_step_s`` (12) fixed steps in between, and an
+    episode is 401 control steps (20.05 s) after a short settle.
+
+    Actuation (§8.3). A raw CPG target ``-gain * cmd`` is a position of the scene's prismatic actuator,
+    whose stroke is [-0.1, 0] m; it is clipped to the stroke and mapped linearly onto the revolute
+    joints: ``lift = lift_max_rad * s / stroke_m`` and ``swing = swing_max_rad * (2 s / stroke_m - 1)``.
+    The joints are driven by PyBullet's ``POSITION_CONTROL`` (a velocity constraint whose target rate is
+    ``position_gain * error / time_step_s``) capped at ``motor_torque_nm``. With the defaults a full
+    0.5 rad lift step settles within one control step and a swing step within two, so even the 7 Hz
+    gaits at ``cpg_freq = 45`` are followed instead of being filtered away.
+
+    Contact. Foot, body and ground friction are all 0.8 (Bullet multiplies the two coefficients of a
+    contact, giving 0.64); restitution 0. Feet are the leg capsules' end caps. Self-collision is off
+    (the legs of the real robot cannot touch each other; in the simulation it only costs time).
+
+    Solver. ``solver_iterations = 20`` (PyBullet's default is 50): the robot is a 13-link tree with at
+    most 7 contacts, and 20 iterations track the same gaits within a few millimetres at 2.5 times the
+    speed. ``deterministic_overlapping_pairs`` keeps the broadphase order independent of memory layout,
+    which makes episodes bit-identical across processes.
+
+    Attributes:
+        time_step_s: Physics step, s.
+        control_period_s: CPG and motor-target period, s (the source's 50 ms V-REP step).
+        n_control_steps: Control steps per episode (the source's ``max_steps = 401``).
+        settle_s: Time the robot stands on its first commanded targets before the start pose is
+            recorded, s (lets the contacts settle so the drop does not count as walking).
+        reward_mode: ``"forward"``: ``dx - lateral_penalty * |dy|`` (walk towards +x, the initial
+            heading). ``"paper_code"``: ``|(x_start - x_end) + lateral_penalty * |dy||``, exactly the
+            authors' 2019 code (it rewards walking backwards as much as forwards).
+        lateral_penalty: Weight of the lateral drift ``|dy|`` in the reward.
+        gravity_m_s2: Gravitational acceleration, m/s².
+        ground_friction: Lateral friction coefficient of the ground plane.
+        foot_friction: Lateral friction coefficient of the leg links (the feet).
+        body_friction: Lateral friction coefficient of the body box (belly drag when it touches down).
+        stroke_m: Actuator stroke, m: raw targets are clipped to [0, stroke_m].
+        lift_max_rad: Lift angle at full stroke, rad.
+        swing_max_rad: Swing half-range, rad: the swing angle spans [-swing_max_rad, +swing_max_rad].
+        motor_torque_factor: Joint torque limit as a multiple of the nominal robot's static torque per
+            tripod leg, ``M g L0 / 3``.
+        position_gain: PyBullet ``positionGain`` (Kp) of every joint motor.
+        velocity_gain: PyBullet ``velocityGain`` (Kd) of every joint motor.
+        solver_iterations: Constraint-solver iterations per physics step.
+        deterministic_overlapping_pairs: Sort broadphase pairs (PyBullet
+            ``deterministicOverlappingPairs``).
+        fall_tilt_rad: The robot has fallen over when its body's up axis tilts more than this from the
+            vertical at any control step, rad.
+        geometry: Nominal body and leg geometry and masses.
+    """
+
+    time_step_s: float = 1.0 / 240.0
+    control_period_s: float = 0.05
+    n_control_steps: int = 401
+    settle_s: float = 0.5
+    reward_mode: RewardMode = "forward"
+    lateral_penalty: float = 0.1
+    gravity_m_s2: float = 9.81
+    ground_friction: float = 0.8
+    foot_friction: float = 0.8
+    body_friction: float = 0.8
+    stroke_m: float = 0.1
+    stroke_polarity: StrokePolarity = "power_stroke"
+    lift_max_rad: float = 0.5
+    swing_max_rad: float = 0.35
+    motor_torque_factor: float = 4.0
+    position_gain: float = 0.3
+    velocity_gain: float = 1.0
+    solver_iterations: int = 20
+    deterministic_overlapping_pairs: bool = True
+    fall_tilt_rad: float = 1.0
+    geometry: HexapodGeometry = field(default_factory=HexapodGeometry)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"SimConfig.{f.name} must be finite, got {value!r}")
+        positive = ("time_step_s", "control_period_s", "gravity_m_s2", "stroke_m", "lift_max_rad",
+                    "swing_max_rad", "motor_torque_factor", "position_gain", "fall_tilt_rad")
+        for name in positive:
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        non_negative = ("settle_s", "lateral_penalty", "ground_friction", "foot_friction", "body_friction",
+                        "velocity_gain")
+        for name in non_negative:
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.stroke_polarity not in STROKE_POLARITIES:
+            raise ValueError(
+                f"SimConfig.stroke_polarity must be one of {STROKE_POLARITIES}, got {self.stroke_polarity!r}"
+            )
+        if self.reward_mode not in REWARD_MODES:
+            raise ValueError(f"SimConfig.reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
+        if not isinstance(self.n_control_steps, int) or self.n_control_steps < 1:
+            raise ValueError(f"SimConfig.n_control_steps must be an int >= 1, got {self.n_control_steps!r}")
+        if not isinstance(self.solver_iterations, int) or self.solver_iterations < 1:
+            raise ValueError(f"SimConfig.solver_iterations must be an int >= 1, got {self.solver_iterations!r}")
+        ratio = self.control_period_s / self.time_step_s
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(
+                f"SimConfig.control_period_s ({self.control_period_s}) must be a whole number of "
+                f"time_step_s ({self.time_step_s})"
+            )
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step (12 with the defaults)."""
+        return round(self.control_period_s / self.time_step_s)
+
+    @property
+    def settle_steps(self) -> int:
+        """Physics steps of the settle phase (120 with the defaults)."""
+        return round(self.settle_s / self.time_step_s)
+
+    @property
+    def episode_s(self) -> float:
+        """Simulated time of the recorded episode, s (20.05 with the defaults; the settle excluded)."""
+        return self.n_control_steps * self.control_period_s
+
+    @property
+    def motor_torque_nm(self) -> float:
+        """Joint torque limit, N·m: ``motor_torque_factor * M_nominal * g * L0 / 3`` (≈ 10 N·m)."""
+        g = self.geometry
+        return self.motor_torque_factor * g.nominal_mass_kg() * self.gravity_m_s2 * g.leg_length_m / 3.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """All fields as a JSON-ready dict (the geometry nested)."""
+        return asdict(self)
+
+    def config_hash(self) -> str:
+        """Short hex digest (12 chars of sha256) of the canonical JSON of every field.
+
+        Floats are written with ``repr`` (round-trip exact), keys sorted, so two configs hash equal iff
+        every setting is equal.
+        """
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
+
+    def replace(self, **changes: Any) -> SimConfig:
+        """A copy with some fields changed (validated like the constructor)."""
+        from dataclasses import replace
+
+        return replace(self, **changes)
