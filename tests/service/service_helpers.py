@@ -79,16 +79,19 @@ def trial_body(
 
 
 def tune_robot(
-    api: Api, grant: dict[str, Any], *, role: str = "worker", n: int | None = None
+    api: Api, grant: dict[str, Any], *, role: str = "worker", n: int | None = None, start: int | None = None
 ) -> dict[str, Any]:
     """Post ``n`` trials (default: the campaign's budget) for a grant, then complete; return the robot."""
     n = grant["campaign"]["trials_per_robot"] if n is None else n
     morph = sum(grant["robot"]["morphology"])
-    start = len(grant["trials"])
+    start = len(grant["trials"]) if start is None else start
     for i in range(start, n):
         phase = "init" if i < grant["campaign"]["n_init_controllers"] else "bo"
-        r = api.post(f"/api/v1/claims/{grant['claim_id']}/trials", trial_body(grant, i, morph + 0.1 * i, phase=phase,
-                     u=(i % 5) / 5), role=role)  # fmt: skip
+        r = api.post(
+            f"/api/v1/claims/{grant['claim_id']}/trials",
+            trial_body(grant, i, morph + 0.1 * i, phase=phase, u=(i % 5) / 5),
+            role=role,
+        )
         assert r.status_code == 201, r.text
     r = api.post(f"/api/v1/claims/{grant['claim_id']}/complete", {"epoch": grant["epoch"]}, role=role)
     assert r.status_code == 200, r.text

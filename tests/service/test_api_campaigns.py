@@ -15,14 +15,16 @@ from service_helpers import Api, run_worker, small_campaign, tune_robot
         ({"wafer_capacity": 0}, "wafer_capacity"),
         ({"strategy": "genetic"}, "strategy"),
         ({"morphology_space": [{"name": "a", "low": 2.0, "high": 1.0}]}, "morphology_space"),
-        ({"morphology_space": [{"name": "a", "low": 0, "high": 1}, {"name": "a", "low": 0, "high": 1}]},
-         "morphology_space"),
+        (
+            {"morphology_space": [{"name": "a", "low": 0, "high": 1}, {"name": "a", "low": 0, "high": 1}]},
+            "morphology_space",
+        ),
         ({"morphology_space": []}, "morphology_space"),
         ({"n_init_controllers": 9, "trials_per_robot": 4}, "n_init_controllers"),
         ({"status": "complete"}, "status"),
         ({"name": ""}, "name"),
     ],
-)  # fmt: skip
+)
 def test_create_rejects_bad_input_with_422_and_writes_nothing(api: Api, patch: dict, field: str) -> None:
     r = api.post("/api/v1/campaigns", small_campaign(**patch))
     assert r.status_code == 422, r.text

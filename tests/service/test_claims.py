@@ -1,0 +1,296 @@
+"""The worker protocol: claims, leases, fencing, reaping, idempotent trial posts, ownership."""
+
+from __future__ import annotations
+
+import uuid
+
+import pytest
+from service_helpers import Api, controller_for, small_campaign, trial_body, tune_robot
+from sqlalchemy import func, select
+
+from service import claims as claim_cases
+from service.models import Claim, ControllerTrial, Robot
+
+
+def _counts(api: Api) -> tuple[int, int, int]:
+    def q(s):
+        return (
+            s.scalar(select(func.count()).select_from(ControllerTrial)),
+            s.scalar(select(func.count()).select_from(Claim)),
+            s.scalar(select(func.count()).where(Claim.status == "active")),
+        )
+
+    return api.ctx.db.read(q)
+
+
+def _claim(api: Api, role: str = "worker") -> dict:
+    r = api.post("/api/v1/claims", {"worker_name": role}, role=role)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def test_claim_grants_lease_epoch_settings_and_nothing_twice(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    grants = [_claim(api) for _ in range(3)]
+    assert len({g["robot"]["id"] for g in grants}) == 3
+    g = grants[0]
+    assert g["epoch"] == 1 and g["lease_s"] == 2.0 and g["heartbeat_s"] == pytest.approx(2 / 3)
+    assert (
+        g["robot"]["status"] == "claimed"
+        and g["robot"]["attempts"] == 1
+        and g["robot"]["claimed_by"] == "worker"
+    )
+    assert (
+        g["campaign"]["contextual"] is True
+        and len(g["campaign"]["controller_space"]) == 8
+        and g["trials"] == []
+    )
+    assert api.post("/api/v1/claims", role="worker").status_code == 204  # no body at all is fine too
+    wafer = api.get(f"/api/v1/wafers/{g['robot']['wafer_id']}").json()
+    assert wafer["status"] == "testing"
+
+
+def test_heartbeat_extends_lease_and_fencing_rejects_stale_epoch(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    api.clock.advance(1.5)
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/heartbeat", {"epoch": 1}, role="worker")
+    assert r.status_code == 200 and r.json()["lease_expires_at"] > g["lease_expires_at"]
+    before = _counts(api)
+    for path, body in [
+        ("heartbeat", {"epoch": 2}),
+        ("trials", trial_body(g, 0, 1.0) | {"epoch": 2}),
+        ("complete", {"epoch": 2}),
+        ("release", {"epoch": 2}),
+    ]:
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/{path}", body, role="worker")
+        assert r.status_code == 409 and r.json()["code"] == "stale_epoch", (path, r.text)
+    assert _counts(api) == before
+
+
+def test_lease_expiry_reaping_and_needs_attention_after_max_attempts(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign(wafer_capacity=1, max_attempts=2))
+    g1 = _claim(api)
+    r = api.post(
+        f"/api/v1/claims/{g1['claim_id']}/trials", trial_body(g1, 0, 1.0, phase="init"), role="worker"
+    )
+    assert r.status_code == 201
+    api.clock.advance(2.01)
+    # lapsed but not yet reaped: every write is refused, nothing changes
+    before = _counts(api)
+    r = api.post(f"/api/v1/claims/{g1['claim_id']}/heartbeat", {"epoch": 1}, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+    r = api.post(f"/api/v1/claims/{g1['claim_id']}/trials", trial_body(g1, 1, 1.0), role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "lease_expired"
+    assert _counts(api) == before
+    assert claim_cases.reap_expired(api.ctx) == 1
+    assert claim_cases.reap_expired(api.ctx) == 0  # each claim is reaped once
+    robot = api.get(f"/api/v1/robots/{g1['robot']['id']}").json()
+    assert robot["status"] == "ready" and robot["attempts"] == 1
+    # the next claim resumes from the posted trial, with a new epoch; the old claim stays dead
+    g2 = _claim(api, "worker_b")
+    assert g2["robot"]["id"] == g1["robot"]["id"] and g2["epoch"] == 2
+    assert [t["index"] for t in g2["trials"]] == [0] and g2["robot"]["attempts"] == 2
+    r = api.post(f"/api/v1/claims/{g1['claim_id']}/heartbeat", {"epoch": 1}, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
+    api.clock.advance(2.5)
+    assert claim_cases.reap_expired(api.ctx) == 1
+    robot = api.get(f"/api/v1/robots/{g1['robot']['id']}").json()
+    assert robot["status"] == "needs_attention" and robot["attempts"] == 2
+    # its wafer (K=1) is now complete and the next wafer was proposed (the robot is never re-offered)
+    assert _claim(api)["robot"]["id"] != g1["robot"]["id"]
+    c = api.get(f"/api/v1/campaigns/{g1['campaign']['id']}/wafers").json()["items"]
+    assert [w["status"] for w in c] == ["complete", "testing"]
+
+
+def test_heartbeat_keeps_a_slow_worker_alive(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    for _ in range(10):  # 10 leases long, heartbeating every L/3
+        api.clock.advance(0.66)
+        assert (
+            api.post(f"/api/v1/claims/{g['claim_id']}/heartbeat", {"epoch": 1}, role="worker").status_code
+            == 200
+        )
+        assert claim_cases.reap_expired(api.ctx) == 0
+    tune_robot(api, g)
+
+
+def test_trial_post_is_idempotent(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    body = trial_body(g, 0, 1.25, phase="init")
+    r1 = api.post(f"/api/v1/claims/{g['claim_id']}/trials", body, role="worker")
+    r2 = api.post(f"/api/v1/claims/{g['claim_id']}/trials", body, role="worker")
+    assert (r1.status_code, r2.status_code) == (201, 200)
+    assert r1.json() == r2.json()
+    assert r1.json()["morphology"] == g["robot"]["morphology"]
+    before = _counts(api)
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", body | {"reward": 1.3}, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "idempotency_conflict"
+    r = api.post(
+        f"/api/v1/claims/{g['claim_id']}/trials", body | {"trial_id": str(uuid.uuid4())}, role="worker"
+    )
+    assert r.status_code == 409 and r.json()["code"] == "trial_index_taken"
+    assert _counts(api) == before
+    # after completion, a retry of an acknowledged post still returns the stored row
+    tune_robot(api, g, start=1)
+    r3 = api.post(f"/api/v1/claims/{g['claim_id']}/trials", body, role="worker")
+    assert r3.status_code == 200 and r3.json()["id"] == r1.json()["id"]
+    # but a new trial on the finished claim is refused
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, 9, 1.0), role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
+
+
+def test_controller_is_checked_against_the_space(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    bad = controller_for(g["campaign"], 0.5)
+    bad[0] = 100.0  # cpg_freq in [1, 45]
+    for controller in (bad, bad[:7]):
+        r = api.post(
+            f"/api/v1/claims/{g['claim_id']}/trials",
+            trial_body(g, 0, 1.0) | {"controller": controller},
+            role="worker",
+        )
+        assert r.status_code == 422 and r.json()["code"] == "controller_out_of_space"
+    assert _counts(api)[0] == 0
+
+
+def test_best_reward_is_over_bo_trials_and_complete_needs_a_trial(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/complete", {"epoch": 1}, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "no_trials"
+    url = f"/api/v1/claims/{g['claim_id']}/trials"
+    assert api.post(url, trial_body(g, 0, 9.0, phase="init"), role="worker").status_code == 201
+    assert api.post(url, trial_body(g, 1, 2.0), role="worker").status_code == 201
+    assert api.post(url, trial_body(g, 2, 3.0), role="worker").status_code == 201
+    robot = api.post(f"/api/v1/claims/{g['claim_id']}/complete", {"epoch": 1}, role="worker").json()
+    assert robot["status"] == "done" and robot["best_reward"] == 3.0 and robot["best_reward_any"] == 9.0
+    assert robot["n_trials"] == 3
+    trials = api.get(f"/api/v1/robots/{robot['id']}/trials").json()["items"]
+    assert str(robot["best_trial_id"]) == trials[2]["trial_id"]
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/complete", {"epoch": 1}, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
+
+
+def test_release_gives_the_robot_back_or_fails_it(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/release", {"epoch": 1, "reason": "shutdown"}, role="worker")
+    assert r.status_code == 200 and r.json()["status"] == "ready" and r.json()["attempts"] == 0
+    g2 = _claim(api)
+    assert g2["robot"]["id"] == g["robot"]["id"] and g2["epoch"] == 2
+    r = api.post(f"/api/v1/claims/{g2['claim_id']}/release", {"epoch": 2, "failed": True}, role="worker")
+    assert r.status_code == 200 and r.json()["status"] == "failed"
+
+
+def test_worker_cannot_touch_another_workers_claim_and_staff_cannot_post(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api, "worker")
+    before = _counts(api)
+    for path, body in [
+        ("heartbeat", {"epoch": 1}),
+        ("trials", trial_body(g, 0, 1.0)),
+        ("complete", {"epoch": 1}),
+    ]:
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/{path}", body, role="worker_b")
+        assert r.status_code == 403 and r.json()["code"] == "not_claim_owner"
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/{path}", body, role="staff")
+        assert r.status_code == 403 and r.json()["code"] == "forbidden"
+    assert api.post("/api/v1/claims", {}, role="staff").status_code == 403
+    assert api.post("/api/v1/campaigns", small_campaign(), role="worker").status_code == 403
+    assert api.post(f"/api/v1/wafers/{g['robot']['wafer_id']}/cancel", {}, role="worker").status_code == 403
+    assert _counts(api) == before
+    assert api.client.get("/api/v1/campaigns").status_code == 401
+    assert api.client.get("/api/v1/campaigns", params={"token": api.tokens["staff"]}).status_code == 401
+    assert api.client.get("/health").status_code == 200
+
+
+def test_manual_real_stand_trial(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    body = {
+        "controller": controller_for(g["campaign"], 0.2),
+        "reward": 0.4,
+        "operator": "A. Liao",
+        "station": "s2",
+    }
+    r = api.post(f"/api/v1/robots/{g['robot']['id']}/trials", body)
+    assert r.status_code == 409 and r.json()["code"] == "robot_not_testable"  # claimed by a worker
+    robot = tune_robot(api, g)
+    r = api.post(f"/api/v1/robots/{robot['id']}/trials", body | {"reward": 99.0})
+    assert r.status_code == 201, r.text
+    t = r.json()
+    assert t["provenance"]["kind"] == "real" and t["provenance"]["operator"] == "A. Liao" and t["index"] == 4
+    robot = api.get(f"/api/v1/robots/{robot['id']}").json()
+    assert robot["best_reward"] == 99.0 and robot["n_trials"] == 5
+    assert api.post(f"/api/v1/robots/{robot['id']}/trials", body, role="worker").status_code == 403
+
+
+def test_campaign_trials_cursor(api: Api) -> None:
+    c = api.post("/api/v1/campaigns", small_campaign()).json()
+    g = _claim(api)
+    for i in range(5):
+        api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, i, float(i)), role="worker")
+    page = api.get(f"/api/v1/campaigns/{c['id']}/trials?limit=3", role="worker").json()
+    assert [t["index"] for t in page["items"]] == [0, 1, 2]
+    page2 = api.get(f"/api/v1/campaigns/{c['id']}/trials?after={page['next_cursor']}", role="worker").json()
+    assert [t["index"] for t in page2["items"]] == [3, 4]
+    page3 = api.get(f"/api/v1/campaigns/{c['id']}/trials?after={page2['next_cursor']}", role="worker").json()
+    assert page3["items"] == [] and page3["next_cursor"] == page2["next_cursor"]
+    assert page["items"][0]["morphology"] == g["robot"]["morphology"]
+
+
+def test_db_invariant_one_active_claim_per_robot(api: Api) -> None:
+    """The partial unique index refuses a second active claim even if code tried to write one."""
+    from datetime import timedelta
+
+    from sqlalchemy.exc import IntegrityError
+
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+
+    def write(s):
+        now = api.clock.now()
+        s.add(
+            Claim(
+                robot_id=g["robot"]["id"],
+                campaign_id=g["campaign"]["id"],
+                worker="x",
+                epoch=99,
+                attempt=1,
+                status="active",
+                claimed_at=now,
+                lease_expires_at=now + timedelta(seconds=5),
+                end_reason="",
+            )
+        )
+        s.flush()
+
+    with pytest.raises(IntegrityError):
+        api.ctx.db.write(write)
+
+    def bad_reward(s):
+        s.execute(
+            ControllerTrial.__table__.insert().values(
+                trial_id=uuid.uuid4(),
+                robot_id=g["robot"]["id"],
+                campaign_id=g["campaign"]["id"],
+                index=0,
+                controller=[],
+                reward=float("inf"),
+                phase="bo",
+                provenance_kind="sim",
+                provenance={},
+                metrics={},
+                wall_s=0.0,
+                notes="",
+                created_at=api.clock.now(),
+            )
+        )
+
+    with pytest.raises(IntegrityError):
+        api.ctx.db.write(bad_reward)
+    assert api.ctx.db.read(lambda s: s.get(Robot, g["robot"]["id"]).status) == "claimed"
