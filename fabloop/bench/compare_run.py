@@ -338,8 +338,17 @@ def _report(event: tuple[Any, ...]) -> None:
 
 
 # -- the parent process --------------------------------------------------------------------------------------
+#: The workers' parallel schedule is an addition to the paper's five methods; in the task order it trails
+#: them by this many seeds, so a run cut short keeps whole seeds of the paper's methods first.
+PARALLEL_SEED_LAG = 2
+
+
 def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Sequence[int]) -> list[TaskSpec]:
-    """All (method, seed) tasks, seed-major (a cut-off run keeps whole seeds), finished ones left out."""
+    """All unfinished (method, seed) tasks, seed-major (a run cut short keeps whole seeds).
+
+    ``hpc-bbo-contextual-parallel`` of seed ``s`` is queued with the paper's methods of seed
+    ``s + PARALLEL_SEED_LAG``.
+    """
     tasks = []
     for seed in seeds:
         for method in METHODS:
@@ -347,7 +356,12 @@ def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Seq
                 spec = TaskSpec(method=method, seed=int(seed), preset=preset.to_dict(), out_dir=str(out_dir))
                 if not spec.final_path.exists():
                     tasks.append(spec)
-    return tasks
+
+    def priority(t: TaskSpec) -> tuple[int, int]:
+        lag = PARALLEL_SEED_LAG if t.method == "hpc-bbo-contextual-parallel" else 0
+        return (t.seed + lag, METHODS.index(t.method))
+
+    return sorted(tasks, key=priority)
 
 
 def run_compare(
