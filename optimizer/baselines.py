@@ -19,7 +19,7 @@ import numpy as np
 from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.gp import GaussianProcess
 from optimizer.maximize import maximize_acquisition
-from optimizer.settings import UcbSettings
+from optimizer.settings import GpFitSettings, UcbSettings
 from optimizer.space import Space
 from optimizer.types import FloatArray
 
@@ -193,6 +193,7 @@ class StandardBo(_AskTell):
         n_init: Random initial points.
         ucb: GP-UCB schedule (``t`` = points told, ``d`` = space.dim).
         n_candidates: Sobol candidates of the acquisition maximiser.
+        gp_settings: Hyperparameter fit of the GP (default ``GpFitSettings()``).
     """
 
     def __init__(
@@ -203,6 +204,7 @@ class StandardBo(_AskTell):
         n_init: int = 5,
         ucb: UcbSettings | None = None,
         n_candidates: int = 2048,
+        gp_settings: GpFitSettings | None = None,
     ) -> None:
         super().__init__(space, rng)
         if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
@@ -212,7 +214,7 @@ class StandardBo(_AskTell):
         if not isinstance(self.ucb, UcbSettings):
             raise ValueError(f"ucb must be UcbSettings, got {type(self.ucb).__name__}")
         self.n_candidates = n_candidates
-        self._gp = GaussianProcess()
+        self._gp = GaussianProcess(settings=gp_settings)
 
     def ask(self) -> FloatArray:
         """The next point, ``(d,)`` physical units."""
