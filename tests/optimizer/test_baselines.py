@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, CmaEs, Param, RandomSearch, Space, StandardBo
+from optimizer import (
+    PAPER_CONTROLLER_SPACE,
+    PAPER_MORPHOLOGY_SPACE,
+    CmaEs,
+    Param,
+    RandomSearch,
+    Space,
+    StandardBo,
+)
 
 JOINT = PAPER_CONTROLLER_SPACE.concat(PAPER_MORPHOLOGY_SPACE)
 BOX = Space(tuple(Param(f"x{i}", -2.0, 3.0) for i in range(5)))

@@ -9,7 +9,14 @@ BRANIN = Space((Param("x1", -5.0, 10.0), Param("x2", 0.0, 15.0)))
 BRANIN_MIN = 0.397887
 H6 = Space(tuple(Param(f"x{i}", 0.0, 1.0) for i in range(6)))
 H6_MIN = -3.32237
-_A = np.array([[10, 3, 17, 3.5, 1.7, 8], [0.05, 10, 17, 0.1, 8, 14], [3, 3.5, 1.7, 10, 17, 8], [17, 8, 0.05, 10, 0.1, 14]])
+_A = np.array(
+    [
+        [10, 3, 17, 3.5, 1.7, 8],
+        [0.05, 10, 17, 0.1, 8, 14],
+        [3, 3.5, 1.7, 10, 17, 8],
+        [17, 8, 0.05, 10, 0.1, 14],
+    ]
+)
 _P = 1e-4 * np.array(
     [
         [1312, 1696, 5569, 124, 8283, 5886],
@@ -23,7 +30,11 @@ _ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
 
 def branin(x):
     x1, x2 = x
-    return (x2 - 5.1 / (4 * np.pi**2) * x1**2 + 5 / np.pi * x1 - 6) ** 2 + 10 * (1 - 1 / (8 * np.pi)) * np.cos(x1) + 10
+    return (
+        (x2 - 5.1 / (4 * np.pi**2) * x1**2 + 5 / np.pi * x1 - 6) ** 2
+        + 10 * (1 - 1 / (8 * np.pi)) * np.cos(x1)
+        + 10
+    )
 
 
 def hartmann6(x):
@@ -54,7 +65,10 @@ def test_standard_bo_beats_random_search(space, f, f_min, budget):
     fast_fit = GpFitSettings(n_restarts=0)  # warm-started every step; keeps the test a few seconds
     bo = [
         _simple_regret(
-            StandardBo(space, np.random.default_rng(s), n_candidates=256, gp_settings=fast_fit), f, f_min, budget
+            StandardBo(space, np.random.default_rng(s), n_candidates=256, gp_settings=fast_fit),
+            f,
+            f_min,
+            budget,
         )
         for s in range(10)
     ]

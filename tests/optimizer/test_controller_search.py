@@ -78,7 +78,9 @@ def test_contextual_random_init_counts_shared_trials_too():
 
 
 def test_refit_schedule_and_incremental_updates_between_refits():
-    s = _search(n_init=2, settings=ControllerSearchSettings(n_candidates=128, refit_every=3, n_restarts_start=0))
+    s = _search(
+        n_init=2, settings=ControllerSearchSettings(n_candidates=128, refit_every=3, n_restarts_start=0)
+    )
     _loop(s, 2)  # random
     _loop(s, 1)  # first model-based ask: select + fit at 2 own trials
     assert s.n_refits == 1 and s.model.n_train == 2
@@ -92,7 +94,9 @@ def test_refit_schedule_and_incremental_updates_between_refits():
 
 
 def test_model_is_bounded_and_always_holds_the_own_trials():
-    settings = ControllerSearchSettings(max_points=60, fit_max_points=30, n_candidates=128, n_restarts_start=0)
+    settings = ControllerSearchSettings(
+        max_points=60, fit_max_points=30, n_candidates=128, n_restarts_start=0
+    )
     s = _search(settings=settings)
     rng = np.random.default_rng(2)
     C, M = rng.random((400, 2)), rng.random((400, 1))
@@ -161,7 +165,7 @@ def test_bad_input_raises():
     s = _search()
     with pytest.raises(ValueError, match="finite"):
         s.tell([0.5, 0.5], float("nan"))
-    with pytest.raises(ValueError, match="'c1'.*outside its bounds"):
+    with pytest.raises(ValueError, match=r"'c1'.*outside its bounds"):
         s.tell([0.5, 1.5], 1.0)
     with pytest.raises(ValueError, match="2 controllers but 3 rewards"):
         s.tell([[0.5, 0.5], [0.1, 0.1]], [1.0, 2.0, 3.0])
