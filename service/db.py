@@ -10,7 +10,9 @@ serialization failure (40001) or a deadlock (40P01) is retried, up to ``Settings
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -99,6 +101,12 @@ class Database:
         self.write_engine, self.read_engine = make_engines(settings)
         self._writer = sessionmaker(self.write_engine, expire_on_commit=False, autoflush=True)
         self._reader = sessionmaker(self.read_engine, expire_on_commit=False, autoflush=False)
+        # SQLite admits one writer at a time; queueing this process's writers on a lock hands the
+        # write lock over at once instead of through sqlite's sleeping busy handler (which backs off
+        # up to 100 ms). Other processes still wait through busy_timeout.
+        self._write_lock: threading.Lock | contextlib.nullcontext[None] = (
+            threading.Lock() if settings.is_sqlite else contextlib.nullcontext()
+        )
 
     @property
     def dialect(self) -> str:
@@ -114,7 +122,7 @@ class Database:
         attempts = self.settings.db_retries
         for attempt in range(1, attempts + 1):
             try:
-                with self._writer.begin() as session:
+                with self._write_lock, self._writer.begin() as session:
                     return fn(session)
             except DBAPIError as exc:
                 if attempt == attempts or not _retryable(exc):
@@ -125,11 +133,9 @@ class Database:
 
     def read(self, fn: Callable[[Session], T]) -> T:
         """Run ``fn(session)`` in one read transaction (rolled back at the end: it writes nothing)."""
+        # Closing the session ends (rolls back) the transaction without expiring loaded objects.
         with self._reader() as session:
-            try:
-                return fn(session)
-            finally:
-                session.rollback()
+            return fn(session)
 
     def dispose(self) -> None:
         """Close every pooled connection."""

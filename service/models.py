@@ -25,6 +25,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Text,
@@ -462,3 +463,71 @@ class Event(Base):
     robot_id: Mapped[int | None] = mapped_column(ForeignKey("robot.id", ondelete="SET NULL"), nullable=True)
     actor: Mapped[str] = mapped_column(String(200), default="")
     data: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+# ----------------------------------------------------------------------------- dashboard (service.dashboard)
+
+#: Media types a gait image may have.
+GAIT_MEDIA_TYPES = ("image/png", "image/gif")
+
+
+class DashboardSession(Base):
+    """A signed-in dashboard browser: the cookie holds a random secret, the row only its sha256.
+
+    Signing out deletes the row; revoking the token it was opened with ends it at the next request.
+    """
+
+    __tablename__ = "dashboard_session"
+    __table_args__ = (UniqueConstraint("session_hash"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    #: Hex sha256 of the cookie's secret.
+    session_hash: Mapped[str] = mapped_column(String(64))
+    token_id: Mapped[int] = mapped_column(ForeignKey("api_token.id", ondelete="CASCADE"), index=True)
+    #: The anti-CSRF secret every state-changing request of this session must echo.
+    csrf_token: Mapped[str] = mapped_column(String(64))
+    #: A session opened for viewing only (staff actions are refused).
+    read_only: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    expires_at: Mapped[datetime] = mapped_column(UtcDateTime, index=True)
+
+
+class RobotGait(Base):
+    """A small picture (PNG) or animation (GIF) of a robot's gait, posted by a worker or staff."""
+
+    __tablename__ = "robot_gait"
+    __table_args__ = (
+        CheckConstraint(
+            "media_type IN ({})".format(", ".join(f"'{m}'" for m in GAIT_MEDIA_TYPES)), name="media_type"
+        ),
+        CheckConstraint("size_bytes > 0", name="size_bytes"),
+    )
+
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robot.id", ondelete="CASCADE"), primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaign.id", ondelete="CASCADE"), index=True)
+    media_type: Mapped[str] = mapped_column(String(16))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    size_bytes: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    #: Hex sha256 of ``data`` (the image's ETag).
+    sha256: Mapped[str] = mapped_column(String(64))
+    uploaded_by: Mapped[str] = mapped_column(String(200), default="")
+    uploaded_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class CrossEvaluation(Base):
+    """The campaign's Table I: the top robots' controllers evaluated on each other's morphologies.
+
+    ``rewards[i][j]`` is the reward of robot ``robot_ids[i]``'s best controller on robot
+    ``robot_ids[j]``'s morphology (rows: controllers, columns: morphologies, as in the paper).
+    """
+
+    __tablename__ = "cross_evaluation"
+
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaign.id", ondelete="CASCADE"), primary_key=True)
+    robot_ids: Mapped[list[Any]] = mapped_column(JSON)
+    rewards: Mapped[list[Any]] = mapped_column(JSON)
+    notes: Mapped[str] = mapped_column(Text, default="")
+    uploaded_by: Mapped[str] = mapped_column(String(200), default="")
+    computed_at: Mapped[datetime] = mapped_column(UtcDateTime)

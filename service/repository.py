@@ -1,6 +1,9 @@
 """Query functions over a :class:`~sqlalchemy.orm.Session`. They never commit (``service.db`` does).
 
-Row locks (``FOR UPDATE``) are taken on PostgreSQL; SQLite ignores them, and its write transactions
+Row locks are taken on PostgreSQL as ``FOR NO KEY UPDATE``: they exclude each other but not the
+``FOR KEY SHARE`` locks that inserting a referencing row (a trial, an event) takes on its parents, so
+two transactions that each inserted an event and then lock the campaign cannot deadlock. We never
+update keys, so nothing weaker is lost. SQLite ignores row locks; its write transactions
 (``BEGIN IMMEDIATE``) already hold the database's single write lock.
 """
 
@@ -44,7 +47,7 @@ def get_campaign(session: Session, campaign_id: int, *, lock: bool = False) -> C
     """
     stmt = select(Campaign).where(Campaign.id == campaign_id)
     if lock:
-        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
         raise CampaignNotFound(f"campaign {campaign_id} does not exist")
@@ -59,7 +62,7 @@ def get_wafer(session: Session, wafer_id: int, *, lock: bool = False) -> Wafer:
     """
     stmt = select(Wafer).where(Wafer.id == wafer_id)
     if lock:
-        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
         raise WaferNotFound(f"wafer {wafer_id} does not exist")
@@ -74,7 +77,7 @@ def get_robot(session: Session, robot_id: int, *, lock: bool = False) -> Robot:
     """
     stmt = select(Robot).where(Robot.id == robot_id)
     if lock:
-        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
         raise RobotNotFound(f"robot {robot_id} does not exist")
@@ -89,7 +92,7 @@ def get_claim(session: Session, claim_id: int, *, lock: bool = False) -> Claim:
     """
     stmt = select(Claim).where(Claim.id == claim_id)
     if lock:
-        stmt = stmt.with_for_update().execution_options(populate_existing=True)
+        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
         raise ClaimNotFound(f"claim {claim_id} does not exist")
@@ -299,7 +302,7 @@ def active_claims_of_wafer(session: Session, wafer_id: int) -> Sequence[Claim]:
         .join(Robot, Robot.id == Claim.robot_id)
         .where(Robot.wafer_id == wafer_id, Claim.status == ClaimStatus.ACTIVE.value)
         .order_by(Claim.id)
-        .with_for_update(of=Claim)
+        .with_for_update(key_share=True, of=Claim)
     )
     return session.scalars(stmt).all()
 
@@ -326,7 +329,7 @@ def claim_next_robot(session: Session, *, campaign_id: int | None = None) -> Rob
         .where(Robot.status == RobotStatus.READY.value, Campaign.status == CampaignStatus.ACTIVE.value)
         .order_by(Robot.id)
         .limit(1)
-        .with_for_update(skip_locked=True, of=Robot)
+        .with_for_update(skip_locked=True, key_share=True, of=Robot)
     )
     if campaign_id is not None:
         stmt = stmt.where(Robot.campaign_id == campaign_id)

@@ -74,7 +74,7 @@ def db_url(backend: str, request: pytest.FixtureRequest, tmp_path: Path) -> Iter
 
 def make_settings(db_url: str, **overrides: Any) -> Settings:
     """Test settings: no reaper thread unless asked for."""
-    return Settings(database_url=db_url, reaper_enabled=False, **overrides)
+    return Settings(**({"database_url": db_url, "reaper_enabled": False} | overrides))
 
 
 def add_tokens(app: Any) -> dict[str, str]:

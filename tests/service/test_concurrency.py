@@ -1,0 +1,195 @@
+"""Concurrency against a real uvicorn server: 16 claimers, racing completions, the reaper thread."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+from conftest import add_tokens, make_settings
+from fastapi.testclient import TestClient
+from service_helpers import small_campaign, trial_body
+from sqlalchemy import func, select
+
+from service.main import create_app
+from service.models import Claim, Robot, Wafer
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def live_server(db_url: str, **settings: Any) -> Iterator[tuple[str, Any, dict[str, str]]]:
+    """Serve the app with uvicorn in a thread; yield (base URL, app, tokens)."""
+    app = create_app(make_settings(db_url, **settings))
+    tokens = add_tokens(app)
+    port = _free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started:
+        assert time.monotonic() < deadline, "server did not start"
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}", app, tokens
+    finally:
+        server.should_exit = True
+        thread.join(10)
+
+
+def _run_threads(n: int, target: Any) -> list[Any]:
+    results: list[Any] = [None] * n
+    errors: list[BaseException] = []
+
+    def run(i: int) -> None:
+        try:
+            results[i] = target(i)
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors[0]
+    return results
+
+
+def test_16_concurrent_claimers_claim_every_robot_exactly_once(db_url: str) -> None:
+    with live_server(db_url) as (base, app, tokens):
+        staff = {"Authorization": f"Bearer {tokens['staff']}"}
+        with httpx.Client(base_url=base, headers=staff, timeout=30) as c:
+            for i in range(3):
+                r = c.post(
+                    "/api/v1/campaigns", json=small_campaign(name=f"c{i}", wafer_capacity=20, lease_s=600)
+                )
+                assert r.status_code == 201, r.text
+
+        def claimer(i: int) -> list[int]:
+            got = []
+            token = tokens["worker"] if i % 2 else tokens["worker_b"]
+            with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30) as c:
+                while True:
+                    r = c.post("/api/v1/claims", json={"worker_name": f"w{i}"})
+                    if r.status_code == 204:
+                        return got
+                    assert r.status_code == 201, r.text
+                    got.append(r.json()["robot"]["id"])
+
+        results = _run_threads(16, claimer)
+        claimed = Counter(rid for ids in results for rid in ids)
+        assert len(claimed) == 60 and set(claimed.values()) == {1}
+        db = app.state.ctx.db
+        per_robot = db.read(
+            lambda s: s.execute(select(Claim.robot_id, func.count()).group_by(Claim.robot_id)).all()
+        )
+        assert len(per_robot) == 60 and all(n == 1 for _, n in per_robot)
+        assert db.read(lambda s: s.scalar(select(func.count()).where(Robot.status == "claimed"))) == 60
+
+
+def test_concurrent_workers_finish_a_campaign_and_each_wafer_is_proposed_once(db_url: str) -> None:
+    with live_server(db_url) as (base, app, tokens):
+        staff = {"Authorization": f"Bearer {tokens['staff']}"}
+        with httpx.Client(base_url=base, headers=staff, timeout=30) as c:
+            cid = c.post(
+                "/api/v1/campaigns", json=small_campaign(wafer_capacity=4, wafer_budget=3, lease_s=600)
+            ).json()["id"]
+
+        def worker(i: int) -> int:
+            token = tokens["worker"] if i % 2 else tokens["worker_b"]
+            done = 0
+            with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=60) as c:
+                idle_until = time.monotonic() + 30
+                while time.monotonic() < idle_until:
+                    if c.get(f"/api/v1/campaigns/{cid}").json()["status"] == "complete":
+                        return done
+                    r = c.post("/api/v1/claims", json={"worker_name": f"w{i}"})
+                    if r.status_code == 204:
+                        time.sleep(0.05)  # the next wafer is being proposed
+                        continue
+                    g = r.json()
+                    for k in range(2):
+                        t = c.post(
+                            f"/api/v1/claims/{g['claim_id']}/trials", json=trial_body(g, k, float(k + i))
+                        )
+                        assert t.status_code == 201, t.text
+                    assert (
+                        c.post(
+                            f"/api/v1/claims/{g['claim_id']}/complete", json={"epoch": g["epoch"]}
+                        ).status_code
+                        == 200
+                    )
+                    done += 1
+            raise AssertionError("campaign did not complete")
+
+        results = _run_threads(8, worker)
+        assert sum(results) == 12
+        db = app.state.ctx.db
+        indices = db.read(lambda s: s.scalars(select(Wafer.index).where(Wafer.campaign_id == cid)).all())
+        assert sorted(indices) == [0, 1, 2]
+        robots = db.read(lambda s: s.scalars(select(Robot).where(Robot.campaign_id == cid)).all())
+        assert len(robots) == 12 and all(r.status == "done" and r.attempts == 1 for r in robots)
+
+
+def test_reaper_thread_reclaims_within_lease_plus_interval(db_url: str) -> None:
+    """L = 2 s, S = 0.5 s: an abandoned claim is ready again within L + S + 1 s."""
+    app = create_app(make_settings(db_url, reaper_enabled=True, reaper_interval_s=0.5))
+    with TestClient(app) as client:
+        tokens = add_tokens(app)
+        h = {"Authorization": f"Bearer {tokens['worker']}"}
+        client.post(
+            "/api/v1/campaigns", json=small_campaign(), headers={"Authorization": f"Bearer {tokens['staff']}"}
+        )
+        g = client.post("/api/v1/claims", json={}, headers=h).json()
+        t0 = time.monotonic()
+        while True:
+            robot = client.get(f"/api/v1/robots/{g['robot']['id']}", headers=h).json()
+            if robot["status"] == "ready":
+                break
+            assert time.monotonic() - t0 < 2.0 + 0.5 + 1.0 + 0.5, "not reclaimed in time"
+            time.sleep(0.05)
+        latency = time.monotonic() - t0
+        assert 2.0 <= latency + 0.1 <= 3.5, latency
+        r = client.post(f"/api/v1/claims/{g['claim_id']}/heartbeat", json={"epoch": g["epoch"]}, headers=h)
+        assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
+
+
+@pytest.mark.parametrize("n", [2])
+def test_two_apps_on_one_database_reap_each_claim_once(db_url: str, n: int) -> None:
+    """Two replicas' reapers racing on the same lapsed claims: each claim expires exactly once."""
+    from service import claims as claim_cases
+    from service.clock import FakeClock
+
+    clock = FakeClock()
+    apps = [create_app(make_settings(db_url), clock=clock) for _ in range(n)]
+    tokens = add_tokens(apps[0])
+    with TestClient(apps[0]) as client:
+        client.post(
+            "/api/v1/campaigns",
+            json=small_campaign(wafer_capacity=10),
+            headers={"Authorization": f"Bearer {tokens['staff']}"},
+        )
+        for _ in range(10):
+            client.post("/api/v1/claims", json={}, headers={"Authorization": f"Bearer {tokens['worker']}"})
+        clock.advance(5)
+        reaped = _run_threads(n, lambda i: claim_cases.reap_expired(apps[i].state.ctx))
+        assert sum(reaped) == 10
+        db = apps[0].state.ctx.db
+        assert db.read(lambda s: s.scalar(select(func.count()).where(Claim.status == "expired"))) == 10
+        assert db.read(lambda s: s.scalar(select(func.count()).where(Robot.status == "ready"))) == 10
+    for app in apps[1:]:
+        app.state.ctx.db.dispose()
