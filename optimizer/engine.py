@@ -104,7 +104,8 @@ class ControllerSearch:
     ``optimizer.training_set``). It is re-selected and the hyperparameters refitted (warm-started)
     at the first model-based ``ask`` and then every ``refit_every`` own trials; in between, new own
     trials enter by an O(n^2) Cholesky extension, and shared trials told in between wait for the next
-    refit.
+    refit. ``UcbSettings.paper_compat`` changes the acquisition only; the authors' refit after every
+    trial is ``ControllerSearchSettings(refit_every=1)``.
 
     Args:
         controller_space: Controller space (``d_c`` dims).

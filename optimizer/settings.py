@@ -48,6 +48,8 @@ class UcbSettings:
         paper_compat: Reproduce the authors' code (§1.4): Brochu schedule with ``nu = 0.01`` (the
             ``nu`` and ``beta_schedule`` fields are then ignored), the *variance* multiplied instead of
             the standard deviation, and hyperparameters refitted after every hallucinated point.
+            (The authors' GPy variance also included the noise: with a variance multiplier that only
+            adds a constant, so the latent variance used here gives the same argmax.)
     """
 
     beta_schedule: Literal["brochu", "constant"] = "brochu"
@@ -162,7 +164,7 @@ class ControllerSearchSettings:
         n_seed_points: Best observed points at the current morphology added as candidates.
     """
 
-    max_points: int = 700
+    max_points: int = 600
     fit_max_points: int = 300
     nearest_fraction: float = 0.5
     best_fraction: float = 0.1

@@ -171,17 +171,40 @@ def _wafer_timing(rng: Any, n_points: int = 100) -> float:
     return time.perf_counter() - t0
 
 
+def _argmax_at(gp: Any, m_new: Any, rng: Any, acq: Any | None) -> Any:
+    """Unit controller ``(8,)`` maximising ``acq`` (default: the posterior mean) at morphology ``m_new``."""
+    import numpy as np
+
+    from optimizer import maximize_acquisition
+
+    if acq is None:
+
+        def acq(P: Any) -> Any:
+            return gp.predict_mean(P)
+
+        def grad(P: Any) -> Any:
+            mean, _, dmean, _ = gp.predict_with_grad(P)
+            return mean, dmean
+    else:
+        grad = acq.value_and_grad
+    fixed = {8 + j: float(v) for j, v in enumerate(m_new)}
+    seeds = gp.X_train_[np.argsort(-gp.y_train_)[:5]]
+    return maximize_acquisition(acq, 11, rng, fixed=fixed, x_seeds=seeds, f_grad=grad)[:8]
+
+
 def _bounded_vs_exact(n: int, rng: Any, n_own: int, n_cases: int, fit_exact: bool) -> dict[str, Any]:
     """Bounded contextual model vs an exact GP on all ``n`` campaign trials plus the robot's own.
 
     For each case (a new morphology with ``n_own`` own trials): RMSE between the two posterior means at
     held-out controllers of that morphology (half uniform, half near its optimum), each model's RMSE to
-    the truth, and the true regret of each model's next suggestion.
+    the truth, and the true regret of each model's next UCB suggestion and of its posterior-mean argmax.
+    The exact GP either reuses the bounded model's hyperparameters or refits them (one warm-started
+    L-BFGS-B run, 25 iterations) on all points.
     """
     import numpy as np
 
     from optimizer import PAPER_CONTROLLER_SPACE as C
-    from optimizer import GaussianProcess, GpFitSettings, beta, maximize_acquisition
+    from optimizer import GaussianProcess, GpFitSettings, beta
     from optimizer.acquisition import UcbAcquisition
 
     rows = []
@@ -198,7 +221,7 @@ def _bounded_vs_exact(n: int, rng: Any, n_own: int, n_cases: int, fit_exact: boo
         X_all = np.vstack([np.hstack([Uc, Um]), np.hstack([own_U, np.repeat(m_new[None, :], len(own_U), 0)])])
         y_all = np.concatenate([y, own_y])
         t0 = time.perf_counter()
-        exact = GaussianProcess(bounded.hyperparameters, settings=GpFitSettings(n_restarts=0, maxiter=60))
+        exact = GaussianProcess(bounded.hyperparameters, settings=GpFitSettings(n_restarts=0, maxiter=25))
         exact.fit(X_all, y_all, optimize=fit_exact)
         exact_fit_s = time.perf_counter() - t0
 
@@ -208,21 +231,20 @@ def _bounded_vs_exact(n: int, rng: Any, n_own: int, n_cases: int, fit_exact: boo
         truth = campaign_reward(held, np.repeat(m_new[None, :], len(held), 0))
         mb, mx = bounded.predict_mean(H), exact.predict_mean(H)
 
-        xb = C.to_unit(search.ask())
-        acq = UcbAcquisition(exact, beta(exact.n_train, 8, search.ucb))
-        fixed = {8 + j: float(v) for j, v in enumerate(m_new)}
-        xe = maximize_acquisition(acq, 11, rng, fixed=fixed, x_seeds=exact.X_train_[np.argsort(-y_all)[:5]])[
-            :8
-        ]
-        f_best = float(best_reward(m_new)[0])
+        def regret(u: Any, m: Any = m_new) -> float:
+            return float(best_reward(m)[0] - campaign_reward(u[None, :], m[None, :])[0])
+
+        ucb_exact = UcbAcquisition(exact, beta(exact.n_train, 8, search.ucb))
         rows.append(
             {
                 "mean_rmse_bounded_vs_exact": float(np.sqrt(np.mean((mb - mx) ** 2))),
                 "truth_std": float(np.std(truth)),
                 "rmse_to_truth_bounded": float(np.sqrt(np.mean((mb - truth) ** 2))),
                 "rmse_to_truth_exact": float(np.sqrt(np.mean((mx - truth) ** 2))),
-                "next_regret_bounded": f_best - float(campaign_reward(xb[None, :], m_new[None, :])[0]),
-                "next_regret_exact": f_best - float(campaign_reward(xe[None, :], m_new[None, :])[0]),
+                "ucb_next_regret_bounded": regret(C.to_unit(search.ask())),
+                "ucb_next_regret_exact": regret(_argmax_at(exact, m_new, rng, ucb_exact)),
+                "mean_argmax_regret_bounded": regret(_argmax_at(bounded, m_new, rng, None)),
+                "mean_argmax_regret_exact": regret(_argmax_at(exact, m_new, rng, None)),
                 "exact_fit_s": exact_fit_s,
                 "n_model_points_bounded": bounded.n_train,
                 "n_points_exact": exact.n_train,
@@ -232,7 +254,7 @@ def _bounded_vs_exact(n: int, rng: Any, n_own: int, n_cases: int, fit_exact: boo
         "n": n,
         "n_own": n_own,
         "n_cases": n_cases,
-        "exact_hyperparameters": "refit (warm start from the bounded model, 1 L-BFGS-B run)"
+        "exact_hyperparameters": "refit on all points (warm start from the bounded model, 25 L-BFGS-B iterations)"
         if fit_exact
         else "same as the bounded model",
     }
