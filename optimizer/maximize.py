@@ -9,13 +9,12 @@ differences evaluated in one batched call of ``f`` per gradient. One call then c
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Mapping
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.stats import qmc
 
+from optimizer.space import sobol_points
 from optimizer.types import FloatArray
 
 #: Forward-difference step in unit-cube coordinates.
@@ -126,10 +125,7 @@ def ranked_maxima(
         P = base[None, :]
         return P, evaluate(P)
 
-    sampler = qmc.Sobol(free.size, scramble=True, rng=rng)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # n not a power of two: fine for screening
-        cands = sampler.random(n_candidates)
+    cands = sobol_points(int(n_candidates), int(free.size), rng)
     if x_seeds is not None:
         seeds = np.asarray(x_seeds, dtype=float)
         if seeds.ndim == 1:

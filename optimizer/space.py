@@ -243,10 +243,18 @@ def initial_design(
         return rng.random((n, d))
     if kind != "sobol":
         raise ValueError(f"initial design kind must be 'sobol' or 'random', got {kind!r}")
-    sampler = qmc.Sobol(d, scramble=True, rng=rng)
+    return sobol_points(n, d, rng)
+
+
+def sobol_points(n: int, d: int, rng: np.random.Generator) -> FloatArray:
+    """The first ``n`` points ``(n, d)`` of a Sobol sequence scrambled with ``rng``."""
+    try:
+        sampler = qmc.Sobol(d, scramble=True, rng=rng)
+    except TypeError:  # scipy < 1.15 names the argument `seed`
+        sampler = qmc.Sobol(d, scramble=True, seed=rng)
     with warnings.catch_warnings():
-        # Taking the first n points of a scrambled sequence is fine for a design; scipy warns
-        # when n is not a power of two because the balance properties are then not exact.
+        # Taking the first n points of a scrambled sequence is fine for a design or a candidate set;
+        # scipy warns when n is not a power of two because the balance properties are then not exact.
         warnings.simplefilter("ignore", UserWarning)
         return sampler.random(n)
 
