@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -143,8 +143,14 @@ class SimEvaluator:
         )
 
     def run_episode(
-        self, morphology: Morphology, controller: CpgParams, *, visual: bool = False, frame_every: int = 0,
-        on_frame: Any = None,
+        self,
+        morphology: Morphology,
+        controller: CpgParams,
+        *,
+        visual: bool = False,
+        frame_every: int = 0,
+        on_frame: Callable[[Hexapod, int], None] | None = None,
+        n_steps: int | None = None,
     ) -> EpisodeTrace:
         """Simulate one episode and return its raw trace (used by :meth:`evaluate` and the renderer).
 
@@ -153,7 +159,10 @@ class SimEvaluator:
             controller: The CPG parameters.
             visual: Build visual shapes (for rendering).
             frame_every: Call ``on_frame(hexapod, step)`` every this many control steps (0 = never).
-            on_frame: Callback for frames; receives the :class:`Hexapod` and the control-step index.
+            on_frame: Callback for frames; receives the :class:`Hexapod` and the control-step index
+                (called before that step's command, and once more after the last step).
+            n_steps: Control steps to simulate (``config.n_control_steps`` if None; the renderer stops
+                early).
 
         Returns:
             The :class:`EpisodeTrace`.
@@ -178,8 +187,9 @@ class SimEvaluator:
         for _ in range(cfg.settle_steps):
             step(physicsClientId=cid)
         start_xyz, min_up_z = robot.pose()
+        steps = cfg.n_control_steps if n_steps is None else n_steps
         n_saturated = 0
-        for k in range(cfg.n_control_steps):
+        for k in range(steps):
             if frame_every and k % frame_every == 0 and on_frame is not None:
                 on_frame(robot, k)
             lift, swing, saturated = targets()
@@ -190,13 +200,15 @@ class SimEvaluator:
             cpg.update()
             _, up_z = robot.pose()
             min_up_z = min(min_up_z, up_z)
+        if frame_every and on_frame is not None:
+            on_frame(robot, steps)
         end_xyz, _ = robot.pose()
         return EpisodeTrace(
             dx=float(end_xyz[0] - start_xyz[0]),
             dy=float(end_xyz[1] - start_xyz[1]),
             final_height_m=float(end_xyz[2]),
             min_up_z=float(min_up_z),
-            saturation_fraction=n_saturated / (12.0 * cfg.n_control_steps),
+            saturation_fraction=n_saturated / (12.0 * max(steps, 1)),
         )
 
     def close(self) -> None:

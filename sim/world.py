@@ -96,19 +96,12 @@ class World:
             physicsClientId=cid,
         )
         shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
-        visual = -1
-        if ground_visual:
-            visual = p.createVisualShape(
-                p.GEOM_BOX, halfExtents=[50.0, 50.0, 0.001], rgbaColor=[1, 1, 1, 1],
-                visualFramePosition=[0, 0, -0.001], physicsClientId=cid,
-            )
+        visual = _ground_visual(cid) if ground_visual else -1
         self.ground_id = p.createMultiBody(
             baseMass=0.0, baseCollisionShapeIndex=shape, baseVisualShapeIndex=visual, physicsClientId=cid
         )
         p.changeDynamics(self.ground_id, -1, lateralFriction=cfg.ground_friction, restitution=0.0,
                          physicsClientId=cid)
-        if ground_visual:
-            _apply_checker_texture(self.ground_id, cid)
 
     def close(self) -> None:
         """Disconnect the client (idempotent)."""
@@ -124,15 +117,14 @@ class World:
         self.close()
 
 
-def _apply_checker_texture(body_id: int, cid: int) -> None:
-    """Texture the ground with PyBullet's bundled checker image, so motion reads in pictures."""
+def _ground_visual(cid: int) -> int:
+    """A 200 m checkered floor (PyBullet's bundled ``plane100.obj``: 2 m tiles), or -1 if unavailable."""
     try:
         import pybullet_data
     except ImportError:  # pragma: no cover - pybullet_data ships with pybullet
-        return
-    path = os.path.join(pybullet_data.getDataPath(), "checker_blue.png")
-    if os.path.exists(path):
-        with quiet_output():
-            texture = p.loadTexture(path, physicsClientId=cid)
-        if texture >= 0:
-            p.changeVisualShape(body_id, -1, textureUniqueId=texture, physicsClientId=cid)
+        return -1
+    path = os.path.join(pybullet_data.getDataPath(), "plane100.obj")
+    if not os.path.exists(path):  # pragma: no cover
+        return -1
+    with quiet_output():
+        return p.createVisualShape(p.GEOM_MESH, fileName=path, meshScale=[1.0, 1.0, 1.0], physicsClientId=cid)
