@@ -128,7 +128,8 @@ class EventExport(BaseModel):
     at: datetime
     kind: str = Field(max_length=48)
     wafer_index: int | None
-    slot: int | None
+    #: ``[wafer index, slot]`` of the event's robot.
+    robot_at: tuple[int, int] | None
     actor: str = Field(max_length=200)
     data: dict[str, Any]
 
@@ -275,7 +276,7 @@ def build_export(session: Session, campaign_id: int, now: datetime | None = None
             at=e.at,
             kind=e.kind,
             wafer_index=wafer_index.get(e.wafer_id) if e.wafer_id else None,
-            slot=where[e.robot_id][1] if e.robot_id in where else None,
+            robot_at=where.get(e.robot_id) if e.robot_id else None,
             actor=e.actor,
             data=e.data,
         )
@@ -391,7 +392,7 @@ def _csv_level(doc: CampaignExport, level: str) -> str:
                     "at": e.at.isoformat(),
                     "kind": e.kind,
                     "wafer_index": "" if e.wafer_index is None else e.wafer_index,
-                    "slot": "" if e.slot is None else e.slot,
+                    "robot_at": "" if e.robot_at is None else f"{e.robot_at[0]}/{e.robot_at[1]}",
                     "actor": e.actor,
                     "data": json.dumps(e.data, sort_keys=True),
                 }
@@ -466,8 +467,8 @@ def _check_document(doc: CampaignExport) -> None:
         if (cl.wafer_index, cl.slot) not in slots:
             raise ImportInvalid(f"claim of unknown robot (wafer {cl.wafer_index}, slot {cl.slot})")
     for e in doc.events:
-        if e.slot is not None and (e.wafer_index, e.slot) not in slots:
-            raise ImportInvalid(f"event of unknown robot (wafer {e.wafer_index}, slot {e.slot})")
+        if e.robot_at is not None and tuple(e.robot_at) not in slots:
+            raise ImportInvalid(f"event of unknown robot {list(e.robot_at)}")
         if e.wafer_index is not None and e.wafer_index not in set(indices):
             raise ImportInvalid(f"event of unknown wafer {e.wafer_index}")
 
@@ -543,7 +544,7 @@ def _write_import(session: Session, doc: CampaignExport) -> int:
                 actor=e.actor,
                 data=e.data,
                 wafer_id=wafer_ids.get(e.wafer_index) if e.wafer_index is not None else None,
-                robot_id=robot_ids.get((e.wafer_index, e.slot)) if e.slot is not None else None,
+                robot_id=robot_ids.get(tuple(e.robot_at)) if e.robot_at is not None else None,
             )
         )
     session.flush()

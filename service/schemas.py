@@ -17,7 +17,7 @@ from enum import StrEnum
 from typing import Annotated, Any, Literal
 from uuid import UUID
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 #: Longest accepted name (campaign, worker, parameter, operator, station...).
 NAME_MAX = 200
@@ -30,13 +30,22 @@ METRICS_MAX = 64
 #: Largest page a list route returns.
 PAGE_MAX = 1000
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+def _json_number(value: Any) -> Any:
+    """Refuse strings, booleans and null where a number is expected (pydantic's lax mode coerces them)."""
+    if value is None or isinstance(value, str | bytes | bool):
+        raise ValueError(f"must be a JSON number, got {type(value).__name__}")
+    return value
+
+
+#: A finite float given as a JSON number (not ``"1.0"``, ``true``, ``NaN``, ``Infinity`` or ``1e309``).
+FiniteFloat = Annotated[float, BeforeValidator(_json_number), Field(allow_inf_nan=False)]
 Name = Annotated[str, Field(min_length=1, max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]+$")]
 ShortText = Annotated[str, Field(max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]*$")]
 Notes = Annotated[str, Field(max_length=NOTES_MAX, pattern=r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$")]
 Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=SPACE_MAX)]
-Index = Annotated[int, Field(ge=0, le=2**31 - 1)]
-Epoch = Annotated[int, Field(ge=1, le=2**31 - 1)]
+Index = Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=2**31 - 1)]
+Epoch = Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=2**31 - 1)]
 
 
 class _Request(BaseModel):

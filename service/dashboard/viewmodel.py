@@ -1,0 +1,365 @@
+"""What the dashboard pages show, read with one query per level (campaign, wafers, robots, trials).
+
+``campaign_data`` is the JSON the campaign page polls; it is rebuilt only when :func:`state_tag` (one
+aggregate query over the trial and event logs, which every visible change appends to) moves. Plotted
+series are reduced to what a chart can show: best-so-far curves keep only the points where the best
+changes (a step line through them is exact), and the learning curves keep the newest robots.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import defaultdict
+from collections.abc import Sequence
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service import repository
+from service.dashboard.attachments import cross_public, gait_url
+from service.dashboard.gp_slices import SLICES, SliceCache
+from service.errors import CampaignNotFound
+from service.models import Campaign, ControllerTrial, CrossEvaluation, Event, Robot, RobotGait, Wafer
+from service.schemas import RobotStatus, WaferStatus
+
+#: Bumped when the data's layout changes (part of the ETag, so browsers drop old copies).
+DATA_FORMAT = 1
+#: Learning curves of at most this many robots (the newest) are sent.
+CURVE_ROBOTS_MAX = 240
+#: Robots a manual trial may be entered for (the service refuses the others).
+TESTABLE = (RobotStatus.READY, RobotStatus.DONE, RobotStatus.FAILED, RobotStatus.NEEDS_ATTENTION)
+OPEN_WAFERS = (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
+
+
+def _iso(value: datetime | None) -> str | None:
+    return value.isoformat() if value is not None else None
+
+
+def _f(value: float | None, digits: int = 6) -> float | None:
+    return None if value is None else float(f"{value:.{digits}g}")
+
+
+# ----------------------------------------------------------------------------- the campaign list
+
+
+def campaign_rows(session: Session, *, before: int | None, limit: int) -> list[dict[str, Any]]:
+    """One page of the campaign list, newest first (three queries for the whole page)."""
+    campaigns = repository.list_campaigns(session, before=before, limit=limit)
+    ids = [c.id for c in campaigns]
+    complete: dict[int, int] = {}
+    best: dict[int, float] = {}
+    done: dict[int, int] = {}
+    if ids:
+        complete = dict(
+            session.execute(
+                select(Wafer.campaign_id, func.count())
+                .where(Wafer.campaign_id.in_(ids), Wafer.status == WaferStatus.COMPLETE.value)
+                .group_by(Wafer.campaign_id)
+            ).all()
+        )
+        for cid, top, n in session.execute(
+            select(Robot.campaign_id, func.max(Robot.best_reward), func.count())
+            .where(Robot.campaign_id.in_(ids), Robot.status == RobotStatus.DONE.value)
+            .group_by(Robot.campaign_id)
+        ).all():
+            best[cid], done[cid] = top, n
+    return [
+        {
+            "id": c.id,
+            "name": c.name,
+            "status": c.status,
+            "strategy": c.strategy,
+            "wafers_complete": complete.get(c.id, 0),
+            "wafer_budget": c.wafer_budget,
+            "robots_done": done.get(c.id, 0),
+            "best_reward": best.get(c.id),
+            "created_at": c.created_at,
+        }
+        for c in campaigns
+    ]
+
+
+# ----------------------------------------------------------------------------- the campaign page
+
+
+def state_tag(session: Session, campaign_id: int) -> str:
+    """A short digest that changes whenever anything the campaign page shows changes.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    trials = select(func.count(ControllerTrial.id), func.max(ControllerTrial.id)).where(
+        ControllerTrial.campaign_id == campaign_id
+    )
+    n_trials, last_trial = session.execute(trials).one()
+    row = session.execute(
+        select(
+            select(Campaign.status).where(Campaign.id == campaign_id).scalar_subquery(),
+            select(func.max(Event.id)).where(Event.campaign_id == campaign_id).scalar_subquery(),
+        )
+    ).one()
+    status, last_event = row
+    if status is None:
+        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
+    raw = f"{DATA_FORMAT}:{campaign_id}:{status}:{n_trials}:{last_trial}:{last_event}"
+    return hashlib.sha256(raw.encode()).hexdigest()[:20]
+
+
+def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
+    """The static part of the campaign page (what does not change while it is open).
+
+    Raises:
+        CampaignNotFound.
+    """
+    c = repository.get_campaign(session, campaign_id)
+    return {
+        "id": c.id,
+        "name": c.name,
+        "status": c.status,
+        "strategy": c.strategy,
+        "notes": c.notes,
+        "wafer_capacity": c.wafer_capacity,
+        "wafer_budget": c.wafer_budget,
+        "trials_per_robot": c.trials_per_robot,
+        "auto_fabricate": c.auto_fabricate,
+        "seed": c.seed,
+        "created_at": c.created_at,
+        "morphology_space": list(c.morphology_space),
+        "controller_space": list(c.controller_space),
+    }
+
+
+def _running_best(values: Sequence[tuple[int, float]]) -> list[list[float]]:
+    """The points ``[x, best so far]`` where the best changes, plus the last point."""
+    out: list[list[float]] = []
+    best = None
+    for x, v in values:
+        if best is None or v > best:
+            best = v
+            out.append([x, _f(best)])
+    if values and out and out[-1][0] != values[-1][0]:
+        out.append([values[-1][0], _f(best)])
+    return out
+
+
+def campaign_data(
+    session: Session, campaign_id: int, *, tag: str, slices: SliceCache = SLICES, gp_wait_s: float = 0.0
+) -> dict[str, Any]:
+    """Everything the campaign page draws: wafer cards, Fig. 3 curves, Fig. 4 slices, learning curves,
+    the best robot's gait, Table I, the order sheet and the choices of the staff forms.
+
+    Raises:
+        CampaignNotFound.
+    """
+    c = repository.get_campaign(session, campaign_id)
+    wafers = session.execute(
+        select(
+            Wafer.id,
+            Wafer.index,
+            Wafer.status,
+            Wafer.notes,
+            Wafer.proposed_at,
+            Wafer.ordered_at,
+            Wafer.fabricated_at,
+            Wafer.completed_at,
+            Wafer.cancelled_at,
+        )
+        .where(Wafer.campaign_id == campaign_id)
+        .order_by(Wafer.index)
+    ).all()
+    robots = session.execute(
+        select(
+            Robot.id,
+            Robot.wafer_id,
+            Robot.slot,
+            Robot.morphology,
+            Robot.status,
+            Robot.claimed_by,
+            Robot.n_trials,
+            Robot.best_reward,
+            Robot.best_reward_any,
+            Robot.attempts,
+            Robot.done_at,
+        )
+        .where(Robot.campaign_id == campaign_id)
+        .order_by(Robot.id)
+    ).all()
+    trials = session.execute(
+        select(ControllerTrial.robot_id, ControllerTrial.index, ControllerTrial.reward)
+        .where(ControllerTrial.campaign_id == campaign_id)
+        .order_by(ControllerTrial.id)
+    ).all()
+    gaits = {
+        r.robot_id: r
+        for r in session.execute(
+            select(RobotGait.robot_id, RobotGait.width, RobotGait.height, RobotGait.sha256).where(
+                RobotGait.campaign_id == campaign_id
+            )
+        ).all()
+    }
+    cross = session.get(CrossEvaluation, campaign_id)
+
+    wafer_index = {w.id: w.index for w in wafers}
+    by_wafer: dict[int, list[Any]] = defaultdict(list)
+    for r in robots:
+        by_wafer[r.wafer_id].append(r)
+    params = list(c.morphology_space)
+
+    def robot_json(r: Any) -> dict[str, Any]:
+        return {
+            "id": r.id,
+            "slot": r.slot,
+            "morphology": [_f(v) for v in r.morphology],
+            "status": r.status,
+            "claimed_by": r.claimed_by,
+            "n_trials": r.n_trials,
+            "best_reward": _f(r.best_reward),
+            "best_reward_any": _f(r.best_reward_any),
+            "attempts": r.attempts,
+            "gait_url": f"{gait_url(r.id)}?v={gaits[r.id].sha256[:12]}" if r.id in gaits else None,
+        }
+
+    wafer_cards = [
+        {
+            "id": w.id,
+            "index": w.index,
+            "status": w.status,
+            "notes": w.notes,
+            "proposed_at": _iso(w.proposed_at),
+            "ordered_at": _iso(w.ordered_at),
+            "fabricated_at": _iso(w.fabricated_at),
+            "completed_at": _iso(w.completed_at),
+            "cancelled_at": _iso(w.cancelled_at),
+            "robots": [robot_json(r) for r in sorted(by_wafer[w.id], key=lambda r: r.slot)],
+            "order_sheet_csv": f"/dashboard/wafers/{w.id}/order-sheet.csv",
+            "order_sheet_json": f"/dashboard/wafers/{w.id}/order-sheet.json",
+        }
+        for w in wafers
+    ]
+
+    # Fig. 3: best-so-far against fabrication cycles, morphologies and experiments.
+    done = [r for r in robots if r.status == RobotStatus.DONE.value and r.best_reward is not None]
+    cycles: list[list[float]] = []
+    best = None
+    cycle = 0
+    for w in wafers:
+        if w.status == WaferStatus.CANCELLED.value:
+            continue  # not fabricated, not counted against the budget
+        cycle += 1
+        tuned = [r.best_reward for r in by_wafer[w.id] if r.status == RobotStatus.DONE.value]
+        tuned = [v for v in tuned if v is not None]
+        if tuned:
+            best = max(tuned) if best is None else max(best, *tuned)
+        if best is not None and (tuned or w.status == WaferStatus.COMPLETE.value):
+            cycles.append([cycle, _f(best)])
+    by_done = sorted(done, key=lambda r: (r.done_at is None, r.done_at or datetime.min, r.id))
+    morphologies = _running_best([(k + 1, r.best_reward) for k, r in enumerate(by_done)])
+    experiments = _running_best([(k + 1, t.reward) for k, t in enumerate(trials)])
+
+    # Per-robot controller learning curves (best so far against the trial index).
+    per_robot: dict[int, list[tuple[int, float]]] = defaultdict(list)
+    for t in trials:
+        per_robot[t.robot_id].append((t.index, t.reward))
+    curve_robots = [r for r in robots if per_robot.get(r.id)][-CURVE_ROBOTS_MAX:]
+    curves = [
+        {
+            "robot_id": r.id,
+            "wafer_index": wafer_index.get(r.wafer_id),
+            "slot": r.slot,
+            "status": r.status,
+            "points": _running_best(sorted(per_robot[r.id])),
+        }
+        for r in curve_robots
+    ]
+
+    # Fig. 4: the morphology GP on (morphology, best reward) of the done robots, by id.
+    X = [[float(v) for v in r.morphology] for r in done]
+    y = [float(r.best_reward) for r in done]
+    gp = slices.lookup(campaign_id, params, X, y, wait_s=gp_wait_s)
+
+    best_robot = max(done, key=lambda r: (r.best_reward, -r.id)) if done else None
+    best_json = None
+    if best_robot is not None:
+        best_json = {
+            **robot_json(best_robot),
+            "wafer_index": wafer_index.get(best_robot.wafer_id),
+            "reward": _f(best_robot.best_reward),
+        }
+
+    cross_json = None
+    if cross is not None:
+        pub = cross_public(cross)
+        labels = {r.id: f"w{wafer_index.get(r.wafer_id)}·s{r.slot}" for r in robots}
+        cross_json = {
+            **pub.model_dump(mode="json"),
+            "labels": [labels.get(rid, f"robot {rid}") for rid in pub.robot_ids],
+        }
+
+    latest = wafer_cards[-1] if wafer_cards else None
+    counts = defaultdict(int)
+    for r in robots:
+        counts[r.status] += 1
+    return {
+        "version": tag,
+        "campaign": {
+            "id": c.id,
+            "name": c.name,
+            "status": c.status,
+            "strategy": c.strategy,
+            "wafer_capacity": c.wafer_capacity,
+            "wafer_budget": c.wafer_budget,
+            "wafers_complete": sum(1 for w in wafers if w.status == WaferStatus.COMPLETE.value),
+            "trials_per_robot": c.trials_per_robot,
+            "n_init_controllers": c.n_init_controllers,
+            "morphology_space": params,
+            "controller_space": list(c.controller_space),
+            "robots": len(robots),
+            "robots_done": len(done),
+            "robots_by_status": dict(counts),
+            "trials": len(trials),
+            "best": best_json,
+            "completed_at": _iso(c.completed_at),
+        },
+        "wafers": wafer_cards,
+        "progress": {"cycles": cycles, "morphologies": morphologies, "experiments": experiments},
+        "curves": curves,
+        "gp": gp,
+        "gait": (
+            {"robot_id": best_robot.id, "url": robot_json(best_robot)["gait_url"]}
+            if best_robot is not None
+            else {"robot_id": None, "url": None}
+        ),
+        "cross_evaluation": cross_json,
+        "order_sheet": None
+        if latest is None
+        else {
+            "wafer_id": latest["id"],
+            "wafer_index": latest["index"],
+            "status": latest["status"],
+            "csv_url": latest["order_sheet_csv"],
+            "json_url": latest["order_sheet_json"],
+            "rows": [
+                {"slot": r["slot"], "robot_id": r["id"], "status": r["status"], "morphology": r["morphology"]}
+                for r in latest["robots"]
+            ],
+        },
+        "choices": {
+            "open_wafers": [
+                {"id": w["id"], "index": w["index"], "status": w["status"]}
+                for w in wafer_cards
+                if w["status"] in [s.value for s in OPEN_WAFERS]
+            ],
+            "testable_robots": [
+                {
+                    "id": r.id,
+                    "wafer_index": wafer_index.get(r.wafer_id),
+                    "slot": r.slot,
+                    "status": r.status,
+                }
+                for r in robots
+                if r.status in [s.value for s in TESTABLE]
+            ][-500:],
+        },
+    }

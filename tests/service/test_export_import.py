@@ -1,0 +1,116 @@
+"""Export a whole campaign, import it, export again: identical modulo ids and exported_at."""
+
+from __future__ import annotations
+
+import csv
+import io
+from typing import Any
+
+from service_helpers import Api, run_worker, small_campaign, trial_body
+
+from service.clock import FakeClock
+
+
+def _strip(doc: Any) -> Any:
+    """Drop the fields an import may change (documented in service/exports.py)."""
+    if isinstance(doc, dict):
+        return {k: _strip(v) for k, v in doc.items() if k not in ("id", "exported_at")}
+    if isinstance(doc, list):
+        return [_strip(v) for v in doc]
+    return doc
+
+
+def _finished_campaign(api: Api) -> int:
+    c = api.post("/api/v1/campaigns", small_campaign(auto_fabricate=False, wafer_budget=2)).json()
+    w0 = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"][0]
+    api.post(f"/api/v1/wafers/{w0['id']}/order", {"notes": "PO 7"})
+    api.post(f"/api/v1/wafers/{w0['id']}/fabricated", {"defective_slots": [2]})
+    # one lapsed claim in the history
+    g = api.post("/api/v1/claims", {}, role="worker").json()
+    api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, 0, 0.5, phase="init"), role="worker")
+    assert isinstance(api.clock, FakeClock)
+    api.clock.advance(10)
+    from service import claims
+
+    assert claims.reap_expired(api.ctx) == 1
+    run_worker(api)
+    w1 = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"][1]
+    api.post(f"/api/v1/wafers/{w1['id']}/order")
+    api.post(f"/api/v1/wafers/{w1['id']}/fabricated")
+    run_worker(api)
+    assert api.get(f"/api/v1/campaigns/{c['id']}").json()["status"] == "complete"
+    return c["id"]
+
+
+def test_export_import_round_trip(api: Api) -> None:
+    cid = _finished_campaign(api)
+    r = api.get(f"/api/v1/campaigns/{cid}/export")
+    assert r.status_code == 200
+    original = r.json()
+    assert original["format"] == "fabloop-campaign" and original["version"] == 1
+    assert original["campaign"]["seed"] == 7 and original["code_version"]
+    assert len(original["wafers"]) == 2 and len(original["claims"]) == 6 and original["events"]
+    r = api.post("/api/v1/campaigns/import", original)
+    assert r.status_code == 201, r.text
+    imported = r.json()
+    assert imported["id"] != cid and imported["status"] == "complete"
+    assert imported["best"]["reward"] == api.get(f"/api/v1/campaigns/{cid}").json()["best"]["reward"]
+    again = api.get(f"/api/v1/campaigns/{imported['id']}/export").json()
+    # same database: the trial ids clashed and were remapped; everything else is identical
+    a, b = _strip(original), _strip(again)
+    ids_a = [t["trial_id"] for w in a["wafers"] for r in w["robots"] for t in r["trials"]]
+    ids_b = [t["trial_id"] for w in b["wafers"] for r in w["robots"] for t in r["trials"]]
+    assert len(ids_a) == len(ids_b) and not set(ids_a) & set(ids_b)
+    for doc in (a, b):
+        for w in doc["wafers"]:
+            for robot in w["robots"]:
+                robot.pop("best_trial_id")
+                for t in robot["trials"]:
+                    t.pop("trial_id")
+    assert a == b
+
+
+def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> None:
+    from conftest import add_tokens, make_settings
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from service.migrate import upgrade
+
+    cid = _finished_campaign(api)
+    original = api.get(f"/api/v1/campaigns/{cid}/export").json()
+    url = f"sqlite:///{tmp_path / 'other.db'}"
+    upgrade(url)
+    other = create_app(make_settings(url))
+    with TestClient(other) as client:
+        h = {"Authorization": f"Bearer {add_tokens(other)['staff']}"}
+        new = client.post("/api/v1/campaigns/import", json=original, headers=h).json()
+        again = client.get(f"/api/v1/campaigns/{new['id']}/export", headers=h).json()
+    assert _strip(original) == _strip(again)
+
+
+def test_import_rejects_bad_documents_and_writes_nothing(api: Api) -> None:
+    cid = _finished_campaign(api)
+    doc = api.get(f"/api/v1/campaigns/{cid}/export").json()
+    n = len(api.get("/api/v1/campaigns").json()["items"])
+    bad_version = doc | {"version": 2}
+    assert api.post("/api/v1/campaigns/import", bad_version).status_code == 422
+    dup = doc | {"wafers": [doc["wafers"][0], doc["wafers"][0]]}
+    r = api.post("/api/v1/campaigns/import", dup)
+    assert r.status_code == 422 and r.json()["code"] == "import_invalid"
+    assert api.post("/api/v1/campaigns/import", doc, role="worker").status_code == 403
+    assert len(api.get("/api/v1/campaigns").json()["items"]) == n
+
+
+def test_csv_levels(api: Api) -> None:
+    cid = _finished_campaign(api)
+    for level, rows_expected in (("wafers", 2), ("robots", 6), ("trials", 20), ("claims", 6)):
+        r = api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level={level}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+        rows = list(csv.DictReader(io.StringIO(r.text)))
+        assert len(rows) == rows_expected, level
+    trials = list(
+        csv.DictReader(io.StringIO(api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level=trials").text))
+    )
+    assert {"m_leg_scale_front", "c_cpg_freq", "reward", "phase"} <= set(trials[0])
+    assert api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level=nope").status_code == 422
