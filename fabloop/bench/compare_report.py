@@ -483,12 +483,16 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         )
     if "hpc-bbo-contextual-parallel" in methods and TARGET_METHOD in methods:
         seq, par = summary["final"][TARGET_METHOD], summary["final"]["hpc-bbo-contextual-parallel"]
+        seq_by = dict(zip(summary["seeds"][TARGET_METHOD], seq["per_seed_best"]))
+        par_by = dict(zip(summary["seeds"]["hpc-bbo-contextual-parallel"], par["per_seed_best"]))
         L.append("## Parallel vs sequential contextual tuning\n")
         L.append(
             f"Sequential (the paper's order, robot k sees robots 1..k−1 of its wafer): final median {seq['median_best']:.2f} m; "
             f"parallel (the workers' schedule, siblings' trials every {p['share_every']} rounds): {par['median_best']:.2f} m. "
             "Per seed (sequential / parallel): "
-            + ", ".join(f"{a:.2f} / {b:.2f}" for a, b in zip(seq["per_seed_best"], par["per_seed_best"]))
+            + ", ".join(
+                f"seed {s}: {seq_by[s]:.2f} / {par_by[s]:.2f}" for s in sorted(set(seq_by) & set(par_by))
+            )
             + ". See the tables above for the per-cycle values.\n"
         )
     L.append("## Cost\n")
