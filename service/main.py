@@ -56,6 +56,9 @@ def _error(
 
 # ----------------------------------------------------------------------------- the body guard
 
+#: Media types an /api/ route may take besides JSON (robot gait images); only the size cap applies.
+_BINARY_MEDIA_PREFIXES = ("image/",)
+
 
 class _BadJson(Exception):
     def __init__(self, status: int, code: str, message: str) -> None:
@@ -111,7 +114,8 @@ def check_json_body(body: bytes, *, max_depth: int) -> None:
 
 
 class BodyGuard:
-    """ASGI middleware: body cap (413), JSON content type (415) and strict JSON (400/422).
+    """ASGI middleware: body cap (413) on every request; under ``/api/`` also a JSON content type (415)
+    and strict JSON (400/422).
 
     Args:
         app: The wrapped ASGI app.
@@ -156,8 +160,10 @@ class BodyGuard:
             chunks.append(chunk)
             more = message.get("more_body", False)
         body = b"".join(chunks)
-        if body:
-            ctype = headers.get(b"content-type", b"").decode("latin-1").split(";")[0].strip().lower()
+        path = scope.get("path", "")
+        ctype = headers.get(b"content-type", b"").decode("latin-1").split(";")[0].strip().lower()
+        # JSON rules hold for the API; the dashboard's HTML forms and image uploads get the size cap only.
+        if body and path.startswith("/api/") and not ctype.startswith(_BINARY_MEDIA_PREFIXES):
             if not (
                 ctype == "application/json" or (ctype.startswith("application/") and ctype.endswith("+json"))
             ):
