@@ -105,6 +105,23 @@ class Cluster(Deployment):
 
     # -- the database, read directly --------------------------------------------------------------------
 
+    def sql(self, query: str, **params: Any) -> list[dict[str, Any]]:
+        """A read-only query; survives a database restart (pre-ping, and retries for up to 20 s)."""
+        from sqlalchemy import create_engine, text
+        from sqlalchemy.exc import OperationalError
+
+        if self._engine is None:
+            self._engine = create_engine(self.db_url, pool_pre_ping=True)
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                with self._engine.connect() as conn:
+                    return [dict(r._mapping) for r in conn.execute(text(query), params)]
+            except OperationalError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
     def events(self, kind: str, campaign_id: int | None = None) -> list[dict[str, Any]]:
         """Audit-log rows of one kind, with ``data`` parsed."""
         where = "" if campaign_id is None else " AND campaign_id = :c"
