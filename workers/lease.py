@@ -37,6 +37,8 @@ class Lease:
         self.heartbeat_s = max(0.05, float(heartbeat_s))
         self.cancel = cancel
         self.lost = threading.Event()
+        #: Set just before ``complete``/``release``: a heartbeat crossing them may get 409 and that is fine.
+        self.closing = threading.Event()
         self.lost_reason = ""
         self._lock = threading.Lock()
         #: ``time.monotonic()`` when the last successful renewal was *sent* (a safe lower bound).
@@ -105,8 +107,10 @@ class Heartbeater(threading.Thread):
         except ServerUnavailable:
             raise
         except ClientError as exc:
-            # 409 stale epoch / expired, or 401/403/404: either way this claim can write no more.
-            self.lease.lose(f"heartbeat: {exc}")
+            # 409 stale epoch / expired, or 401/403/404: either way this claim can write no more. While the
+            # claim is being closed, a 409 only means the close won the race: the close call itself reports.
+            if not self.lease.closing.is_set():
+                self.lease.lose(f"heartbeat: {exc}")
             raise LeaseLost(str(exc), status=exc.status, code=exc.code) from exc
         self.lease.renewed(sent)
 

@@ -230,6 +230,7 @@ class RobotRun:
         Retried for at most ``shutdown_grace_s`` (2 s when aborting); after that the reaper frees the robot
         once its lease lapses.
         """
+        self.lease.closing.set()
         deadline_s = min(2.0, self.settings.shutdown_grace_s) if self.stop.abort.is_set() else self.settings.shutdown_grace_s
         try:
             call_with_retry(
@@ -272,6 +273,7 @@ class RobotRun:
                 if since_sync >= self.settings.sync_every and tuner.remaining > 0:
                     self._sync_shared(tuner)
                     since_sync = 0
+            self.lease.closing.set()
             self._retry(lambda: self.client.complete(self.claim.claim_id, self.claim.epoch, timeout_s=self.timeout_s),
                         "complete")
             emit(logging.INFO, "completed", **self._fields(), trials=tuner.n_done, best_reward=tuner.best_reward)
@@ -334,7 +336,7 @@ class RobotRun:
             phase=phase, provenance=outcome.provenance, metrics=outcome.metrics, wall_s=round(outcome.wall_s, 6),
         )
         fields = {**self._fields(), "trial_id": str(report.trial_id), "index": index}
-        emit(logging.DEBUG, "trial_posting", **fields, reward=outcome.reward)
+        emit(logging.INFO, "trial_posting", **fields, reward=outcome.reward)
         try:
             stored = self._retry(lambda: self.client.post_trial(claim.claim_id, report, timeout_s=self.timeout_s),
                                  "post_trial")
