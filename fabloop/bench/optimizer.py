@@ -131,15 +131,16 @@ def _suggest_timing(n: int, rng: Any, n_asks: int) -> dict[str, Any]:
     Uc, Um, y = synthetic_campaign(n, rng)
     m_new = rng.random(3)
     search = _new_search(m_new, rng, Uc, Um, y)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     search.refit()
-    refit_s = time.perf_counter() - t0
-    ask_s, periodic = [], []
+    refit_s, refit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    ask_s, periodic, cpu_s = [], [], []
     for _ in range(n_asks):
         due = search.refit_due
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         x = search.ask()
         dt = time.perf_counter() - t0
+        cpu_s.append(time.process_time() - c0)
         (periodic if due else ask_s).append(dt)
         search.tell(x, float(campaign_reward(C.to_unit(x)[None, :], m_new[None, :])[0]))
     all_s = sorted(ask_s + periodic)
@@ -152,6 +153,10 @@ def _suggest_timing(n: int, rng: Any, n_asks: int) -> dict[str, Any]:
         "suggest_between_refits_p50_s": round(statistics.median(ask_s), 4) if ask_s else None,
         "ask_with_periodic_refit_s": round(statistics.mean(periodic), 4) if periodic else None,
         "refit_s": round(refit_s, 3),
+        # CPU time of this process (BLAS pinned to one thread): what the wall time would be on an idle
+        # core, so the figures stay comparable on a shared machine.
+        "suggest_p50_cpu_s": round(statistics.median(cpu_s), 4),
+        "refit_cpu_s": round(refit_cpu_s, 3),
         "n_asks": n_asks,
         "n_model_points": info["n_model_points"],
         "n_fit_points": info["n_fit_points"],
@@ -167,7 +172,8 @@ def _wafer_timing(rng: Any, n_points: int = 100) -> float:
     y = best_reward(U) + 0.02 * rng.standard_normal(n_points)
     t0 = time.perf_counter()
     wafer = propose_wafer(space=M, X_done=M.from_unit(U), y_done=y, K=5, rng=rng, X_pending=None)
-    assert wafer.shape == (5, 3)
+    if wafer.shape != (5, 3):
+        raise RuntimeError(f"propose_wafer returned shape {wafer.shape}")
     return time.perf_counter() - t0
 
 
@@ -297,15 +303,28 @@ def run(*, quick: bool = False, seed: int = 0, progress: bool = True) -> dict[st
         if bar:
             bar.advance(task)
     worst = max(rows, key=lambda r: r["n"])
+    result["load_average_1min"] = _load_average()
     result["targets"] = {
         "suggest_p50_s": TARGET_SUGGEST_P50_S,
         "refit_s": TARGET_REFIT_S,
         "suggest_p50_met": all(r["suggest_p50_s"] <= TARGET_SUGGEST_P50_S for r in rows),
         "refit_met": all(r["refit_s"] <= TARGET_REFIT_S for r in rows),
+        "suggest_p50_cpu_met": all(r["suggest_p50_cpu_s"] <= TARGET_SUGGEST_P50_S for r in rows),
+        "refit_cpu_met": all(r["refit_cpu_s"] <= TARGET_REFIT_S for r in rows),
         "largest_n": worst["n"],
     }
     result["settings"] = ControllerSearchSettings().to_dict()
     return result
+
+
+def _load_average() -> float | None:
+    """1-minute load average (the machine is shared: context for the wall times), if known."""
+    import os
+
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
 
 
 class _NoProgress:
@@ -333,7 +352,17 @@ def _print_table(result: dict[str, Any]) -> None:
 
     console = Console()
     table = Table(title="ControllerSearch (contextual, 11 dims)")
-    for col in ("n trials", "ask p50 s", "ask p90 s", "ask max s", "refit s", "model pts", "fit pts"):
+    for col in (
+        "n trials",
+        "ask p50 s",
+        "ask p90 s",
+        "ask max s",
+        "refit s",
+        "ask p50 cpu s",
+        "refit cpu s",
+        "model pts",
+        "fit pts",
+    ):
         table.add_column(col, justify="right")
     for r in result["controller_suggest"]:
         table.add_row(
@@ -342,6 +371,8 @@ def _print_table(result: dict[str, Any]) -> None:
             f"{r['suggest_p90_s']:.3f}",
             f"{r['suggest_max_s']:.3f}",
             f"{r['refit_s']:.2f}",
+            f"{r['suggest_p50_cpu_s']:.3f}",
+            f"{r['refit_cpu_s']:.2f}",
             str(r["n_model_points"]),
             str(r["n_fit_points"]),
         )
@@ -355,5 +386,7 @@ def _print_table(result: dict[str, Any]) -> None:
     t = result["targets"]
     console.print(
         f"targets: ask p50 <= {t['suggest_p50_s']} s: {'met' if t['suggest_p50_met'] else 'MISSED'}; "
-        f"refit <= {t['refit_s']} s: {'met' if t['refit_met'] else 'MISSED'}"
+        f"refit <= {t['refit_s']} s: {'met' if t['refit_met'] else 'MISSED'} "
+        f"(CPU time: {'met' if t['suggest_p50_cpu_met'] else 'MISSED'}, "
+        f"{'met' if t['refit_cpu_met'] else 'MISSED'}; load average {result['load_average_1min']})"
     )
