@@ -63,7 +63,7 @@ services:
   # Inside the compose network `api` resolves to every replica; from the host they are on 8000-8001.
   api:
     <<: *fabloop-image
-    command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
+    command: ["serve", "--host", "0.0.0.0", "--port", "8000", "--no-migrate"]
     environment: *server-env
     restart: unless-stopped
     ports:

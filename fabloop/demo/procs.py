@@ -66,6 +66,7 @@ class Child:
         self.env = {**os.environ, **THREAD_ENV, **(env or {})}
         self.stop_timeout_s = stop_timeout_s
         self.popen: subprocess.Popen[bytes] | None = None
+        self._reaped = False
 
     def start(self) -> Child:
         """Start the process."""
@@ -98,13 +99,15 @@ class Child:
 
     def terminate(self) -> None:
         """Send SIGTERM to the process group (no wait)."""
-        if self.alive():
+        if self.alive() and not self._reaped:
             self._signal_group(signal.SIGTERM)
 
     def stop(self, timeout_s: float | None = None) -> int | None:
         """SIGTERM the group, wait up to ``timeout_s``, then SIGKILL it; always reaps the process."""
         if self.popen is None:
             return None
+        if self._reaped:  # never signal a process group id that may have been reused since
+            return self.popen.poll()
         if self.popen.poll() is None:
             self._signal_group(signal.SIGTERM)
             try:
@@ -115,6 +118,7 @@ class Child:
         self._signal_group(signal.SIGKILL)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.popen.wait(timeout=5)
+        self._reaped = self.popen.poll() is not None
         return self.popen.poll()
 
     def log_tail(self, n_chars: int = 2000) -> str:

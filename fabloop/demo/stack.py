@@ -48,7 +48,9 @@ def serve_command_available() -> bool:
 def server_argv(host: str, port: int) -> list[str]:
     """``fabloop serve`` on ``host:port``, or uvicorn on the app factory if ``serve`` is absent."""
     if serve_command_available():
-        return [fabloop_executable(), "serve", "--host", host, "--port", str(port)]
+        # The stack migrated already (it needs the schema to create tokens).
+        return [fabloop_executable(), "serve", "--host", host, "--port", str(port), "--no-migrate",
+                "--log-level", "warning"]
     return [sys.executable, "-m", "uvicorn", "--factory", "service.main:create_app", "--host", host,
             "--port", str(port), "--log-level", "warning", "--no-access-log"]
 

@@ -77,7 +77,7 @@ def test_migration_runs_once_before_the_replicas() -> None:
     assert migrate["depends_on"]["db"]["condition"] == "service_healthy"
     assert api["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
     assert api["depends_on"]["db"]["condition"] == "service_healthy"
-    assert "db" not in " ".join(api["command"]), "replicas must not migrate on start"
+    assert "--no-migrate" in api["command"], "replicas must not migrate on start (`migrate` did, once)"
 
 
 def test_two_api_replicas_on_one_database_and_scalable_workers() -> None:
