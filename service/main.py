@@ -26,6 +26,7 @@ from service.campaigns import code_version
 from service.clock import Clock, SystemClock
 from service.config import Settings, get_settings
 from service.context import ServiceContext
+from service.dashboard.routes import router as dashboard_router
 from service.db import Database
 from service.errors import FabloopError
 from service.reaper import Reaper
@@ -294,5 +295,6 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     _install_handlers(app)
     for module in (health, campaigns, wafers, robots, claims, tokens):
         app.include_router(module.router)
+    app.include_router(dashboard_router)  # /dashboard pages + /api/v1 gait and cross-evaluation routes
     app.add_middleware(BodyGuard, max_bytes=settings.body_max_bytes, max_depth=settings.json_max_depth)
     return app

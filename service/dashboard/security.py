@@ -27,7 +27,7 @@ HEADERS = {
 }
 
 #: CSP of served images (nothing inside them may load or run).
-IMAGE_CSP = "default-src 'none'; style-src 'unsafe-inline'; sandbox"
+IMAGE_CSP = "default-src 'none'; sandbox"
 
 
 def secure(headers: MutableMapping[str, str]) -> None:

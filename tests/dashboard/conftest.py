@@ -1,0 +1,234 @@
+"""Dashboard test fixtures: a migrated SQLite file per test, the app under a TestClient, a live uvicorn
+server in a subprocess, and headless Chromium driven by Playwright.
+
+Chromium is Debian's ``chromium`` (``/usr/bin/chromium``), installed by ``scripts/ensure_chromium.sh``
+when missing and possible (root with apt). Where it cannot be had the browser tests skip with the
+reason, except under ``CI=true`` with apt available, where they fail.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from service import auth
+from service.clock import FakeClock
+from service.config import Settings
+from service.dashboard.gp_slices import SLICES
+from service.db import Database
+from service.main import create_app
+from service.migrate import upgrade
+from service.schemas import Role
+
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+ROLES = (("admin", Role.ADMIN), ("staff", Role.STAFF), ("worker", Role.WORKER))
+
+
+@pytest.fixture(scope="session")
+def dashboard_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated SQLite file, copied for each test."""
+    path = tmp_path_factory.mktemp("dashboard-template") / "template.db"
+    upgrade(f"sqlite:///{path}")
+    return path
+
+
+@pytest.fixture
+def dash_db_url(dashboard_template: Path, tmp_path: Path) -> str:
+    """A freshly migrated SQLite database."""
+    path = tmp_path / "fabloop.db"
+    shutil.copy(dashboard_template, path)
+    return f"sqlite:///{path}"
+
+
+def create_tokens(db: Database, clock: Any) -> dict[str, str]:
+    """One token per role, written straight into the database."""
+    return {
+        key: db.write(lambda s, r=role, k=key: auth.create_token(s, role=r, name=k, now=clock.now())[1])
+        for key, role in ROLES
+    }
+
+
+@dataclass
+class Dash:
+    """The app under a TestClient, with one token per role."""
+
+    client: TestClient
+    app: Any
+    clock: FakeClock
+    tokens: dict[str, str]
+
+    def h(self, role: str = "staff") -> dict[str, str]:
+        """Bearer headers of a role's token."""
+        return {"Authorization": f"Bearer {self.tokens[role]}"}
+
+
+@pytest.fixture
+def dash(dash_db_url: str) -> Iterator[Dash]:
+    """The app on a fresh database and a fake clock (no reaper thread)."""
+    SLICES.clear()
+    clock = FakeClock()
+    app = create_app(Settings(database_url=dash_db_url, reaper_enabled=False), clock=clock)
+    tokens = create_tokens(app.state.ctx.db, clock)
+    with TestClient(app, base_url="http://127.0.0.1") as client:
+        yield Dash(client=client, app=app, clock=clock, tokens=tokens)
+    SLICES.clear()
+
+
+# ----------------------------------------------------------------------------- a live server
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class LiveServer:
+    """A uvicorn subprocess serving the app on 127.0.0.1."""
+
+    url: str
+    tokens: dict[str, str]
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def client(self) -> httpx.Client:
+        """An HTTP client on the server (bounded timeouts)."""
+        return httpx.Client(base_url=self.url, timeout=20.0)
+
+
+@pytest.fixture
+def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
+    """``uvicorn service.main:create_app --factory`` on a free port, stopped (and waited for) afterwards."""
+    db = Database(Settings(database_url=dash_db_url, reaper_enabled=False))
+    from service.clock import SystemClock
+
+    tokens = create_tokens(db, SystemClock())
+    db.dispose()
+    port = _free_port()
+    env = {
+        **os.environ,
+        "FABLOOP_DATABASE_URL": dash_db_url,
+        "FABLOOP_REAPER_INTERVAL_S": "1.0",
+        "OPENBLAS_NUM_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
+    log_path = tmp_path / "uvicorn.log"
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "service.main:create_app",
+                "--factory",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--log-level",
+                "warning",
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"uvicorn exited early:\n{log_path.read_text()[-3000:]}")
+            try:
+                if httpx.get(f"{url}/health", timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"uvicorn did not answer in 30 s:\n{log_path.read_text()[-3000:]}")
+            time.sleep(0.1)
+        yield LiveServer(url=url, tokens=tokens, process=process, log_path=log_path)
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=5)
+
+
+# ----------------------------------------------------------------------------- the browser
+
+
+def _ci_must_run() -> bool:
+    return os.environ.get("CI", "").lower() == "true" and shutil.which("apt-get") is not None
+
+
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """The path of a usable headless Chromium (installing it when possible), or skip/fail."""
+    script = ROOT / "scripts" / "ensure_chromium.sh"
+    try:
+        done = subprocess.run([str(script)], capture_output=True, text=True, timeout=900)
+        reason = done.stderr.strip()[-500:] or f"exit status {done.returncode}"
+        ok = done.returncode == 0
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        ok, reason = False, str(exc)
+    if not ok:
+        message = f"headless Chromium unavailable ({reason}); install it with scripts/ensure_chromium.sh"
+        if _ci_must_run():
+            pytest.fail(message)
+        pytest.skip(message)
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - a dev dependency
+        if _ci_must_run():
+            pytest.fail(f"playwright is not installed: {exc}")
+        pytest.skip(f"playwright is not installed: {exc}")
+    return CHROMIUM
+
+
+@pytest.fixture
+def browser(chromium: str) -> Iterator[Any]:
+    """A headless Chromium (Playwright, Debian's binary); closed afterwards."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        instance = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS, timeout=60_000)
+        try:
+            yield instance
+        finally:
+            instance.close()
+
+
+@pytest.fixture
+def artifacts_dir() -> Path:
+    """``artifacts/dashboard`` at the repository root (gitignored)."""
+    path = ROOT / "artifacts" / "dashboard"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
