@@ -96,6 +96,9 @@ def report(
         Path | None, typer.Option(help="Report directory (default docs/results/<run name>).")
     ] = None,
     cross_eval: Annotated[bool, typer.Option(help="Table I: simulate the 16 cross-evaluations.")] = True,
+    include_partial: Annotated[
+        bool, typer.Option(help="Use the complete cycles of unfinished runs (counted in the tables).")
+    ] = True,
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON object (the headline numbers).")
     ] = False,
@@ -104,9 +107,15 @@ def report(
     from fabloop.bench.compare_report import write_report
 
     out_dir = out if out is not None else Path("docs/results") / run.name
-    command = f"fabloop bench report --run {run} --out {out_dir}" + ("" if cross_eval else " --no-cross-eval")
+    command = (
+        f"fabloop bench report --run {run} --out {out_dir}"
+        + ("" if cross_eval else " --no-cross-eval")
+        + ("" if include_partial else " --no-include-partial")
+    )
     try:
-        summary = write_report(run, out_dir, cross_eval=cross_eval, command=command)
+        summary = write_report(
+            run, out_dir, cross_eval=cross_eval, include_partial=include_partial, command=command
+        )
     except (FileNotFoundError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc

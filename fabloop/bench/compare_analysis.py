@@ -64,6 +64,7 @@ class RunCurves:
         robots: The run's robots in fabrication order.
         wall_s: Simulator time summed over the run's evaluations, s.
         ask_s: Optimiser time summed over the run's evaluations, s.
+        complete: False for the complete-cycle prefix of an unfinished run.
     """
 
     method: str
@@ -74,6 +75,7 @@ class RunCurves:
     robots: list[Robot] = field(default_factory=list)
     wall_s: float = 0.0
     ask_s: float = 0.0
+    complete: bool = True
 
 
 def run_curves(rows: Sequence[dict[str, Any]]) -> RunCurves:
@@ -240,12 +242,18 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
         ctt: dict[str, Any] = {}
         for m in methods:
             curve = bands[m]["cycle"]["median"]
-            per_seed = [first_reaching(c.by_cycle, target) for c in groups[m]]
+            # not reached in an unfinished run's prefix: unknown (NaN), not "never"
+            per_seed = [
+                v if (math.isfinite(v) or c.complete) else math.nan
+                for c in groups[m]
+                for v in [first_reaching(c.by_cycle, target)]
+            ]
             ctt[m] = {
                 "median_curve": first_reaching(curve, target),
                 "per_seed": per_seed,
                 "per_seed_median": float(np.median(per_seed)),
                 "n_reached": int(sum(math.isfinite(v) for v in per_seed)),
+                "n_unknown": int(sum(math.isnan(v) for v in per_seed)),
                 "budget_cycles": len(curve),
             }
         ref = ctt.get(REFERENCE_METHOD)

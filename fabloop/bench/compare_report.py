@@ -31,7 +31,7 @@ from fabloop.bench.compare_analysis import (
     jsonable,
     summarise,
 )
-from fabloop.bench.compare_presets import METHODS, Preset
+from fabloop.bench.compare_presets import HPC_METHODS, METHODS, Preset
 from fabloop.bench.compare_run import MANIFEST, ROWS_DIR, read_rows, sim_config_for
 
 #: Gzipped rows are copied next to the report only below this size (bytes).
@@ -62,11 +62,17 @@ _COLORS = {
 }
 
 
-def load_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]], list[str]]:
-    """The manifest, the rows of the finished runs, and the stems of unfinished ones.
+def load_run(
+    run_dir: Path, *, include_partial: bool = True
+) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, int]]:
+    """The manifest, the rows, and the unfinished runs included (stem -> complete cycles kept).
+
+    An unfinished run contributes its *complete* fabrication cycles (HPC-BBO: the wafers whose robots
+    were all tuned; a baseline: every evaluation): best-so-far up to cycle ``c`` only depends on cycles
+    ``1..c``, so these prefixes are exact. The report counts the runs behind every cycle.
 
     Raises:
-        FileNotFoundError: no manifest or no finished run.
+        FileNotFoundError: no manifest or no rows.
     """
     mpath = run_dir / MANIFEST
     if not mpath.exists():
@@ -74,17 +80,42 @@ def load_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]], list[
             f"{run_dir} has no {MANIFEST}; run `fabloop bench compare --out {run_dir}` first"
         )
     manifest = json.loads(mpath.read_text())
+    preset = Preset.from_dict(manifest["preset"])
     rows: list[dict[str, Any]] = []
     for f in sorted((run_dir / ROWS_DIR).glob("*.jsonl")):
         rows.extend(read_rows(f))
-    partial = sorted(f.name.removesuffix(".jsonl.part") for f in (run_dir / ROWS_DIR).glob("*.jsonl.part"))
+    partial: dict[str, int] = {}
+    for f in sorted((run_dir / ROWS_DIR).glob("*.jsonl.part")):
+        stem = f.name.removesuffix(".jsonl.part")
+        if not include_partial:
+            partial[stem] = 0
+            continue
+        prefix = complete_cycles(read_rows(f), preset)
+        partial[stem] = max((r["cycle"] for r in prefix), default=0)
+        rows.extend(prefix)
     if not rows:
-        raise FileNotFoundError(f"{run_dir} has no finished run yet")
+        raise FileNotFoundError(f"{run_dir} has no evaluations yet")
     return manifest, rows, partial
 
 
+def complete_cycles(rows: list[dict[str, Any]], preset: Preset) -> list[dict[str, Any]]:
+    """The rows of an unfinished run's complete cycles (HPC-BBO: drop the wafer still being tuned)."""
+    if not rows or rows[0]["method"] not in HPC_METHODS:
+        return rows
+    last = max(r["cycle"] for r in rows)
+    robots_last = {r["morphology_index"] for r in rows if r["cycle"] == last}
+    done = [
+        k
+        for k in robots_last
+        if sum(r["scored"] for r in rows if r["morphology_index"] == k) >= preset.n_ctrl_iters
+    ]
+    if len(done) == preset.wafer_size:
+        return rows
+    return [r for r in rows if r["cycle"] < last]
+
+
 def write_report(
-    run_dir: Path, out_dir: Path, *, cross_eval: bool = True, command: str = ""
+    run_dir: Path, out_dir: Path, *, cross_eval: bool = True, include_partial: bool = True, command: str = ""
 ) -> dict[str, Any]:
     """Analyse a comparison run and write the figures, ``summary.json`` and ``README.md``.
 
@@ -92,6 +123,7 @@ def write_report(
         run_dir: Run directory of ``fabloop bench compare``.
         out_dir: Report directory (created).
         cross_eval: Simulate Table I's 16 (morphology, controller) combinations.
+        include_partial: Use the complete cycles of unfinished runs (see :func:`load_run`).
         command: The report command line, quoted in the README.
 
     Returns:
@@ -100,9 +132,13 @@ def write_report(
     import matplotlib
 
     matplotlib.use("Agg")
-    manifest, rows, partial = load_run(run_dir)
+    manifest, rows, partial = load_run(run_dir, include_partial=include_partial)
     preset = Preset.from_dict(manifest["preset"])
     groups = group_runs(rows)
+    for m, runs in groups.items():
+        expected = preset.n_wafers if m in HPC_METHODS else preset.baseline_evals
+        for c in runs:
+            c.complete = len(c.by_cycle) == expected
     summary = summarise(groups, METHODS)
     out_dir.mkdir(parents=True, exist_ok=True)
     plot_learning_curves(summary, out_dir / "fig3_learning_curves.png")
@@ -373,7 +409,11 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         f"source sha256 {manifest.get('source_sha256')}.\n"
     )
     if summary.get("partial_runs"):
-        L.append(f"**Unfinished runs not included:** {', '.join(summary['partial_runs'])}.\n")
+        L.append(
+            "**Unfinished runs** (stopped at the session's deadline), included with their complete cycles only: "
+            + ", ".join(f"{k} ({v} cycles)" for k, v in summary["partial_runs"].items())
+            + ". The tables give the number of runs behind each value.\n"
+        )
     L.append(
         "Accounting (§7): one HPC-BBO fabrication cycle is one wafer of "
         f"{p['wafer_size']} morphologies; one baseline evaluation is one cycle, one morphology and one experiment. "
@@ -409,7 +449,8 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         L.append(
             f"Target τ = **{ctt['target']:.2f} m**, the contextual HPC-BBO median best-so-far at cycle "
             f'{ctt["target_cycle"]}. "Median curve" is the first cycle at which the method\'s median curve reaches τ '
-            '(how the paper reads its 4 vs 21 months off Fig. 3); "per seed" lists each seed\'s first cycle. The ratio '
+            '(how the paper reads its 4 vs 21 months off Fig. 3); "per seed" lists each seed\'s first cycle ("never": '
+            'not within the budget; "?": an unfinished run that has not reached it yet). The ratio '
             "is standard BO's cycles over the method's (paper: 21 / 4 = 5.25, \"a fifth of the time\").\n"
         )
         L.append("| method | median curve | per seed | seeds reaching τ | standard BO ÷ method |")
@@ -417,7 +458,9 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         for m in methods:
             e = ctt["methods"][m]
             mc = f"> {e['budget_cycles']}" if math.isinf(e["median_curve"]) else f"{e['median_curve']:.0f}"
-            ps = ", ".join("—" if math.isinf(v) else f"{v:.0f}" for v in e["per_seed"])
+            ps = ", ".join(
+                "never" if math.isinf(v) else "?" if math.isnan(v) else f"{v:.0f}" for v in e["per_seed"]
+            )
             ratio = (e.get("ratio_vs_standard_bo") or {}).get("text", "—") if m != REFERENCE_METHOD else "1"
             L.append(f"| {_LABELS[m]} | {mc} | {ps} | {e['n_reached']}/{len(e['per_seed'])} | {ratio} |")
         L.append("")

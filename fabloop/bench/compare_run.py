@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fabloop.bench.compare_presets import METHODS, Preset
+from fabloop.bench.compare_presets import BASELINE_METHODS, METHODS, Preset
 
 MANIFEST = "manifest.json"
 ROWS_DIR = "rows"
@@ -339,15 +339,16 @@ def _report(event: tuple[Any, ...]) -> None:
 
 # -- the parent process --------------------------------------------------------------------------------------
 #: The workers' parallel schedule is an addition to the paper's five methods; in the task order it trails
-#: them by this many seeds, so a run cut short keeps whole seeds of the paper's methods first.
-PARALLEL_SEED_LAG = 2
+#: the other HPC-BBO runs by this many seeds.
+PARALLEL_SEED_LAG = 1
 
 
 def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Sequence[int]) -> list[TaskSpec]:
-    """All unfinished (method, seed) tasks, seed-major (a run cut short keeps whole seeds).
+    """All unfinished (method, seed) tasks, in the order that keeps a run cut short most useful.
 
-    ``hpc-bbo-contextual-parallel`` of seed ``s`` is queued with the paper's methods of seed
-    ``s + PARALLEL_SEED_LAG``.
+    The joint-space baselines cost one episode per cycle, so all their seeds go first; then the HPC-BBO
+    methods seed-major (a cut-off run keeps whole seeds), ``hpc-bbo-contextual-parallel`` of seed ``s``
+    queued with the other HPC-BBO runs of seed ``s + PARALLEL_SEED_LAG``.
     """
     tasks = []
     for seed in seeds:
@@ -357,9 +358,11 @@ def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Seq
                 if not spec.final_path.exists():
                     tasks.append(spec)
 
-    def priority(t: TaskSpec) -> tuple[int, int]:
+    def priority(t: TaskSpec) -> tuple[int, int, int]:
+        if t.method in BASELINE_METHODS:
+            return (0, t.seed, METHODS.index(t.method))
         lag = PARALLEL_SEED_LAG if t.method == "hpc-bbo-contextual-parallel" else 0
-        return (t.seed + lag, METHODS.index(t.method))
+        return (1, t.seed + lag, METHODS.index(t.method))
 
     return sorted(tasks, key=priority)
 
