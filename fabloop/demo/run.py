@@ -257,7 +257,7 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
             "notes": list(config.notes),
         },
     )
-    _print_result(summary, stack, wall_s)
+    _print_result(summary, stack, wall_s, keep_serving=config.keep_serving)
     if config.report_dir is not None:
         import shutil
 
@@ -276,7 +276,7 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
     return 0 if ok else 1
 
 
-def _print_result(summary: dict[str, Any], stack: LocalStack, wall_s: float) -> None:
+def _print_result(summary: dict[str, Any], stack: LocalStack, wall_s: float, *, keep_serving: bool) -> None:
     best = summary.get("best_robot") or {}
     dash = stack.dashboard_url()
     lines = [
@@ -288,7 +288,9 @@ def _print_result(summary: dict[str, Any], stack: LocalStack, wall_s: float) -> 
         "  controller: " + ", ".join(f"{k}={v:.3f}" for k, v in (best.get("controller") or {}).items()),
         "Best reward per wafer: " + ", ".join(
             f"{w['cycle']}: {w['best_reward']:.3f}" for w in summary["per_wafer"] if w["best_reward"] is not None),
-        f"Dashboard: {dash}" if dash else f"Dashboard: not served by this build; API docs at {stack.url}/docs",
+        (f"Dashboard: {dash} (sign in with the staff token in {stack.run_dir / 'tokens.json'}; "
+         + ("up until Ctrl-C)" if keep_serving else "up while the demo runs: add --keep-serving to browse it)"))
+        if dash else f"Dashboard: not served by this build; API docs at {stack.url}/docs",
         f"Plots: {summary['files']['plot']}",
         f"Export: {summary['files']['export']} (CSV: {summary['files']['robots_csv']}, {summary['files']['trials_csv']})",
         f"Database: {stack.db_url}  ·  logs: {stack.run_dir / 'logs'}",

@@ -207,3 +207,38 @@ def test_dockerfile_builds_every_package_and_runs_fabloop() -> None:
     assert re.search(r"^COPY pyproject\.toml README\.md", text, re.M), "pyproject's readme must be copied"
     assert 'ENTRYPOINT ["fabloop"]' in text
     assert re.search(r"^USER (?!root)\S+", text, re.M), "the image must not run as root"
+
+
+def _runbook_fabloop_commands() -> list[list[str]]:
+    """Every ``fabloop …`` command line in the runbook's shell blocks (continuations joined)."""
+    text = RUNBOOK.read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", text, re.S)
+    out = []
+    for block in blocks:
+        for line in block.replace("\\\n", " ").splitlines():
+            lex = shlex.shlex(line, posix=True, punctuation_chars=True)
+            lex.whitespace_split = True
+            tokens = list(lex)  # comments dropped, quotes honoured, operators split off
+            parts: list[list[str]] = [[]]
+            for token in tokens:
+                if token in ("&&", "||", ";", "|", "&", ">", ">>", "<"):
+                    parts.append([])
+                else:
+                    parts[-1].append(token)
+            for words in parts:
+                while words and re.match(r"^[A-Z_]+=", words[0]):
+                    words.pop(0)  # VAR=value prefixes
+                if words and words[0] == "fabloop":
+                    out.append(words[1:])
+    return out
+
+
+def test_runbook_commands_exist_with_their_options() -> None:
+    commands = _runbook_fabloop_commands()
+    assert len(commands) >= 10
+    for args in commands:
+        path, options = command_path(args)
+        code, text = fabloop_help(*path)
+        assert code == 0, f"runbook: `fabloop {' '.join(path)} --help` exited {code}:\n{text[-1500:]}"
+        for option in options:
+            assert option in text, f"runbook: `fabloop {' '.join(path)}` has no option {option}"
