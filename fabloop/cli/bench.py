@@ -2,7 +2,7 @@
 
 import typer
 
-from fabloop.bench import compare, optimizer, service, sim
+from fabloop.bench import compare, dashboard, optimizer, service, sim
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -10,3 +10,4 @@ optimizer.register(app)  # bench optimizer
 sim.register(app)  # bench sim
 service.register(app)  # bench service
 compare.register(app)  # bench compare, bench report
+dashboard.register(app)  # bench dashboard

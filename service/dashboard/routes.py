@@ -102,11 +102,15 @@ def render(name: str, status_code: int = 200, **context: Any) -> HTMLResponse:
     return HTMLResponse(templates.get_template(name).render(**context), status_code=status_code)
 
 
-def _json(data: Any, status: int = 200, headers: dict[str, str] | None = None) -> Response:
+def _json_bytes(data: Any) -> bytes:
     """Compact JSON with ``<``, ``>`` and ``&`` escaped (inert even if a browser sniffed it as HTML)."""
     text = json.dumps(data, separators=(",", ":"), ensure_ascii=False, allow_nan=False, default=str)
-    text = text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
-    return Response(text, status_code=status, media_type="application/json", headers=headers)
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026").encode("utf-8")
+
+
+def _json(data: Any, status: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """A :func:`_json_bytes` response."""
+    return Response(_json_bytes(data), status_code=status, media_type="application/json", headers=headers)
 
 
 # ----------------------------------------------------------------------------- the route class
@@ -258,23 +262,35 @@ def campaign_page(campaign_id: CampaignId, ctx: CtxDep, user: UserDep) -> Respon
 
 
 @pages.get("/dashboard/api/campaigns/{campaign_id}/data")
-def campaign_data(campaign_id: CampaignId, request: Request, ctx: CtxDep, user: UserDep) -> Response:
-    """The campaign page's data; ``ETag``/``If-None-Match`` make an unchanged poll a bodiless 304."""
+def campaign_data(campaign_id: CampaignId, request: Request, ctx: CtxDep, _: UserDep) -> Response:
+    """The campaign page's data; ``ETag``/``If-None-Match`` make an unchanged poll a bodiless 304.
 
-    def read(session: Any) -> tuple[str, dict[str, Any] | None]:
-        tag = viewmodel.state_tag(session, campaign_id)
-        fresh_etag = f'W/"{tag}.f"'
-        if request.headers.get("if-none-match") == fresh_etag:
-            return fresh_etag, None
+    The ETag is the campaign's state tag plus whether the GP slices are fresh (``.f``) or still being
+    fitted (``.p``); a fresh answer is built once per state and shared by every open page.
+    """
+
+    database = ctx.settings.url
+
+    def read(session: Any) -> tuple[str, bytes | None]:
+        etag = f'W/"{viewmodel.state_tag(session, campaign_id)}.f"'
+        if request.headers.get("if-none-match") == etag:
+            return etag, None
+        cached = viewmodel.RESPONSES.get(database, etag)
+        if cached is not None:
+            return etag, cached
+        tag = etag[3:-3]
         data = viewmodel.campaign_data(session, campaign_id, tag=tag, gp_wait_s=GP_WAIT_S)
-        return (fresh_etag if data["gp"].get("fresh", True) else f'W/"{tag}.p"'), data
+        body = _json_bytes(data)
+        if data["gp"].get("fresh", True):
+            viewmodel.RESPONSES.put(database, etag, body)
+            return etag, body
+        return f'W/"{tag}.p"', body
 
-    etag, data = ctx.db.read(read)
+    etag, body = ctx.db.read(read)
     headers = {"ETag": etag, "Cache-Control": "private, no-cache"}
-    if data is None:
+    if body is None:
         return Response(status_code=304, headers=headers)
-    data["viewer"] = {"name": user.principal.name, "can_act": user.can_act}
-    return _json(data, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 # ----------------------------------------------------------------------------- downloads

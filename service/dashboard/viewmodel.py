@@ -9,7 +9,8 @@ changes (a step line through them is exact), and the learning curves keep the ne
 from __future__ import annotations
 
 import hashlib
-from collections import defaultdict
+import threading
+from collections import OrderedDict, defaultdict
 from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
@@ -29,8 +30,15 @@ DATA_FORMAT = 1
 #: Learning curves of at most this many robots (the newest) are sent.
 CURVE_ROBOTS_MAX = 240
 #: Robots a manual trial may be entered for (the service refuses the others).
-TESTABLE = (RobotStatus.READY, RobotStatus.DONE, RobotStatus.FAILED, RobotStatus.NEEDS_ATTENTION)
-OPEN_WAFERS = (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
+TESTABLE = frozenset(
+    s.value for s in (RobotStatus.READY, RobotStatus.DONE, RobotStatus.FAILED, RobotStatus.NEEDS_ATTENTION)
+)
+OPEN_WAFERS = frozenset(
+    s.value for s in (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
+)
+_DONE = RobotStatus.DONE.value
+_CANCELLED = WaferStatus.CANCELLED.value
+_COMPLETE = WaferStatus.COMPLETE.value
 
 
 def _iso(value: datetime | None) -> str | None:
@@ -39,6 +47,43 @@ def _iso(value: datetime | None) -> str | None:
 
 def _f(value: float | None, digits: int = 6) -> float | None:
     return None if value is None else float(f"{value:.{digits}g}")
+
+
+class ResponseCache:
+    """The last few rendered data answers by ETag, so several open pages cost one build per change.
+
+    Only answers whose GP slices are fresh are stored (a pending one must be rebuilt once the fit lands).
+    """
+
+    def __init__(self, size: int = 32) -> None:
+        self.size = size
+        self._items: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, database: str, etag: str) -> bytes | None:
+        """The answer stored for ``etag`` of the database at URL ``database``, if any."""
+        with self._lock:
+            body = self._items.get((database, etag))
+            if body is not None:
+                self._items.move_to_end((database, etag))
+            return body
+
+    def put(self, database: str, etag: str, body: bytes) -> None:
+        """Store an answer (the least recently used one goes when full)."""
+        with self._lock:
+            self._items[database, etag] = body
+            self._items.move_to_end((database, etag))
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        """Forget every answer."""
+        with self._lock:
+            self._items.clear()
+
+
+#: The process-wide cache of data answers.
+RESPONSES = ResponseCache()
 
 
 # ----------------------------------------------------------------------------- the campaign list
@@ -186,11 +231,16 @@ def campaign_data(
         .where(Robot.campaign_id == campaign_id)
         .order_by(Robot.id)
     ).all()
-    trials = session.execute(
-        select(ControllerTrial.robot_id, ControllerTrial.index, ControllerTrial.reward)
-        .where(ControllerTrial.campaign_id == campaign_id)
-        .order_by(ControllerTrial.id)
-    ).all()
+    # Thousands of rows: read them as plain tuples on the session's connection (no ORM row handling).
+    trials = (
+        session.connection()
+        .execute(
+            select(ControllerTrial.robot_id, ControllerTrial.index, ControllerTrial.reward)
+            .where(ControllerTrial.campaign_id == campaign_id)
+            .order_by(ControllerTrial.id)
+        )
+        .all()
+    )
     gaits = {
         r.robot_id: r
         for r in session.execute(
@@ -240,28 +290,28 @@ def campaign_data(
     ]
 
     # Fig. 3: best-so-far against fabrication cycles, morphologies and experiments.
-    done = [r for r in robots if r.status == RobotStatus.DONE.value and r.best_reward is not None]
+    done = [r for r in robots if r.status == _DONE and r.best_reward is not None]
     cycles: list[list[float]] = []
     best = None
     cycle = 0
     for w in wafers:
-        if w.status == WaferStatus.CANCELLED.value:
+        if w.status == _CANCELLED:
             continue  # not fabricated, not counted against the budget
         cycle += 1
-        tuned = [r.best_reward for r in by_wafer[w.id] if r.status == RobotStatus.DONE.value]
+        tuned = [r.best_reward for r in by_wafer[w.id] if r.status == _DONE]
         tuned = [v for v in tuned if v is not None]
         if tuned:
             best = max(tuned) if best is None else max(best, *tuned)
-        if best is not None and (tuned or w.status == WaferStatus.COMPLETE.value):
+        if best is not None and (tuned or w.status == _COMPLETE):
             cycles.append([cycle, _f(best)])
     by_done = sorted(done, key=lambda r: (r.done_at is None, r.done_at or datetime.min, r.id))
     morphologies = _running_best([(k + 1, r.best_reward) for k, r in enumerate(by_done)])
-    experiments = _running_best([(k + 1, t.reward) for k, t in enumerate(trials)])
+    experiments = _running_best([(k + 1, t[2]) for k, t in enumerate(trials)])
 
     # Per-robot controller learning curves (best so far against the trial index).
     per_robot: dict[int, list[tuple[int, float]]] = defaultdict(list)
-    for t in trials:
-        per_robot[t.robot_id].append((t.index, t.reward))
+    for robot_id, index, reward in trials:
+        per_robot[robot_id].append((index, reward))
     curve_robots = [r for r in robots if per_robot.get(r.id)][-CURVE_ROBOTS_MAX:]
     curves = [
         {
@@ -310,7 +360,7 @@ def campaign_data(
             "strategy": c.strategy,
             "wafer_capacity": c.wafer_capacity,
             "wafer_budget": c.wafer_budget,
-            "wafers_complete": sum(1 for w in wafers if w.status == WaferStatus.COMPLETE.value),
+            "wafers_complete": sum(1 for w in wafers if w.status == _COMPLETE),
             "trials_per_robot": c.trials_per_robot,
             "n_init_controllers": c.n_init_controllers,
             "morphology_space": params,
@@ -349,7 +399,7 @@ def campaign_data(
             "open_wafers": [
                 {"id": w["id"], "index": w["index"], "status": w["status"]}
                 for w in wafer_cards
-                if w["status"] in [s.value for s in OPEN_WAFERS]
+                if w["status"] in OPEN_WAFERS
             ],
             "testable_robots": [
                 {
@@ -359,7 +409,7 @@ def campaign_data(
                     "status": r.status,
                 }
                 for r in robots
-                if r.status in [s.value for s in TESTABLE]
+                if r.status in TESTABLE
             ][-500:],
         },
     }
