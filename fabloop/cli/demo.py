@@ -26,6 +26,8 @@ def register(app: typer.Typer) -> None:
         keep_serving: Annotated[bool, typer.Option("--keep-serving", help="Leave the server/dashboard up until Ctrl-C.")] = False,
         timeout: Annotated[float | None, typer.Option(help="Give up after this many seconds.")] = None,
         no_live: Annotated[bool, typer.Option("--no-live", help="Plain progress lines instead of a live table.")] = False,
+        report_only: Annotated[Path | None, typer.Option(help="Only (re)write the results of an earlier run dir.")] = None,
+        note: Annotated[list[str] | None, typer.Option(help="A note for the report (repeatable).")] = None,
     ) -> None:
         """Start a server on a fresh SQLite DB, run an auto-fabricated contextual campaign with simulation
         workers, show progress, print the best robot and where the plots are, then stop everything."""
@@ -34,7 +36,10 @@ def register(app: typer.Typer) -> None:
         pin_threads(1)
         from dataclasses import replace
 
-        from fabloop.demo import PRESETS, DemoConfig, run_demo
+        from fabloop.demo import PRESETS, DemoConfig, report_run, run_demo
+
+        if report_only is not None:
+            raise typer.Exit(report_run(report_only, report_dir, notes=tuple(note or ())))
 
         if preset not in PRESETS:
             typer.echo(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}", err=True)
@@ -44,5 +49,5 @@ def register(app: typer.Typer) -> None:
                      "sim_steps": sim_steps, "workers": workers, "timeout_s": timeout}
         config = replace(config, **{k: v for k, v in overrides.items() if v is not None}, seed=seed,
                          run_dir=run_dir, report_dir=report_dir, keep_serving=keep_serving,
-                         live=False if no_live else None)
+                         live=False if no_live else None, notes=tuple(note or ()))
         raise typer.Exit(run_demo(config))

@@ -6,6 +6,6 @@
 * :mod:`fabloop.demo.report`: export files, best-so-far plots and the Markdown results report.
 """
 
-from fabloop.demo.run import PRESETS, DemoConfig, run_demo
+from fabloop.demo.run import PRESETS, DemoConfig, report_run, run_demo
 
-__all__ = ["PRESETS", "DemoConfig", "run_demo"]
+__all__ = ["PRESETS", "DemoConfig", "report_run", "run_demo"]

@@ -69,6 +69,42 @@ def best_so_far_by_trial(data: CampaignData) -> list[float]:
     return out
 
 
+def _ts(value: str | None) -> float | None:
+    """An API timestamp (ISO 8601) as seconds since the epoch."""
+    if value is None:
+        return None
+    from datetime import UTC, datetime
+
+    t = datetime.fromisoformat(value.replace("Z", "+00:00"))
+    return (t if t.tzinfo else t.replace(tzinfo=UTC)).timestamp()
+
+
+def timing(data: CampaignData) -> dict[str, Any]:
+    """Wall-clock figures from the database's timestamps (independent of the process that ran it).
+
+    ``wall_s`` runs from the campaign's creation to its completion (or to its last stored trial when it
+    is not complete); ``wafer_s`` are the wafers' durations (proposal to completion); when wafers are
+    left, ``extrapolated_total_s`` adds the mean duration of the completed wafers for each of them.
+    """
+    created = _ts(data.campaign["created_at"]) or 0.0
+    last_trial = max((_ts(t["created_at"]) or 0.0 for t in data.trials), default=created)
+    end = _ts(data.campaign.get("completed_at")) or last_trial
+    done = [w for w in sorted(data.wafers, key=lambda w: w["index"]) if w.get("completed_at")]
+    wafer_s = [(_ts(w["completed_at"]) or 0.0) - (_ts(w["proposed_at"]) or 0.0) for w in done]
+    wall = end - created
+    out: dict[str, Any] = {
+        "wall_s": round(wall, 1),
+        "trials_per_min": round(60 * len(data.trials) / wall, 2) if wall > 0 else None,
+        "wafer_s": [round(x, 1) for x in wafer_s],
+        "mean_wafer_s": round(sum(wafer_s) / len(wafer_s), 1) if wafer_s else None,
+    }
+    left = data.campaign["wafer_budget"] - len(done)
+    if left > 0 and wafer_s:
+        out["wafers_left"] = left
+        out["extrapolated_total_s"] = round(wall + left * sum(wafer_s) / len(wafer_s), 1)
+    return out
+
+
 def named(space: list[dict[str, Any]], values: list[float] | None) -> dict[str, float] | None:
     """``{parameter name: value}`` of a vector in a space's order."""
     if values is None:
@@ -105,7 +141,10 @@ def plot_best_so_far(data: CampaignData, path: Path, *, title: str) -> Path:
     by_trial = best_so_far_by_trial(data)
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    ax1.step(cycles, best, where="post", color="C0", lw=2, label="best so far")
+    from matplotlib.ticker import MaxNLocator
+
+    ax1.plot(cycles, best, "-", drawstyle="steps-post", color="C0", lw=2, label="best so far")
+    ax1.xaxis.set_major_locator(MaxNLocator(integer=True))
     if wafer_best:
         ax1.plot(*zip(*wafer_best), "o", color="C1", ms=5, label="best robot of the wafer")
     ax1.set_xlabel(f"fabrication cycles (wafers of {data.campaign['wafer_capacity']})")
@@ -151,10 +190,12 @@ def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, t
         "n_trials": len(data.trials),
         "best_robot": best_robot(data),
         "per_wafer": best_per_wafer(data),
+        "timing": timing(data),
         "files": {"export": str(out_dir / "export.json"), "robots_csv": str(out_dir / "robots.csv"),
                   "trials_csv": str(out_dir / "trials.csv"), "plot": str(plot)},
-        **(extra or {}),
+        **{k: v for k, v in (extra or {}).items() if k != "timing"},
     }
+    summary["timing"].update((extra or {}).get("timing", {}))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -168,7 +209,8 @@ def markdown_report(summary: dict[str, Any], *, command: str, plot_name: str = "
     t = summary.get("timing", {})
     best = summary.get("best_robot") or {}
     lines = [
-        f"# Paper-scale contextual HPC-BBO campaign through the service: {summary['name']}",
+        f"# Campaign results: {summary['name']} ({summary['strategy']}, {summary['wafer_budget']} wafers × "
+        f"{summary['wafer_capacity']} robots × {summary['trials_per_robot']} trials, through the service)",
         "",
         f"Command: `{command}`",
         "",
@@ -187,8 +229,14 @@ def markdown_report(summary: dict[str, Any], *, command: str, plot_name: str = "
         f"- Status: **{summary['status']}**; wafers complete {sum(w['status'] == 'complete' for w in summary['per_wafer'])}"
         f"/{summary['wafer_budget']}; trials stored {summary['n_trials']}.",
         f"- Wall time: **{t.get('wall_s', 0) / 60:.1f} min** ({t.get('wall_s', 0):.0f} s) from campaign creation "
-        f"to completion; {t.get('trials_per_min', 0):.1f} trials/min overall.",
+        f"to {'completion' if summary['status'] == 'complete' else 'the last stored trial'}; "
+        f"{t.get('trials_per_min') or 0:.1f} trials/min overall.",
+        f"- Wafer durations (proposal to completion): mean {_fmt(t.get('mean_wafer_s'), 0)} s, "
+        f"min {_fmt(min(t.get('wafer_s') or [0]), 0)} s, max {_fmt(max(t.get('wafer_s') or [0]), 0)} s.",
         f"- Mean episode wall time in the workers: {_fmt(t.get('mean_episode_s'), 2)} s.",
+        *([f"- Not complete: {t['wafers_left']} wafers left; at the measured mean wafer duration the whole "
+           f"campaign would take **{t['extrapolated_total_s'] / 60:.0f} min** (extrapolated)."]
+          if t.get("extrapolated_total_s") else []),
         "",
         "## Best robot",
         "",

@@ -141,12 +141,12 @@ class Progress:
         return Group(table, Text(self._line(c, wafers)))
 
 
-def _episode_mean_s(stack: LocalStack) -> float | None:
-    """Mean episode wall time over the workers' ``trial_posted`` log lines."""
+def _episode_mean_s(log_dir: Path) -> float | None:
+    """Mean episode wall time over the workers' ``trial_posted`` log lines in ``log_dir``."""
     walls = []
-    for worker in stack.workers:
+    for path in sorted(log_dir.glob("*.log")):
         try:
-            text = worker.log_path.read_text(errors="replace")
+            text = path.read_text(errors="replace")
         except OSError:
             continue
         for line in text.splitlines():
@@ -155,7 +155,75 @@ def _episode_mean_s(stack: LocalStack) -> float | None:
                     walls.append(float(json.loads(line)["wall_s"]))
                 except (ValueError, KeyError, TypeError):
                     pass
-    return sum(walls) / len(walls) if walls else None
+    return round(sum(walls) / len(walls), 3) if walls else None
+
+
+def _write_report(summary: dict[str, Any], results: Path, report_dir: Path) -> None:
+    """Copy the plot and summary to ``report_dir`` and write its README.md."""
+    import shutil
+
+    from fabloop.demo.report import markdown_report
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copy(results / "best_so_far.png", report_dir / "best_so_far.png")
+    shutil.copy(results / "summary.json", report_dir / "summary.json")
+    command = " ".join(["fabloop", *sys.argv[1:]]) if sys.argv and "fabloop" in sys.argv[0] else "fabloop demo"
+    (report_dir / "README.md").write_text(markdown_report(summary, command=command))
+    _log(f"report written to {report_dir / 'README.md'}")
+
+
+def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...] = ()) -> int:
+    """Write the results (and the report) of an earlier or interrupted run from its database.
+
+    Starts a server without a reaper on the run's database (nothing is changed), reads the newest
+    campaign through the API, writes ``results/`` and, with ``report_dir``, the Markdown report.
+    """
+    tokens_path = run_dir / "tokens.json"
+    if not tokens_path.exists():
+        _log(f"{run_dir} has no tokens.json: not a demo run directory")
+        return 1
+    stack = LocalStack(run_dir=run_dir, reaper_enabled=False)
+    stack.tokens = json.loads(tokens_path.read_text())
+    try:
+        with interrupts_raise():
+            stack.start_server()
+            items = stack.api("GET", "/campaigns", params={"limit": 100})["items"]
+            if not items:
+                _log("no campaign in this run's database")
+                return 1
+            c = max(items, key=lambda c: c["id"])
+            config = {}
+            summary_path = run_dir / "results" / "summary.json"
+            if summary_path.exists():
+                config = json.loads(summary_path.read_text()).get("config", {})
+            from fabloop.demo.report import write_results
+
+            n_workers = len(list((run_dir / "logs").glob("demo-worker-*.log")))
+            summary = write_results(
+                stack.api, int(c["id"]), run_dir / "results", title=f"{c['name']}: {c['strategy']}, "
+                f"K={c['wafer_capacity']}",
+                extra={"sim_steps": config.get("sim_steps") or _sim_steps_from_notes(c["notes"]),
+                       "n_workers": n_workers or None, "config": config,
+                       "timing": {"mean_episode_s": _episode_mean_s(run_dir / "logs")},
+                       "machine": f"{platform.node()} {platform.machine()}, Python {platform.python_version()}",
+                       "notes": list(notes)},
+            )
+            _log(f"campaign {c['id']} {summary['status']}: {summary['n_trials']} trials; results in "
+                 f"{run_dir / 'results'}")
+            if report_dir is not None:
+                _write_report(summary, run_dir / "results", report_dir)
+    except Interrupted:
+        return 130
+    finally:
+        stack.close()
+    return 0
+
+
+def _sim_steps_from_notes(notes: str) -> int | None:
+    import re
+
+    m = re.search(r"(\d+)-step episodes", notes or "")
+    return int(m.group(1)) if m else None
 
 
 def run_demo(config: DemoConfig) -> int:
@@ -242,16 +310,14 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
     wall_s = time.monotonic() - created
     stack.stop_workers()
 
-    from fabloop.demo.report import markdown_report, write_results
+    from fabloop.demo.report import write_results
 
     results = run_dir / "results"
-    n_trials = c["counts"]["trials"]
     summary = write_results(
         stack.api, cid, results, title=f"{config.name}: {config.strategy}, K={config.robots}",
         extra={
             "sim_steps": config.sim_steps, "n_workers": config.workers,
-            "timing": {"wall_s": round(wall_s, 1), "trials_per_min": round(60 * n_trials / max(wall_s, 1e-9), 2),
-                       "mean_episode_s": _episode_mean_s(stack)},
+            "timing": {"mean_episode_s": _episode_mean_s(run_dir / "logs"), "monitor_wall_s": round(wall_s, 1)},
             "machine": f"{platform.node()} {platform.machine()}, Python {platform.python_version()}",
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
             "notes": list(config.notes),
@@ -259,14 +325,7 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
     )
     _print_result(summary, stack, wall_s, keep_serving=config.keep_serving)
     if config.report_dir is not None:
-        import shutil
-
-        config.report_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copy(results / "best_so_far.png", config.report_dir / "best_so_far.png")
-        shutil.copy(results / "summary.json", config.report_dir / "summary.json")
-        command = " ".join(["fabloop", *sys.argv[1:]]) if sys.argv and "fabloop" in sys.argv[0] else "fabloop demo"
-        (config.report_dir / "README.md").write_text(markdown_report(summary, command=command))
-        _log(f"report written to {config.report_dir / 'README.md'}")
+        _write_report(summary, results, config.report_dir)
     ok = c["status"] == "complete"
     if config.keep_serving:
         _log(f"--keep-serving: the server stays up at {stack.url} until Ctrl-C "

@@ -90,6 +90,7 @@ class LocalStack:
         host: Interface the server listens on.
         port: Server port (default: a free one).
         reaper_interval_s: Server reaper period S.
+        reaper_enabled: Run the server's lease reaper (off to only read a stopped run's database).
     """
 
     run_dir: Path
@@ -97,6 +98,7 @@ class LocalStack:
     host: str = "127.0.0.1"
     port: int = 0
     reaper_interval_s: float = 1.0
+    reaper_enabled: bool = True
     children: Children = field(default_factory=Children)
     tokens: dict[str, str] = field(default_factory=dict)
     server: Child | None = None
@@ -137,7 +139,8 @@ class LocalStack:
 
     def start_server(self, timeout_s: float = 60.0) -> Child:
         """Start the server and wait until ``/health`` answers 200."""
-        env = {"FABLOOP_DATABASE_URL": self.db_url, "FABLOOP_REAPER_ENABLED": "true",
+        env = {"FABLOOP_DATABASE_URL": self.db_url,
+               "FABLOOP_REAPER_ENABLED": "true" if self.reaper_enabled else "false",
                "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s)}
         self.server = self.children.start(Child("server", server_argv(self.host, self.port),
                                                 self.run_dir / "logs" / "server.log", env=env))
