@@ -330,8 +330,14 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
     if config.keep_serving:
         _log(f"--keep-serving: the server stays up at {stack.url} until Ctrl-C "
              f"(staff token in {run_dir / 'tokens.json'})")
-        while stack.server is not None and stack.server.alive():
-            time.sleep(1.0)
+        try:
+            while stack.server is not None and stack.server.alive():
+                time.sleep(1.0)
+        except Interrupted as exc:  # the way to end --keep-serving, not a failure
+            _log(f"{exc} received: stopping the server…")
+            return 0 if ok else 1
+        _log("the server exited")
+        return 1
     return 0 if ok else 1
 
 

@@ -137,3 +137,33 @@ def test_kill_9_of_the_demo_takes_its_children_down(tmp_path: Path) -> None:
         for p in kids:
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_keep_serving_leaves_the_server_up_until_ctrl_c(tmp_path: Path) -> None:
+    import httpx
+
+    run_dir = tmp_path / "demo"
+    proc = _start_demo(run_dir, "--wafers", "1", "--robots", "2", "--trials", "2", "--n-init", "1",
+                       "--sim-steps", "20", "--keep-serving")
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "".join(lines)
+            lines.append(line)
+            if "--keep-serving:" in line:
+                break
+        out = "".join(lines)
+        url = next(w for w in out.split() if w.startswith("http://127.0.0.1:") and w.count(":") == 2)
+        assert httpx.get(url.rstrip(",") + "/health", timeout=5).status_code == 200
+        kids = _children_of(proc.pid)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the demo exited despite --keep-serving"
+        os.kill(proc.pid, signal.SIGINT)
+        code = proc.wait(40)
+    finally:
+        _kill_group(proc)
+    assert code == 0, out
+    assert kids and [p for p in kids if _alive(p)] == []
