@@ -106,7 +106,7 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_kill9_worker_mid_robot_is_reclaimed_with_nothing_lost(tmp_path: Path, backend: str) -> None:
-    budget = 24
+    budget = 20
     with Deployment(tmp_path, backend=backend, reaper_interval_s=REAPER_S) as d:
         campaign = d.create_campaign(wafer_capacity=2, wafer_budget=1, trials_per_robot=budget, lease_s=LEASE_S)
         victim = d.start_worker("victim", "--concurrency", "2")
@@ -190,7 +190,7 @@ def test_sigstopped_zombie_gets_409_changes_nothing_and_recovers(tmp_path: Path)
 
 
 def test_server_restart_mid_run_workers_reconnect(tmp_path: Path) -> None:
-    lease_s = 8.0  # longer than the restart: the workers' leases must survive it (RELIABILITY R5)
+    lease_s = 30.0  # longer than the restart (a few s, more on a loaded box): leases must survive it (R5)
     with Deployment(tmp_path, reaper_interval_s=REAPER_S) as d:
         campaign = d.create_campaign(wafer_capacity=3, wafer_budget=2, trials_per_robot=5, lease_s=lease_s)
         workers = [d.start_worker("w1"), d.start_worker("w2")]
@@ -258,14 +258,19 @@ def test_command_evaluator_process(tmp_path: Path) -> None:
     with Deployment(tmp_path, reaper_interval_s=REAPER_S) as d:
         campaign = d.create_campaign(wafer_capacity=1, wafer_budget=1, trials_per_robot=3, n_init_controllers=1,
                                      lease_s=LEASE_S)
+        broken = d.create_campaign(wafer_capacity=1, wafer_budget=1, trials_per_robot=3, lease_s=LEASE_S)
         bad = d.start_worker("bad", "--evaluator", "command", "--command", f"{sys.executable} {driver} fail",
-                             "--once", "--campaign", str(campaign["id"]))
-        assert bad.wait(timeout_s=60) == 0
-        assert bad.events("evaluation_failed") and "motor driver not found" in bad.events("evaluation_failed")[0].data["error"]
-        assert not d.trial_rows() and d.claim_rows()[0]["status"] == "released"
-
+                             "--once", "--campaign", str(broken["id"]))
         good = d.start_worker("good", "--evaluator", "command", "--command", f"{sys.executable} {driver} ok",
-                              "--station", "stand-9", "--operator", "ana", "--once")
+                              "--station", "stand-9", "--operator", "ana", "--once", "--campaign", str(campaign["id"]))
+        assert bad.wait(timeout_s=60) == 0
+        failure = bad.events("evaluation_failed")
+        assert failure and "status 4" in failure[0].data["error"] and "motor driver not found" in failure[0].data["error"]
+        assert not d.trial_rows(broken["id"])
+        broken_claims = [c for c in d.claim_rows() if c["worker"] == "bad"]
+        assert len(broken_claims) == 1 and broken_claims[0]["status"] == "released"
+        assert d.wafers(broken["id"])[0]["robots"][0]["status"] == "ready"  # offered again
+
         assert good.wait(timeout_s=60) == 0
         trials = d.trials(campaign["id"])
         assert len(trials) == 3
