@@ -74,7 +74,9 @@ class ScriptedWorker:
             "metrics": {"dx": 0.1 * index},
             "wall_s": 0.01,
         }
-        r = self.client.post(f"/api/v1/claims/{self.grant['claim_id']}/trials", json=body, headers=self.headers)
+        r = self.client.post(
+            f"/api/v1/claims/{self.grant['claim_id']}/trials", json=body, headers=self.headers
+        )
         assert r.status_code == 201, r.text
         self.posted += 1
         return r.json()

@@ -34,9 +34,16 @@ def _fill_campaign(http: Any, tokens: dict[str, str]) -> dict[str, Any]:
     best = http.get(f"/api/v1/campaigns/{campaign_id}", headers=staff).json()["best"]
     r = http.put(f"/api/v1/robots/{best['robot_id']}/gait", json=gait_body(), headers=staff)
     assert r.status_code == 200, r.text
-    done = [rb for w in wafers_of(http, campaign_id, tokens["staff"]) for rb in w["robots"] if rb["status"] == "done"]
+    done = [
+        rb
+        for w in wafers_of(http, campaign_id, tokens["staff"])
+        for rb in w["robots"]
+        if rb["status"] == "done"
+    ]
     top = sorted(done, key=lambda rb: -rb["best_reward"])[:3]
-    rewards = [[rb["best_reward"] * (1.0 if i == j else 0.7 + 0.1 * i) for j, rb in enumerate(top)] for i in range(3)]
+    rewards = [
+        [rb["best_reward"] * (1.0 if i == j else 0.7 + 0.1 * i) for j, rb in enumerate(top)] for i in range(3)
+    ]
     r = http.put(
         f"/api/v1/campaigns/{campaign_id}/cross-evaluation",
         json={"robot_ids": [rb["id"] for rb in top], "rewards": rewards, "notes": "sim, 1 seed"},
@@ -98,13 +105,17 @@ def test_campaign_page_live_in_chromium(live_server: Any, browser: Any, artifact
         # The card of the robot being tuned shows its trials, then follows the worker's posts.
         trials = f'#wafer-cards tr[data-robot-id="{robot_id}"] .trials'
         page.wait_for_function(
-            "([sel, want]) => document.querySelector(sel)?.textContent === want", arg=[trials, "2/8"], timeout=15_000
+            "([sel, want]) => document.querySelector(sel)?.textContent === want",
+            arg=[trials, "2/8"],
+            timeout=15_000,
         )
         assert page.text_content(f'#wafer-cards tr[data-robot-id="{robot_id}"] .worker') == HOSTILE_WORKER
         worker.post_trial()
         started = time.monotonic()
         page.wait_for_function(
-            "([sel, want]) => document.querySelector(sel)?.textContent === want", arg=[trials, "3/8"], timeout=10_000
+            "([sel, want]) => document.querySelector(sel)?.textContent === want",
+            arg=[trials, "3/8"],
+            timeout=10_000,
         )
         lag_s = time.monotonic() - started
         experiments_before = page.text_content("#stat-trials")
@@ -116,9 +127,13 @@ def test_campaign_page_live_in_chromium(live_server: Any, browser: Any, artifact
         )
 
         # Every chart has drawn: the three Fig. 3 panels, the learning curves, six GP heatmaps.
-        page.wait_for_function("() => document.querySelectorAll('#gp-slices svg.heat').length === 6", timeout=30_000)
+        page.wait_for_function(
+            "() => document.querySelectorAll('#gp-slices svg.heat').length === 6", timeout=30_000
+        )
         counts = _chart_counts(page)
-        assert all(counts[k] >= 1 for k in ("chart-cycles", "chart-morphologies", "chart-experiments")), counts
+        assert all(counts[k] >= 1 for k in ("chart-cycles", "chart-morphologies", "chart-experiments")), (
+            counts
+        )
         assert counts["chart-curves"] >= 15, counts
         assert counts["heat_cells"] >= 6 * 25 * 25, counts
 
@@ -140,18 +155,24 @@ def test_campaign_page_live_in_chromium(live_server: Any, browser: Any, artifact
         fab = page.locator("form[data-action=fabricated]")
         fab.locator("input[name=defective_slots]").fill("1, x")
         fab.locator("button[type=submit]").click()
-        page.wait_for_function("() => document.querySelector('form[data-action=fabricated] .message.error')", timeout=10_000)
+        page.wait_for_function(
+            "() => document.querySelector('form[data-action=fabricated] .message.error')", timeout=10_000
+        )
         assert "whole numbers" in fab.locator(".message").text_content()
         order = page.locator("form[data-action=order]")
         order.locator("button[type=submit]").click()
-        page.wait_for_function("() => document.querySelector('form[data-action=order] .message.error')", timeout=10_000)
+        page.wait_for_function(
+            "() => document.querySelector('form[data-action=order] .message.error')", timeout=10_000
+        )
         assert "cannot become ordered" in order.locator(".message").text_content()
         trial = page.locator("form[data-action=trial]")
         trial.locator("select[name=robot_id]").select_option(str(state["best"]["robot_id"]))
         trial.locator("input[name=reward]").fill("0.5")
         trial.locator("input[name=operator]").fill("A. Liao")
         trial.locator("button[type=submit]").click()
-        page.wait_for_function("() => document.querySelector('form[data-action=trial] .message.ok')", timeout=10_000)
+        page.wait_for_function(
+            "() => document.querySelector('form[data-action=trial] .message.ok')", timeout=10_000
+        )
         assert "recorded" in trial.locator(".message").text_content()
 
         page.screenshot(path=str(artifacts_dir / "campaign-full.png"), full_page=True)
