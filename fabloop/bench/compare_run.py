@@ -341,14 +341,17 @@ def _report(event: tuple[Any, ...]) -> None:
 #: The workers' parallel schedule is an addition to the paper's five methods; in the task order it trails
 #: the other HPC-BBO runs by this many seeds.
 PARALLEL_SEED_LAG = 1
+#: The joint-space baselines cost one episode per cycle; their seeds run this many seeds ahead of HPC-BBO.
+BASELINE_SEED_LEAD = 2
 
 
 def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Sequence[int]) -> list[TaskSpec]:
     """All unfinished (method, seed) tasks, in the order that keeps a run cut short most useful.
 
-    The joint-space baselines cost one episode per cycle, so all their seeds go first; then the HPC-BBO
-    methods seed-major (a cut-off run keeps whole seeds), ``hpc-bbo-contextual-parallel`` of seed ``s``
-    queued with the other HPC-BBO runs of seed ``s + PARALLEL_SEED_LAG``.
+    Tasks go in groups ``g = 0, 1, ...``: the HPC-BBO runs of seed ``g`` (contextual, non-contextual),
+    the parallel contextual run of seed ``g - PARALLEL_SEED_LAG``, then the baselines of seed
+    ``g + BASELINE_SEED_LEAD`` (group 0 also holds the baselines of the seeds below that). So a run
+    stopped early has whole seeds of every method, with more of the cheap baselines.
     """
     tasks = []
     for seed in seeds:
@@ -358,11 +361,12 @@ def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Seq
                 if not spec.final_path.exists():
                     tasks.append(spec)
 
-    def priority(t: TaskSpec) -> tuple[int, int, int]:
+    def priority(t: TaskSpec) -> tuple[int, int, int, int, int]:
+        parallel = t.method == "hpc-bbo-contextual-parallel"
         if t.method in BASELINE_METHODS:
-            return (0, t.seed, METHODS.index(t.method))
-        lag = PARALLEL_SEED_LAG if t.method == "hpc-bbo-contextual-parallel" else 0
-        return (1, t.seed + lag, METHODS.index(t.method))
+            return (max(0, t.seed - BASELINE_SEED_LEAD), 1, 0, t.seed, METHODS.index(t.method))
+        group = t.seed + (PARALLEL_SEED_LAG if parallel else 0)
+        return (group, 0, int(parallel), t.seed, METHODS.index(t.method))
 
     return sorted(tasks, key=priority)
 
