@@ -10,8 +10,11 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import time
+from collections.abc import Callable, MutableMapping
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -23,6 +26,8 @@ from service.schemas import Role
 #: Prefix of every token (makes leaked tokens greppable, S2).
 TOKEN_PREFIX = "fbl_"
 _TOKEN_MAX = 200
+#: How long a resolved token stays cached in a process; revocation reaches other replicas within this.
+TOKEN_CACHE_TTL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -89,6 +94,41 @@ def authenticate(session: Session, header: str | None) -> Principal:
     if row.revoked_at is not None:
         raise Unauthenticated("token revoked", code="token_revoked")
     return Principal(token_id=row.id, name=row.name, role=Role(row.role))
+
+
+def authenticate_cached(
+    cache: MutableMapping[Any, Any],
+    header: str | None,
+    resolve: Callable[[str | None], Principal],
+    *,
+    ttl_s: float = TOKEN_CACHE_TTL_S,
+) -> Principal:
+    """:func:`authenticate` with a short per-process cache of successful lookups.
+
+    Args:
+        cache: Process-local mapping (``ServiceContext.cache``).
+        header: The ``Authorization`` header value.
+        resolve: Looks the header up in the database (``authenticate`` in a read transaction).
+        ttl_s: How long a hit is trusted; :func:`forget_token` drops it at once in this process.
+
+    Raises:
+        Unauthenticated: as :func:`authenticate` (failures are never cached).
+    """
+    key = ("token", hash_token(parse_bearer(header)))
+    hit = cache.get(key)
+    now = time.monotonic()
+    if hit is not None and hit[1] > now:
+        return hit[0]
+    principal = resolve(header)
+    cache[key] = (principal, now + ttl_s)
+    return principal
+
+
+def forget_token(cache: MutableMapping[Any, Any], token_id: int) -> None:
+    """Drop a token from the process cache (after revocation)."""
+    for key, value in list(cache.items()):
+        if isinstance(key, tuple) and key[:1] == ("token",) and value[0].token_id == token_id:
+            cache.pop(key, None)
 
 
 def require(principal: Principal, *roles: Role) -> Principal:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import uuid
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -62,6 +63,12 @@ def _fenced(session: Session, principal: Principal, claim_id: int, epoch: int, n
     """Lock the claim and check ownership, state, epoch and lease, in that order."""
     claim = repository.get_claim(session, claim_id, lock=True)
     _check_owner(claim, principal)
+    return _check_live(claim, epoch, now)
+
+
+def _check_live(claim: Claim, epoch: int, now: datetime) -> Claim:
+    """Check that a (locked, owned) claim is active, at ``epoch`` and within its lease."""
+    claim_id = claim.id
     if claim.status != ClaimStatus.ACTIVE.value:
         raise ClaimNotActive(f"claim {claim_id} is {claim.status}", detail={"status": claim.status})
     if epoch != claim.epoch:
@@ -82,7 +89,25 @@ def _check_owner(claim: Claim, principal: Principal) -> None:
         raise NotClaimOwner(f"claim {claim.id} belongs to another worker")
 
 
-def check_controller(campaign: Campaign, controller: list[float]) -> list[float]:
+@dataclass(frozen=True)
+class CampaignConfig:
+    """The immutable settings of a campaign a hot path needs (cached per process)."""
+
+    controller_space: tuple[dict[str, Any], ...]
+    lease_s: float
+
+
+def campaign_config(ctx: ServiceContext, session: Session, campaign_id: int) -> CampaignConfig:
+    """The campaign's immutable settings, read once per process (spaces and lease never change)."""
+    cached = ctx.cache.get(("campaign", campaign_id))
+    if cached is None:
+        campaign = repository.get_campaign(session, campaign_id)
+        cached = CampaignConfig(controller_space=tuple(campaign.controller_space), lease_s=campaign.lease_s)
+        ctx.cache[("campaign", campaign_id)] = cached
+    return cached
+
+
+def check_controller(campaign: Campaign | CampaignConfig, controller: list[float]) -> list[float]:
     """Check a controller against the campaign's controller space (length and bounds).
 
     Raises:
@@ -110,8 +135,12 @@ def _same_trial(row: ControllerTrial, fields: dict[str, Any]) -> bool:
     return all(getattr(row, k) == v for k, v in fields.items())
 
 
-def _insert_trial(session: Session, robot: Robot, fields: dict[str, Any]) -> tuple[ControllerTrial, bool]:
+def _insert_trial(
+    session: Session, robot: Robot, fields: dict[str, Any], *, existing: ControllerTrial | None
+) -> tuple[ControllerTrial, bool]:
     """Insert a trial idempotently; update the robot's running figures.
+
+    ``existing`` is the row already stored under ``fields["trial_id"]``, if any (the caller looked it up).
 
     Returns:
         ``(row, created)``; ``created`` is False when the same trial was already stored.
@@ -120,7 +149,6 @@ def _insert_trial(session: Session, robot: Robot, fields: dict[str, Any]) -> tup
         IdempotencyConflict: same ``trial_id``, different payload.
         TrialIndexTaken: new ``trial_id`` at an index the robot already has.
     """
-    existing = repository.find_trial(session, fields["trial_id"])
     if existing is not None:
         if _same_trial(existing, {k: v for k, v in fields.items() if k in _COMPARED}):
             return existing, False
@@ -131,6 +159,11 @@ def _insert_trial(session: Session, robot: Robot, fields: dict[str, Any]) -> tup
     if repository.trial_index_taken(session, robot.id, fields["index"]):
         raise TrialIndexTaken(f"robot {robot.id} already has a trial at index {fields['index']}")
     row = ControllerTrial(**fields)
+    if session.get_bind().dialect.name == "sqlite":
+        # The write lock is ours: the checks above cannot be raced, so no savepoint is needed.
+        session.add(row)
+        session.flush()
+        return _count_trial(robot, row), True
     try:
         with session.begin_nested():
             session.add(row)
@@ -146,11 +179,16 @@ def _insert_trial(session: Session, robot: Robot, fields: dict[str, Any]) -> tup
                 f"trial {fields['trial_id']} was stored with a different payload"
             ) from None
         raise TrialIndexTaken(f"robot {robot.id} already has a trial at index {fields['index']}") from None
+    return _count_trial(robot, row), True
+
+
+def _count_trial(robot: Robot, row: ControllerTrial) -> ControllerTrial:
+    """Update the robot's running trial count and best-of-all reward."""
     robot.n_trials += 1
     robot.best_reward_any = (
-        fields["reward"] if robot.best_reward_any is None else max(robot.best_reward_any, fields["reward"])
+        row.reward if robot.best_reward_any is None else max(robot.best_reward_any, row.reward)
     )
-    return row, True
+    return row
 
 
 #: Fields a retry must repeat exactly (the idempotency payload).
@@ -234,8 +272,7 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
     def write(session: Session) -> LeaseStatus:
         now = ctx.clock.now()
         claim = _fenced(session, principal, claim_id, body.epoch, now)
-        campaign = repository.get_campaign(session, claim.campaign_id)
-        claim.extend(now, campaign.lease_s)
+        claim.extend(now, campaign_config(ctx, session, claim.campaign_id).lease_s)
         repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
         return LeaseStatus(claim_id=claim.id, epoch=claim.epoch, lease_expires_at=claim.lease_expires_at)
 
@@ -264,9 +301,8 @@ def record_trial(
         _check_owner(claim, principal)
         stored = repository.find_trial(session, body.trial_id)
         if stored is None or stored.robot_id != claim.robot_id:
-            claim = _fenced(session, principal, claim_id, body.epoch, now)
-        campaign = repository.get_campaign(session, claim.campaign_id)
-        controller = check_controller(campaign, body.controller)
+            _check_live(claim, body.epoch, now)
+        controller = check_controller(campaign_config(ctx, session, claim.campaign_id), body.controller)
         robot = repository.get_robot(session, claim.robot_id, lock=True)
         fields = {
             "trial_id": body.trial_id,
@@ -285,7 +321,7 @@ def record_trial(
             "notes": "",
             "created_at": now,
         }
-        row, created = _insert_trial(session, robot, fields)
+        row, created = _insert_trial(session, robot, fields, existing=stored)
         session.flush()
         return views.trial_public(row, robot.morphology), created
 
@@ -509,7 +545,7 @@ def record_manual_trial(
                     f"robot {robot.id} is claimed by {robot.claimed_by}; wait or release it"
                 )
             fields["index"] = repository.next_trial_index(session, robot.id)
-        row, created = _insert_trial(session, robot, fields)
+        row, created = _insert_trial(session, robot, fields, existing=stored)
         if created:
             if robot.status == RobotStatus.DONE:
                 session.flush()

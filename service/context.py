@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 from service.clock import Clock
 from service.config import Settings
@@ -17,8 +18,11 @@ class ServiceContext:
         db: Transaction runner over the (write, read) engines.
         clock: Time source (a :class:`~service.clock.FakeClock` in lease tests).
         settings: The process settings.
+        cache: Process-local cache of immutable rows (campaign spaces); safe across replicas because
+            what it holds never changes.
     """
 
     db: Database
     clock: Clock
     settings: Settings
+    cache: dict[Any, Any] = field(default_factory=dict)

@@ -35,7 +35,9 @@ def get_principal(
 ) -> Principal:
     """Authenticate the ``Authorization: Bearer`` header (401 otherwise)."""
     header = request.headers.get("authorization")
-    return ctx.db.read(lambda s: auth.authenticate(s, header))
+    return auth.authenticate_cached(
+        ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h))
+    )
 
 
 def _role(*roles: Role) -> Any:

@@ -39,4 +39,6 @@ def revoke_token(token_id: TokenId, ctx: CtxDep, _: AdminRole) -> TokenPublic:
             row.revoked_at = ctx.clock.now()
         return views.token_public(row)
 
-    return ctx.db.write(write)
+    revoked = ctx.db.write(write)
+    auth.forget_token(ctx.cache, token_id)
+    return revoked
