@@ -31,21 +31,34 @@ class SimConfig:
     episode is 401 control steps (20.05 s) after a short settle.
 
     Actuation (§8.3). A raw CPG target ``-gain * cmd`` is a position of the scene's prismatic actuator,
-    whose stroke is [-0.1, 0] m; it is clipped to the stroke and mapped linearly onto the revolute
-    joints: ``lift = lift_max_rad * s / stroke_m`` and ``swing = swing_max_rad * (2 s / stroke_m - 1)``.
-    The joints are driven by PyBullet's ``POSITION_CONTROL`` (a velocity constraint whose target rate is
-    ``position_gain * error / time_step_s``) capped at ``motor_torque_nm``. With the defaults a full
-    0.5 rad lift step settles within one control step and a swing step within two, so even the 7 Hz
-    gaits at ``cpg_freq = 45`` are followed instead of being filtered away.
+    whose stroke is [-0.1, 0] m; it is clipped to the stroke, ``s = clip(gain * cmd, 0, stroke_m) /
+    stroke_m``, and mapped linearly onto the two revolute joints of the leg (lift range
+    ``lift_max_rad``, swing range ``±swing_max_rad``). The direction of that map was not decoded from the
+    scene. ``stroke_polarity = "power_stroke"`` (our choice) makes a larger stroke push the foot down and
+    back: the encoding's slow ramp of the command is then the stance (power) stroke and its instant drop
+    to ``min`` a spring-like release that lifts the foot and returns it forward, so the body stays at
+    standing height. On the nominal robot a 1e-6 change of the controller then moves the distance by
+    less than 1 cm; on strongly pitched robots (front and rear pairs at opposite ends of [0.7, 1.4],
+    the middle pair hanging free) fast saturated gaits bound on four legs and about a quarter of them
+    are chaotic (metres apart under a 1e-6 change; ``fabloop bench sim --landscape`` reports it).
+    ``"literal"`` is §8.3 as written (a larger stroke raises the foot and swings it forward): the drop
+    then slams the supporting tripod down and throws the body up every half cycle, and almost every
+    gait, the nominal robot's included, scatters by metres under a 1e-6 change.
+
+    Motors. PyBullet ``POSITION_CONTROL`` (a velocity constraint whose target rate is
+    ``position_gain * error / time_step_s``) capped at ``motor_torque_nm`` (§8.3: 4 M g L0 / 3). A full
+    step (0.5 rad lift, 0.7 rad swing) is within 2 % after one control step and 0.1 % after two, so even
+    the 7 Hz gaits at ``cpg_freq = 45`` are followed rather than filtered away.
 
     Contact. Foot, body and ground friction are all 0.8 (Bullet multiplies the two coefficients of a
     contact, giving 0.64); restitution 0. Feet are the leg capsules' end caps. Self-collision is off
     (the legs of the real robot cannot touch each other; in the simulation it only costs time).
 
-    Solver. ``solver_iterations = 20`` (PyBullet's default is 50): the robot is a 13-link tree with at
-    most 7 contacts, and 20 iterations track the same gaits within a few millimetres at 2.5 times the
-    speed. ``deterministic_overlapping_pairs`` keeps the broadphase order independent of memory layout,
-    which makes episodes bit-identical across processes.
+    Solver. ``solver_iterations = 20`` (PyBullet's default is 50). Against a 100-iteration solve the
+    distances agree with rank correlation 0.997 (mean absolute difference 0.5 m on rewards of 0-13 m;
+    good gaits come out up to ~15 % longer) for less than half the cost. ``deterministic_overlapping_pairs``
+    keeps the broadphase order independent of memory layout, so episodes are bit-identical across
+    processes.
 
     Attributes:
         time_step_s: Physics step, s.
@@ -62,7 +75,9 @@ class SimConfig:
         foot_friction: Lateral friction coefficient of the leg links (the feet).
         body_friction: Lateral friction coefficient of the body box (belly drag when it touches down).
         stroke_m: Actuator stroke, m: raw targets are clipped to [0, stroke_m].
-        lift_max_rad: Lift angle at full stroke, rad.
+        stroke_polarity: ``"power_stroke"`` (default) or ``"literal"``, see above and
+            :func:`sim.cpg.stroke_to_angles`.
+        lift_max_rad: Lift range, rad (0 = foot at its lowest).
         swing_max_rad: Swing half-range, rad: the swing angle spans [-swing_max_rad, +swing_max_rad].
         motor_torque_factor: Joint torque limit as a multiple of the nominal robot's static torque per
             tripod leg, ``M g L0 / 3``.

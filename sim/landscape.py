@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,8 @@ DEFAULT_MORPHOLOGIES: tuple[tuple[float, float, float], ...] = ((1.0, 1.0, 1.0),
 NEAR_ZERO_M = 0.05
 #: A controller is "saturated" when at least this fraction of its motor targets hit the stroke limits.
 SATURATED_FRACTION = 0.99
+#: Size of the perturbation of the sensitivity check, relative to each parameter's range.
+PERTURBATION_REL = 1e-6
 
 
 def uniform_controllers(n: int, rng: np.random.Generator) -> FloatArray:
@@ -69,6 +71,9 @@ class Landscape:
         fell_over: ``(n_m, n_c)`` fell-over flags.
         wall_s: ``(n_m, n_c)`` episode wall times, s.
         config_hash: Hash of the simulation settings.
+        top_sensitivity_m: ``(n_m, k)`` reward change of each morphology's ``k`` best controllers when
+            every parameter moves by ``PERTURBATION_REL`` of its range (a random direction), m: the
+            "noise" an optimiser sees near the top (``k = 0``: not measured).
     """
 
     morphologies: FloatArray
@@ -78,6 +83,7 @@ class Landscape:
     fell_over: np.ndarray
     wall_s: FloatArray
     config_hash: str
+    top_sensitivity_m: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def best_indices(self) -> list[int]:
         """Index of the best controller of each morphology, ``(n_m,)``."""
@@ -114,6 +120,10 @@ class Landscape:
                 "best_index": int(np.argmax(r)),
                 "best_over_median_m": float(r.max() - pct[2]),
             })
+            if self.top_sensitivity_m.size:
+                sens = self.top_sensitivity_m[k]
+                per[-1]["top_sensitivity_m_median"] = float(np.median(sens))
+                per[-1]["top_sensitivity_m_max"] = float(sens.max())
         n_m = len(self.morphologies)
         best = self.best_indices()
         rank_corr = [[spearman(self.rewards[i], self.rewards[j]) for j in range(n_m)] for i in range(n_m)]
@@ -141,6 +151,7 @@ def sample_landscape(
     *,
     seed: int = 0,
     config: SimConfig | None = None,
+    n_sensitivity: int = 0,
     progress: Callable[[int, int], None] | None = None,
 ) -> Landscape:
     """Evaluate ``n_controllers`` uniform random controllers on each morphology.
@@ -150,10 +161,12 @@ def sample_landscape(
         morphologies: ``(n_m, 3)`` leg scales.
         seed: Seed of the controller draw.
         config: Simulation settings (``SimConfig()`` if None).
+        n_sensitivity: Re-evaluate each morphology's this many best controllers once, perturbed by
+            ``PERTURBATION_REL`` of every range (``n_m * n_sensitivity`` extra episodes).
         progress: Called as ``progress(done, total)`` after each episode.
 
     Returns:
-        The :class:`Landscape` (``n_m * n_controllers`` episodes).
+        The :class:`Landscape` (``n_m * (n_controllers + n_sensitivity)`` episodes).
 
     Raises:
         ValueError: A morphology out of bounds, or ``n_controllers < 1``.
@@ -161,11 +174,15 @@ def sample_landscape(
     morphs = [Morphology.from_sequence(m) for m in morphologies]
     if not morphs:
         raise ValueError("at least one morphology is needed")
-    controllers = uniform_controllers(n_controllers, np.random.default_rng(seed))
+    if not 0 <= n_sensitivity <= n_controllers:
+        raise ValueError(f"n_sensitivity must be in [0, n_controllers], got {n_sensitivity}")
+    rng = np.random.default_rng(seed)
+    controllers = uniform_controllers(n_controllers, rng)
     shape = (len(morphs), n_controllers)
     rewards, saturation, wall = np.zeros(shape), np.zeros(shape), np.zeros(shape)
     fell = np.zeros(shape, dtype=bool)
-    total, done = shape[0] * shape[1], 0
+    sensitivity = np.zeros((len(morphs), n_sensitivity))
+    total, done = shape[0] * (shape[1] + n_sensitivity), 0
     with SimEvaluator(config) as evaluator:
         for k, morph in enumerate(morphs):
             for i, ctrl in enumerate(controllers):
@@ -173,6 +190,17 @@ def sample_landscape(
                 res = evaluator.evaluate(morph, ctrl)
                 rewards[k, i], saturation[k, i], fell[k, i] = res.reward, res.saturation_fraction, res.fell_over
                 wall[k, i] = time.perf_counter() - t0
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+        lo = np.array([p.low for p in CONTROLLER_PARAMS])
+        hi = np.array([p.high for p in CONTROLLER_PARAMS])
+        for k, morph in enumerate(morphs):
+            top = np.argsort(-rewards[k], kind="stable")[:n_sensitivity]
+            for j, i in enumerate(top):
+                step = PERTURBATION_REL * (hi - lo) * rng.choice([-1.0, 1.0], size=len(lo))
+                nudged = np.clip(controllers[i] + step, lo, hi)
+                sensitivity[k, j] = abs(evaluator.evaluate(morph, nudged).reward - rewards[k, i])
                 done += 1
                 if progress is not None:
                     progress(done, total)
@@ -185,4 +213,5 @@ def sample_landscape(
         fell_over=fell,
         wall_s=wall,
         config_hash=config_hash,
+        top_sensitivity_m=sensitivity,
     )

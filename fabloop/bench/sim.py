@@ -4,8 +4,10 @@ Speed: ``--episodes`` full 20.05-s episodes on one reused client, each timed fro
 to the reward (what a worker pays per trial); the target is >= 30x real time on one core.
 
 Landscape: 200 uniform random controllers on 3 morphologies. It reports how the rewards spread (not all
-near zero, not all saturated), whether each morphology has its own best controller, and the transplant
-table of those best controllers (rows = controllers, columns = morphologies, as in the paper's Table I).
+near zero, not all saturated), whether each morphology has its own best controller, the transplant
+table of those best controllers (rows = controllers, columns = morphologies, as in the paper's Table I),
+and how much the 5 best rewards of each morphology move under a 1e-6 nudge of the controller (the
+deterministic "noise" of chaotic gaits that an optimiser sees near the top).
 """
 
 from __future__ import annotations
@@ -97,7 +99,8 @@ def landscape_figures(n_controllers: int, *, seed: int = 0, progress: bool = Fal
                   flush=True)
 
     t0 = time.perf_counter()
-    land = sample_landscape(n_controllers, seed=seed, progress=report if progress else None)
+    land = sample_landscape(n_controllers, seed=seed, n_sensitivity=min(5, n_controllers),
+                            progress=report if progress else None)
     summary = land.summary()
     summary["wall_s"] = time.perf_counter() - t0
     return summary
@@ -121,6 +124,11 @@ def _print(result: dict[str, Any]) -> None:
             f"  {name:<16} {m['reward_p10']:7.2f} {m['reward_p50']:7.2f} {m['reward_p90']:7.2f} {m['reward_max']:7.2f}"
             f"  {m['frac_positive']:4.0%} {m['frac_near_zero']:4.0%} {m['frac_saturated']:4.0%} {m['frac_fell_over']:4.0%}"
         )
+    if "top_sensitivity_m_median" in land["morphologies"][0]:
+        typer.echo("  reward change of the 5 best controllers under a 1e-6 nudge (median / max, m):")
+        for m in land["morphologies"]:
+            name = ",".join(f"{v:.2f}" for v in m["morphology"])
+            typer.echo(f"    {name:<16} {m['top_sensitivity_m_median']:.4f} / {m['top_sensitivity_m_max']:.4f}")
     typer.echo(f"  distinct best controllers: {land['best_controllers_distinct']} of {land['n_morphologies']}")
     typer.echo("  transplant loss % (rows = best controller of morphology i, columns = morphology j):")
     for row in land["transplant_loss_pct"]:
