@@ -87,7 +87,7 @@ def _when(value: datetime | None) -> str:
 
 templates = Environment(
     loader=FileSystemLoader(TEMPLATE_DIR),
-    autoescape=True,  # every {{ }} is HTML-escaped; the templates never use |safe
+    autoescape=True,  # every {{ }} is HTML-escaped; no template marks a value as safe
     undefined=StrictUndefined,
     trim_blocks=True,
     lstrip_blocks=True,
@@ -149,18 +149,23 @@ class DashboardRoute(APIRoute):
             except FabloopError as exc:
                 response = _error_response(request, exc.status, exc.code, exc.message, exc.detail)
             except RequestValidationError as exc:
-                first = exc.errors()[0] if exc.errors() else {}
-                where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
-                message = (
-                    f"{where}: {first.get('msg', 'invalid input')}"
-                    if where
-                    else str(first.get("msg", "invalid input"))
-                )
-                response = _error_response(request, 422, "validation_error", message, None)
+                response = _error_response(request, 422, *_validation_message(exc), None)
             secure(response.headers)
             return response
 
         return route
+
+
+def _validation_message(exc: RequestValidationError) -> tuple[str, str]:
+    """``(code, message)`` of a validation error, like the service's (the code is the error type when
+    there is one kind; the message names the first field)."""
+    errors = exc.errors()
+    types = {str(e.get("type", "")) for e in errors}
+    code = types.pop() if len(types) == 1 else "validation_error"
+    first = errors[0] if errors else {}
+    where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
+    message = str(first.get("msg", "invalid input"))
+    return code, f"{where}: {message}" if where else message
 
 
 def _error_response(request: Request, status: int, code: str, message: str, detail: Any) -> Response:
