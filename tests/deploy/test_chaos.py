@@ -133,13 +133,19 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
         plan = ["worker"] * WORKER_KILLS + ["server"] * SERVER_KILLS
         chaos.rng.shuffle(plan)
         plan.insert(len(plan) // 2, "database")
+        # Faults are paced by the campaign's progress, not the clock, so they spread over the run on a fast
+        # machine as on a slow one: fault j waits for 75 % * j / n of the trials (no wait when behind).
+        total = WAFERS * K * TRIALS
         wait_for(lambda: cluster.campaign(cid)["counts"]["trials"] >= 3, timeout_s=90, what="first trials")
         faults_started = time.monotonic()
-        for action in plan:
-            status = cluster.campaign(cid)["status"]
-            assert status == "active", f"the campaign finished before the faults did ({action} pending)"
+        for j, action in enumerate(plan):
+            threshold = int(0.75 * total * j / len(plan))
+            wait_for(lambda t=threshold: (c := cluster.campaign(cid))["status"] != "active"
+                     or c["counts"]["trials"] >= t, timeout_s=120, what=f"{threshold} trials")
+            assert cluster.campaign(cid)["status"] == "active", \
+                f"the campaign finished before the faults did ({len(plan) - j} pending)"
             {"worker": chaos.kill_worker, "server": chaos.kill_server, "database": chaos.restart_database}[action]()
-            time.sleep(chaos.rng.uniform(1.0, 2.5))
+            time.sleep(chaos.rng.uniform(0.3, 1.0))
         faults_s = time.monotonic() - faults_started
 
         final = cluster.wait_campaign_complete(cid, timeout_s=240)
