@@ -17,6 +17,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import httpx
+
 from fabloop.demo.procs import Interrupted, interrupts_raise
 from fabloop.demo.stack import LocalStack
 
@@ -244,6 +246,11 @@ def run_demo(config: DemoConfig) -> int:
     except Interrupted as exc:
         _log(f"{exc} received: stopping the workers and the server…")
         code = 130
+    except (RuntimeError, OSError, httpx.HTTPError) as exc:  # a child failed to start, the server died...
+        _log(f"the demo failed: {exc}")
+        if stack.server is not None and not stack.server.alive():
+            _log(f"server log ({stack.server.log_path}):\n{stack.server.log_tail(1500)}")
+        code = 1
     finally:
         stack.close()
         left = [pid for pid in stack.children.pids() if _pid_alive(pid)]
