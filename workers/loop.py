@@ -345,6 +345,7 @@ class RobotRun:
             raise
         self.stats.trials_posted += 1
         tuner.tell_own([stored])  # type: ignore[list-item]
+        self._show(tuner, f"robot {claim.robot.id} ")
         emit(logging.INFO, "trial_posted", **fields, reward=outcome.reward, phase=phase.value,
              server_id=getattr(stored, "id", None), n_done=tuner.n_done, budget=tuner.budget,
              best_reward=tuner.best_reward, wall_s=round(outcome.wall_s, 3))

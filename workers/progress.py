@@ -65,5 +65,7 @@ class SlotProgress:
             return
         with self._lock:
             fields: dict[str, Any] = {"best": "-" if best is None else f"{best:.4g}"}
+            if total is None:  # idle: an empty bar
+                done, total = 0, 1
             self._progress.update(self._tasks[slot], description=status, completed=done or 0, total=total,
                                   **fields)
