@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import cma
 import numpy as np
 
 from optimizer.acquisition import UcbAcquisition, beta
@@ -134,6 +133,8 @@ class CmaEs(_AskTell):
         }
         if popsize is not None:
             opts["popsize"] = popsize
+        import cma  # imported here: cma pulls in scipy.stats and matplotlib (~1.5 s), needed by CMA-ES only
+
         self._es = cma.CMAEvolutionStrategy(x0, sigma, opts)
         self._asked: list[FloatArray] = []  # solutions of the current generation, pycma scale
         self._handed = 0  # how many of them ask() has returned

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy.stats import qmc
 
 from optimizer.types import FloatArray
 
@@ -248,6 +247,8 @@ def initial_design(
 
 def sobol_points(n: int, d: int, rng: np.random.Generator) -> FloatArray:
     """The first ``n`` points ``(n, d)`` of a Sobol sequence scrambled with ``rng``."""
+    from scipy.stats import qmc  # lazily: scipy.stats costs ~0.5 s at import, and workers start often
+
     try:
         sampler = qmc.Sobol(d, scramble=True, rng=rng)
     except TypeError:  # scipy < 1.15 names the argument `seed`
