@@ -7,6 +7,7 @@ import os
 import re
 import shutil
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -176,10 +177,11 @@ def test_campaign_page_live_in_chromium(live_server: Any, browser: Any, artifact
         assert "recorded" in trial.locator(".message").text_content()
 
         page.screenshot(path=str(artifacts_dir / "campaign-full.png"), full_page=True)
+        page.evaluate("() => window.scrollTo(0, 0)")
         page.screenshot(path=str(artifacts_dir / "campaign.png"))
-        if os.environ.get("FABLOOP_UPDATE_SCREENSHOT") == "1":
-            shutil.copy(artifacts_dir / "campaign.png", live_server.log_path.parents[0] / "dashboard.png")
-            dest = os.path.join(os.path.dirname(__file__), "..", "..", DOCS_SCREENSHOT)
+        if os.environ.get("FABLOOP_UPDATE_SCREENSHOT") == "1":  # refresh the committed picture
+            dest = Path(__file__).resolve().parents[2] / DOCS_SCREENSHOT
+            dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy(artifacts_dir / "campaign.png", dest)
         assert not problems, problems
         assert lag_s < 8.0

@@ -48,7 +48,7 @@ function robotRow(robot, trialsPerRobot, bestId) {
     el("td", { class: "num" }, String(robot.slot)),
     el("td", { class: "morph" }, morphologyText(robot.morphology)),
     el("td", {}, el("span", { class: `badge status-${robot.status}` }, defective ? "defective ✕" : robot.status.replace("_", " "))),
-    el("td", { class: "worker" }, robot.claimed_by || (robot.status === "claimed" ? "?" : "")),
+    el("td", { class: "worker" }, el("span", { title: robot.claimed_by || "" }, robot.claimed_by || (robot.status === "claimed" ? "?" : ""))),
     el(
       "td",
       { class: "num" },
