@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import uuid
-from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -89,25 +88,7 @@ def _check_owner(claim: Claim, principal: Principal) -> None:
         raise NotClaimOwner(f"claim {claim.id} belongs to another worker")
 
 
-@dataclass(frozen=True)
-class CampaignConfig:
-    """The immutable settings of a campaign a hot path needs (cached per process)."""
-
-    controller_space: tuple[dict[str, Any], ...]
-    lease_s: float
-
-
-def campaign_config(ctx: ServiceContext, session: Session, campaign_id: int) -> CampaignConfig:
-    """The campaign's immutable settings, read once per process (spaces and lease never change)."""
-    cached = ctx.cache.get(("campaign", campaign_id))
-    if cached is None:
-        campaign = repository.get_campaign(session, campaign_id)
-        cached = CampaignConfig(controller_space=tuple(campaign.controller_space), lease_s=campaign.lease_s)
-        ctx.cache[("campaign", campaign_id)] = cached
-    return cached
-
-
-def check_controller(campaign: Campaign | CampaignConfig, controller: list[float]) -> list[float]:
+def check_controller(campaign: Campaign, controller: list[float]) -> list[float]:
     """Check a controller against the campaign's controller space (length and bounds).
 
     Raises:
@@ -272,7 +253,7 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
     def write(session: Session) -> LeaseStatus:
         now = ctx.clock.now()
         claim = _fenced(session, principal, claim_id, body.epoch, now)
-        claim.extend(now, campaign_config(ctx, session, claim.campaign_id).lease_s)
+        claim.extend(now, repository.get_campaign(session, claim.campaign_id).lease_s)
         repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
         return LeaseStatus(claim_id=claim.id, epoch=claim.epoch, lease_expires_at=claim.lease_expires_at)
 
@@ -302,7 +283,7 @@ def record_trial(
         stored = repository.find_trial(session, body.trial_id)
         if stored is None or stored.robot_id != claim.robot_id:
             _check_live(claim, body.epoch, now)
-        controller = check_controller(campaign_config(ctx, session, claim.campaign_id), body.controller)
+        controller = check_controller(repository.get_campaign(session, claim.campaign_id), body.controller)
         robot = repository.get_robot(session, claim.robot_id, lock=True)
         fields = {
             "trial_id": body.trial_id,

@@ -18,8 +18,7 @@ class ServiceContext:
         db: Transaction runner over the (write, read) engines.
         clock: Time source (a :class:`~service.clock.FakeClock` in lease tests).
         settings: The process settings.
-        cache: Process-local cache of immutable rows (campaign spaces); safe across replicas because
-            what it holds never changes.
+        cache: Process-local cache (resolved tokens, for ``auth.TOKEN_CACHE_TTL_S``).
     """
 
     db: Database
