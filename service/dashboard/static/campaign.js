@@ -10,7 +10,6 @@ const placeholder = main.dataset.placeholder;
 const live = document.getElementById("live-status");
 
 let etag = null;
-let latest = null;
 let timer = null;
 let failures = 0;
 
@@ -357,7 +356,7 @@ function setUpForms() {
 // ----------------------------------------------------------------------------- polling
 
 function render(data) {
-  latest = data;
+
   const steps = [renderSummary, renderCards, renderProgress, renderGp, renderCurves, renderBest, renderCross, renderOrderSheet, renderChoices];
   for (const step of steps) {
     try {
