@@ -142,13 +142,15 @@ def state_tag(session: Session, campaign_id: int) -> str:
     row = session.execute(
         select(
             select(Campaign.status).where(Campaign.id == campaign_id).scalar_subquery(),
+            select(Campaign.created_at).where(Campaign.id == campaign_id).scalar_subquery(),
             select(func.max(Event.id)).where(Event.campaign_id == campaign_id).scalar_subquery(),
         )
     ).one()
-    status, last_event = row
+    status, created_at, last_event = row
     if status is None:
         raise CampaignNotFound(f"campaign {campaign_id} does not exist")
-    raw = f"{DATA_FORMAT}:{campaign_id}:{status}:{n_trials}:{last_trial}:{last_event}"
+    # created_at tells a campaign from another one reusing its id (a database rebuilt under the server).
+    raw = f"{DATA_FORMAT}:{campaign_id}:{created_at}:{status}:{n_trials}:{last_trial}:{last_event}"
     return hashlib.sha256(raw.encode()).hexdigest()[:20]
 
 

@@ -356,7 +356,6 @@ function setUpForms() {
 // ----------------------------------------------------------------------------- polling
 
 function render(data) {
-
   const steps = [renderSummary, renderCards, renderProgress, renderGp, renderCurves, renderBest, renderCross, renderOrderSheet, renderChoices];
   for (const step of steps) {
     try {
