@@ -13,6 +13,7 @@ deterministic "noise" of chaotic gaits that an optimiser sees near the top).
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from typing import Any
@@ -54,7 +55,10 @@ def speed(*, episodes: int, seed: int = 0) -> dict[str, Any]:
 
     Returns:
         ``{"episode_wall_s_p50", "episode_wall_s_p90", "episode_wall_s_max", "real_time_factor"
-        (episode length / p50), "n", "connect_s", "episode_s", "config_hash", "meets_target"}``.
+        (episode length / wall p50), "n", "connect_s", "episode_s", "config_hash", "meets_target",
+        "episode_cpu_s_p50", "real_time_factor_cpu", "load_avg_1min", "n_cpus"}``. The CPU-time figures
+        (this process only) are what one idle core would give when the machine is shared: compare the
+        load average with the number of CPUs.
     """
     import numpy as np
 
@@ -68,13 +72,17 @@ def speed(*, episodes: int, seed: int = 0) -> dict[str, Any]:
     t0 = time.perf_counter()
     evaluator = SimEvaluator(config)
     connect_s = time.perf_counter() - t0
-    walls = []
+    walls, cpus = [], []
+    load_before = os.getloadavg()[0]
     try:
         for ctrl in ctrls:
+            c0 = time.process_time()
             walls.append(evaluator.evaluate((1.0, 1.0, 1.0), ctrl).wall_s)
+            cpus.append(time.process_time() - c0)
     finally:
         evaluator.close()
     p50, p90 = (float(v) for v in np.percentile(walls, [50, 90]))
+    cpu_p50 = float(np.median(cpus))
     rtf = config.episode_s / p50
     return {
         "episode_wall_s_p50": p50,
@@ -86,6 +94,10 @@ def speed(*, episodes: int, seed: int = 0) -> dict[str, Any]:
         "episode_s": config.episode_s,
         "config_hash": config.config_hash(),
         "meets_target": rtf >= TARGET_REAL_TIME_FACTOR,
+        "episode_cpu_s_p50": cpu_p50,
+        "real_time_factor_cpu": config.episode_s / cpu_p50,
+        "load_avg_1min": float(max(load_before, os.getloadavg()[0])),
+        "n_cpus": os.cpu_count(),
     }
 
 
@@ -111,6 +123,8 @@ def _print(result: dict[str, Any]) -> None:
     typer.echo(f"episodes timed         {result['n']}  ({result['episode_s']:.2f} s simulated each)")
     typer.echo(f"episode wall p50/p90   {result['episode_wall_s_p50']:.3f} s / {result['episode_wall_s_p90']:.3f} s")
     typer.echo(f"real-time factor       {result['real_time_factor']:.0f}x  (target >= {TARGET_REAL_TIME_FACTOR:.0f}x: {ok})")
+    typer.echo(f"episode CPU time p50   {result['episode_cpu_s_p50']:.3f} s  ({result['real_time_factor_cpu']:.0f}x real time on one core)")
+    typer.echo(f"load average (1 min)   {result['load_avg_1min']:.1f} on {result['n_cpus']} CPUs")
     typer.echo(f"client connect         {result['connect_s'] * 1000:.0f} ms")
     typer.echo(f"config hash            {result['config_hash']}")
     land = result.get("landscape")

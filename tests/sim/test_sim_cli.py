@@ -88,5 +88,5 @@ def test_bench_sim_json():
     res = run("bench", "sim", "--episodes", "2", "--json")
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
-    assert {"episode_wall_s_p50", "episode_wall_s_p90", "real_time_factor", "n"} <= set(data)
+    assert {"episode_wall_s_p50", "episode_wall_s_p90", "real_time_factor", "n", "episode_cpu_s_p50"} <= set(data)
     assert data["n"] == 2 and data["real_time_factor"] > 1.0
