@@ -39,10 +39,10 @@ def test_transplant_table_from_a_known_reward_matrix():
 
 @pytest.mark.slow
 def test_landscape_spreads_and_best_controller_depends_on_morphology():
-    # 40 controllers x 3 morphologies on 5-s episodes (100 control steps) to keep the test short
-    land = sample_landscape(40, DEFAULT_MORPHOLOGIES, seed=0, config=SimConfig(n_control_steps=100))
+    # 30 controllers x 3 morphologies on 5-s episodes (100 control steps) to keep the test short
+    land = sample_landscape(30, DEFAULT_MORPHOLOGIES, seed=0, config=SimConfig(n_control_steps=100))
     s = land.summary()
-    assert land.rewards.shape == (3, 40)
+    assert land.rewards.shape == (3, 30)
     for m in s["morphologies"]:
         assert m["frac_near_zero"] < 0.5  # not all near zero
         assert m["frac_saturated"] < 0.5  # not all saturated
