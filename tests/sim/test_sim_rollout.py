@@ -164,10 +164,17 @@ def test_walking_robot_stays_upright():
 
 
 def test_fast_enough(ev):
-    walls = sorted(ev.evaluate(NOMINAL, c).wall_s for c in (FAST_TRIPOD, BANG_TRIPOD, STILL))
-    # the target is 0.67 s on an idle core (see `fabloop bench sim`); this only catches gross regressions
-    # on a shared, loaded test machine
-    assert walls[1] < 3.0
+    import time
+
+    cpu = []
+    for c in (FAST_TRIPOD, BANG_TRIPOD, STILL):
+        t0 = time.process_time()
+        ev.evaluate(NOMINAL, c)
+        cpu.append(time.process_time() - t0)
+    # The target is 0.67 s of one idle core per 20.05-s episode (`fabloop bench sim` measures it; ~0.35 s
+    # here). CPU time, not wall time, so that a loaded test machine does not fail the test; the bound
+    # leaves room for a slower or hyper-threaded core and catches gross regressions.
+    assert sorted(cpu)[1] < 1.0
 
 
 @pytest.mark.parametrize(
