@@ -59,8 +59,8 @@ class RolloutResult:
 
     @property
     def provenance(self) -> dict[str, Any]:
-        """Where the reward came from: ``{"kind": "sim", "config_hash": ...}``."""
-        return {"kind": "sim", "config_hash": self.config_hash, "reward_mode": self.reward_mode}
+        """Where the reward came from: ``{"kind": "sim", "config_hash": ...}`` (the hash covers the reward mode)."""
+        return {"kind": "sim", "config_hash": self.config_hash}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict of every field."""

@@ -46,7 +46,7 @@ def test_result_shape_and_provenance(ev):
     assert {"reward", "dx", "dy", "final_height_m", "fell_over", "saturation_fraction", "wall_s",
             "config_hash", "n_steps"} <= set(d)
     json.dumps(d)
-    assert r.provenance["kind"] == "sim" and r.provenance["config_hash"] == SimConfig().config_hash()
+    assert r.provenance == {"kind": "sim", "config_hash": SimConfig().config_hash()}
     assert r.n_steps == 401 and r.wall_s > 0.0
     assert r.reward == pytest.approx(r.dx - 0.1 * abs(r.dy))
     assert 0.0 <= r.saturation_fraction <= 1.0
