@@ -283,6 +283,13 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
                 for m in methods
                 if m != REFERENCE_METHOD
             },
+            # each method's final best against standard BO's final best (its whole budget)
+            "vs_final": {
+                m: improvement_pct(float(bands[m]["cycle"]["median"][-1]), float(ref[-1]))
+                for m in methods
+                if m != REFERENCE_METHOD
+            },
+            "reference_final_cycle": len(ref),
             # the same at a matched number of morphologies (robots evaluated), where the batch is no advantage
             "morphologies": {
                 m: {
@@ -309,19 +316,35 @@ def _ratio(ref_cycles: float, cycles: float, ref_budget: int) -> dict[str, Any]:
     return {"value": ref_cycles / cycles, "lower_bound": False, "text": f"{ref_cycles / cycles:.2f}"}
 
 
+#: Table I: two picked morphologies differ by at least this much in some leg scale (a fraction of its range).
+MIN_MORPHOLOGY_GAP = 0.1
+
+
 def best_pairs(
-    groups: dict[str, list[RunCurves]], n: int = 4, methods: Sequence[str] | None = None
+    groups: dict[str, list[RunCurves]],
+    n: int = 4,
+    methods: Sequence[str] | None = None,
+    min_gap: float = MIN_MORPHOLOGY_GAP,
+    bounds: Sequence[tuple[float, float]] = ((0.7, 1.4),) * 3,
 ) -> list[dict[str, Any]]:
     """The ``n`` best robots (morphology with its best controller) across runs, for Table I.
+
+    Picked greedily by ``R*``, skipping a robot whose leg scales are all within ``min_gap`` of a range of
+    an already picked one: a batch BO's later wafers hold near-copies of its best robot, and
+    transplanting controllers between near-copies says nothing about morphology-specific gaits.
 
     Args:
         groups: Output of :func:`group_runs`.
         n: How many.
         methods: Restrict to these methods (default all).
+        min_gap: Minimum max-norm distance between picked morphologies, as a fraction of each range.
+        bounds: ``(low, high)`` of each morphology parameter.
 
     Returns:
         Dicts ``{"method", "seed", "robot", "cycle", "theta_m", "theta_c", "reward"}``, best first.
     """
+    lo = np.array([b[0] for b in bounds])
+    span = np.array([b[1] - b[0] for b in bounds])
     cands = []
     for m, runs in groups.items():
         if methods is not None and m not in methods:
@@ -331,6 +354,13 @@ def best_pairs(
                 if math.isfinite(rb.score):
                     cands.append((rb.score, m, c.seed, rb))
     cands.sort(key=lambda t: -t[0])
+    picked: list[tuple[float, str, int, Robot]] = []
+    for cand in cands:
+        u = (cand[3].theta_m - lo) / span
+        if all(np.max(np.abs(u - (p[3].theta_m - lo) / span)) >= min_gap for p in picked):
+            picked.append(cand)
+        if len(picked) == n:
+            break
     return [
         {
             "method": m,
@@ -341,7 +371,7 @@ def best_pairs(
             "theta_c": rb.theta_c_best.tolist(),
             "reward": score,
         }
-        for score, m, seed, rb in cands[:n]
+        for score, m, seed, rb in picked
     ]
 
 

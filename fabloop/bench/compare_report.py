@@ -196,8 +196,17 @@ def plot_learning_curves(summary: dict[str, Any], path: Path) -> None:
             x = np.arange(1, len(b["median"]) + 1)
             style = "--" if m == "hpc-bbo-contextual-parallel" else "-"
             n = summary["n_runs"][m]
-            ax.plot(x, b["median"], style, color=_COLORS[m], lw=1.8, label=f"{_LABELS[m]} (n={n})")
-            ax.fill_between(x, b["p35"], b["p65"], color=_COLORS[m], alpha=0.15, lw=0)
+            counts = np.asarray(b["n"])
+            full = counts == counts.max()
+            # solid while every run contributes; dotted where only longer (finished) runs remain
+            med = np.asarray(b["median"], dtype=float)
+            ax.plot(
+                x, np.where(full, med, np.nan), style, color=_COLORS[m], lw=1.8, label=f"{_LABELS[m]} (n={n})"
+            )
+            if not full.all():
+                tail = np.where(~full | np.roll(~full, -1), med, np.nan)
+                ax.plot(x, tail, ":", color=_COLORS[m], lw=1.2)
+            ax.fill_between(x, b["p35"], b["p65"], where=counts >= 2, color=_COLORS[m], alpha=0.15, lw=0)
         ax.set_xscale("log")
         ax.set_xlabel(f"{titles[axis]} (log scale)")
         ax.grid(True, which="both", alpha=0.3)
@@ -376,6 +385,10 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
                 vals = ", ".join(f"c{c}: {_pct(v)}" for c, v in imp["methods"][m].items())
                 paper = {"hpc-bbo": "+267 %", "hpc-bbo-contextual": "+360 %"}.get(m, "—")
                 lines.append(f"{m} vs standard BO at matched cycles: {vals}  (paper: {paper})")
+                lines.append(
+                    f"{m} final vs standard BO final (cycle {imp['reference_final_cycle']}): "
+                    f"{_pct(imp['vs_final'][m])}"
+                )
     out["lines"] = lines
     return out
 
@@ -423,7 +436,10 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
     )
     L.append("## Fig. 3: learning curves\n")
     L.append("![Fig. 3](fig3_learning_curves.png)\n")
-    L.append("Log-scaled x axes: HPC-BBO ends at its wafer budget, the baselines run on.\n")
+    L.append(
+        "Log-scaled x axes: HPC-BBO ends at its wafer budget, the baselines run on. A dotted line marks where an "
+        "unfinished run has ended and the median is over fewer runs.\n"
+    )
     L.append(
         "## Best-so-far at cycles "
         + ", ".join(map(str, TABLE_CYCLES))
@@ -473,10 +489,19 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
             "Below, the same at a matched number of morphologies (robots built), where the batch is no advantage.\n"
         )
         cyc = imp["cycles"]
-        L.append("| method | " + " | ".join(f"cycle {c}" for c in cyc) + " |")
-        L.append("|---|" + "---|" * len(cyc))
+        ref_end = imp["reference_final_cycle"]
+        L.append(
+            "| method | "
+            + " | ".join(f"cycle {c}" for c in cyc)
+            + f" | own final vs standard BO at cycle {ref_end} |"
+        )
+        L.append("|---|" + "---|" * (len(cyc) + 1))
         for m, vals in imp["methods"].items():
-            L.append(f"| {_LABELS[m]} | " + " | ".join(_pct(vals[str(c)]) for c in cyc) + " |")
+            L.append(
+                f"| {_LABELS[m]} | "
+                + " | ".join(_pct(vals[str(c)]) for c in cyc)
+                + f" | {_pct(imp['vs_final'][m])} |"
+            )
         L.append("")
         morph_keys = sorted({int(k) for vals in imp["morphologies"].values() for k in vals})
         L.append("| method | " + " | ".join(f"{n} robots" for n in morph_keys) + " |")
@@ -488,7 +513,8 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
     if t1:
         L.append("## Table I: cross-evaluation of the 4 best robots\n")
         L.append(
-            "The 4 best robots over all runs and methods, each with the controller of its best trial. Entry (i, j) is "
+            "The 4 best robots over all runs and methods (greedily by R*, skipping near-copies: picked morphologies differ "
+            "by ≥ 10 % of the range in some leg scale), each with the controller of its best trial. Entry (i, j) is "
             "100·(R(m_j, c_i) − R(m_j, c_j)) / R(m_j, c_j): controller i on morphology j, relative to morphology j's "
             f"own controller (16 episodes re-simulated; diagonal reproduces the logged rewards: "
             f"{'yes' if t1['diagonal_matches_log'] else 'NO'}).\n"
