@@ -184,7 +184,7 @@ def plot_learning_curves(summary: dict[str, Any], path: Path) -> None:
     """Fig. 3: median and 35-65th percentile of best-so-far against cycles, morphologies, experiments."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), sharey=True)
     titles = {
         "cycle": "fabrication cycles",
         "morphology": "morphologies evaluated",
@@ -214,9 +214,10 @@ def plot_learning_curves(summary: dict[str, Any], path: Path) -> None:
         tau = summary["cycles_to_target"]["target"]
         axes[0].axhline(tau, color="k", lw=0.8, ls=":", label=f"target τ = {tau:.2f} m")
     axes[0].set_ylabel("best reward so far (m)")
-    axes[0].legend(fontsize=7.5, loc="upper left")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle("Best-so-far reward: median and 35th-65th percentile over seeds", fontsize=11)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
