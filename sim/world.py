@@ -12,17 +12,29 @@ import contextlib
 import ctypes
 import os
 import sys
+import threading
 from collections.abc import Iterator
 
 from sim.config import SimConfig
+
+#: File descriptors are process-wide: two threads redirecting at once would each save the other's
+#: ``/dev/null`` as "the original" and leave stdout/stderr silenced for good. One redirect at a time.
+_REDIRECT_LOCK = threading.RLock()
 
 
 @contextlib.contextmanager
 def quiet_output() -> Iterator[None]:
     """Send everything written to file descriptors 1 and 2 (C and Python) to ``/dev/null`` for the block.
 
-    Python-level exceptions still propagate; only the bytes written meanwhile are dropped.
+    Python-level exceptions still propagate; only the bytes written meanwhile are dropped. Thread-safe:
+    concurrent callers take turns (other threads' output during the block is dropped too).
     """
+    with _REDIRECT_LOCK, _redirected():
+        yield
+
+
+@contextlib.contextmanager
+def _redirected() -> Iterator[None]:
     sys.stdout.flush()
     sys.stderr.flush()
     try:

@@ -9,12 +9,6 @@ from typing import Any
 from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC, Provenance
 from workers.evaluators.base import EvaluationFailed, TrialAborted, TrialOutcome, TrialSpec, finite_metrics
 
-#: ``sim.world`` silences PyBullet by pointing file descriptors 1 and 2 at /dev/null while it imports and
-#: connects. That redirect is process-wide: two threads connecting at once can each save the other's
-#: /dev/null and leave stderr (the worker's logs) silenced for good. Slots build their evaluators one at
-#: a time under this lock.
-_CONNECT_LOCK = threading.Lock()
-
 _SIM_MORPHOLOGY = tuple(p.name for p in PAPER_MORPHOLOGY_SPEC)
 _SIM_CONTROLLER = tuple(p.name for p in PAPER_CONTROLLER_SPEC)
 
@@ -37,14 +31,14 @@ class SimTrialEvaluator:
     """
 
     def __init__(self, *, n_control_steps: int | None = None, config: Any = None) -> None:
-        with _CONNECT_LOCK:
-            from sim.config import SimConfig
-            from sim.rollout import SimEvaluator
+        # sim.world serialises its process-wide stdout/stderr redirect around the connect itself.
+        from sim.config import SimConfig
+        from sim.rollout import SimEvaluator
 
-            if config is None:
-                config = SimConfig() if n_control_steps is None else SimConfig(n_control_steps=n_control_steps)
-            self.config = config
-            self._sim = SimEvaluator(config)
+        if config is None:
+            config = SimConfig() if n_control_steps is None else SimConfig(n_control_steps=n_control_steps)
+        self.config = config
+        self._sim = SimEvaluator(config)
 
     def evaluate(self, trial: TrialSpec, *, cancel: threading.Event) -> TrialOutcome:
         """Simulate one episode; the result carries the config hash as provenance."""
