@@ -340,9 +340,9 @@ def _report(event: tuple[Any, ...]) -> None:
 # -- the parent process --------------------------------------------------------------------------------------
 #: The workers' parallel schedule is an addition to the paper's five methods; in the task order it trails
 #: the other HPC-BBO runs by this many seeds.
-PARALLEL_SEED_LAG = 1
+PARALLEL_SEED_LAG = 2
 #: The joint-space baselines cost one episode per cycle; their seeds run this many seeds ahead of HPC-BBO.
-BASELINE_SEED_LEAD = 2
+BASELINE_SEED_LEAD = 1
 
 
 def plan_tasks(out_dir: Path, preset: Preset, methods: Sequence[str], seeds: Sequence[int]) -> list[TaskSpec]:
