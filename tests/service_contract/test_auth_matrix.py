@@ -2,12 +2,20 @@
 
 The expected outcome of each (route, caller) pair is declared once, in ``ROUTES`` below. A route the
 app serves that the table does not declare fails the test, and so does a declared route the app no
-longer serves. Every refused request (401/403) must leave the database exactly as it was (all rows
-of all tables compared, not just counts).
+longer serves. Every refused request (401/403, or the dashboard's redirect to its sign-in page) must
+leave the database exactly as it was (all rows of all tables compared, not just counts).
+
+Two authentication schemes share the app: ``/api/v1`` takes a bearer token in the Authorization
+header only, the dashboard (``/dashboard``) takes its session cookie only. So a signed-in staff
+browser session (caller ``staff_session``) gets 401 from the API, and every bearer caller is "not
+signed in" for the dashboard (pages redirect to sign-in, its JSON routes answer 401).
 """
 
 from __future__ import annotations
 
+import base64
+import io
+import re
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,6 +25,8 @@ from typing import Any
 import pytest
 from contract_helpers import Seeded, db_snapshot, route_table, seed, snapshot_diff
 from service_helpers import Api, controller_for, small_campaign, trial_body
+
+from service.dashboard.sessions import COOKIE_NAME
 
 
 class Access(Enum):
@@ -34,6 +44,10 @@ class Access(Enum):
     OWNER = "owner"
     #: Admin only (tokens).
     ADMIN = "admin"
+    #: A dashboard page: the session cookie, else a 303 to the sign-in page.
+    SESSION_PAGE = "session_page"
+    #: A dashboard JSON route or staff action: the session cookie (and CSRF token), else 401.
+    SESSION_API = "session_api"
 
 
 #: Callers without a valid token, and the 401 code each must get.
@@ -48,7 +62,9 @@ UNAUTHENTICATED: dict[str, str] = {
 }
 #: Callers with a valid token.
 AUTHENTICATED = ("worker_a", "worker_b", "staff", "admin")
-CALLERS = (*UNAUTHENTICATED, *AUTHENTICATED)
+#: A browser signed in to the dashboard with the staff token (cookie + CSRF header, no bearer header).
+SESSION = "staff_session"
+CALLERS = (*UNAUTHENTICATED, *AUTHENTICATED, SESSION)
 
 #: Valid callers each access level lets through; the others get 403.
 ALLOWED: dict[Access, frozenset[str]] = {
@@ -58,6 +74,8 @@ ALLOWED: dict[Access, frozenset[str]] = {
     Access.WORKER: frozenset({"worker_a", "worker_b", "admin"}),
     Access.OWNER: frozenset({"worker_a", "admin"}),
     Access.ADMIN: frozenset({"admin"}),
+    Access.SESSION_PAGE: frozenset({SESSION}),
+    Access.SESSION_API: frozenset({SESSION}),
 }
 
 
@@ -149,6 +167,71 @@ def _manual_trial(ctx: Ctx, n: int) -> dict[str, Any]:
         "operator": "A. Liao",
         "station": "stand-1",
     }
+
+
+def _put(
+    path: Callable[[Ctx], str], body: Callable[[Ctx, int], Any]
+) -> Callable[[Ctx, int], tuple[str, Any, dict]]:
+    return lambda ctx, n: (path(ctx), body(ctx, n), {})
+
+
+def _gait_body() -> dict[str, Any]:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (4, 3), (200, 40, 40)).save(buf, format="PNG")
+    return {"media_type": "image/png", "data_base64": base64.b64encode(buf.getvalue()).decode()}
+
+
+def _upload_gait(ctx: Ctx) -> dict[str, Any]:
+    r = ctx.api.client.put(
+        f"/api/v1/robots/{ctx.seeded.robot_id}/gait", json=_gait_body(), headers=ctx.api.h("staff")
+    )
+    assert r.status_code == 200, r.text
+    return {}
+
+
+def _cross_evaluation(ctx: Ctx, n: int) -> dict[str, Any]:
+    wafers = ctx.api.get(f"/api/v1/campaigns/{ctx.seeded.auto_campaign['id']}/wafers").json()["items"]
+    ids = [r["id"] for r in wafers[0]["robots"][:2]]
+    return {"robot_ids": ids, "rewards": [[1.0, 0.5 + n], [0.25, 2.0]], "notes": "matrix"}
+
+
+def _upload_cross_evaluation(ctx: Ctx) -> dict[str, Any]:
+    path = f"/api/v1/campaigns/{ctx.seeded.auto_campaign['id']}/cross-evaluation"
+    r = ctx.api.client.put(path, json=_cross_evaluation(ctx, 0), headers=ctx.api.h("staff"))
+    assert r.status_code == 200, r.text
+    return {}
+
+
+def _static_name() -> str:
+    from service.dashboard.routes import STATIC_DIR
+
+    return sorted(p.name for p in STATIC_DIR.iterdir() if p.suffix in (".js", ".css"))[0]
+
+
+@dataclass(frozen=True)
+class Session:
+    """A signed-in dashboard session: its cookie and CSRF token."""
+
+    cookie: str
+    csrf: str
+
+
+def sign_in(api: Api, token: str) -> Session:
+    """Sign in to the dashboard with an API token; return the session's cookie and CSRF token."""
+    r = api.client.post("/dashboard/login", json={"token": token})
+    assert r.status_code == 200, r.text
+    cookie = r.cookies.get(COOKIE_NAME)
+    assert cookie, r.headers
+    api.client.cookies.clear()
+    page = api.client.get(
+        "/dashboard/", headers={"Cookie": f"{COOKIE_NAME}={cookie}"}, follow_redirects=False
+    )
+    assert page.status_code == 200, page.text[:300]
+    found = re.search(r'<meta name="csrf-token" content="([^"]+)">', page.text)
+    assert found, "no CSRF token in the page"
+    return Session(cookie=cookie, csrf=found.group(1))
 
 
 def _claim_path(action: str) -> Callable[[Ctx], str]:
@@ -267,6 +350,113 @@ ROUTES: dict[tuple[str, str], Rule] = {
         _post(lambda ctx: f"/api/v1/tokens/{ctx.extra['token_id']}/revoke"),
         prepare=_throwaway_token,
     ),
+    # the dashboard's /api/v1 additions (bearer tokens)
+    ("PUT", "/api/v1/robots/{robot_id}/gait"): Rule(
+        Access.ANY, _put(lambda ctx: _ROBOT(ctx) + "/gait", lambda ctx, n: _gait_body())
+    ),
+    ("GET", "/api/v1/robots/{robot_id}/gait"): Rule(
+        Access.ANY, _get(lambda ctx: _ROBOT(ctx) + "/gait"), prepare=lambda ctx: _upload_gait(ctx)
+    ),
+    ("DELETE", "/api/v1/robots/{robot_id}/gait"): Rule(
+        Access.STAFF,
+        lambda ctx, n: (_ROBOT(ctx) + "/gait", None, {}),
+        prepare=lambda ctx: _upload_gait(ctx),
+    ),
+    ("PUT", "/api/v1/campaigns/{campaign_id}/cross-evaluation"): Rule(
+        Access.ANY, _put(lambda ctx: _CAMPAIGN(ctx) + "/cross-evaluation", _cross_evaluation)
+    ),
+    ("GET", "/api/v1/campaigns/{campaign_id}/cross-evaluation"): Rule(
+        Access.ANY, _get(lambda ctx: _CAMPAIGN(ctx) + "/cross-evaluation"), prepare=_upload_cross_evaluation
+    ),
+    # the dashboard (session cookie)
+    ("GET", "/"): Rule(Access.PUBLIC, _get(lambda ctx: "/"), reason="redirects to the dashboard"),
+    ("GET", "/dashboard"): Rule(
+        Access.PUBLIC, _get(lambda ctx: "/dashboard"), reason="redirects to /dashboard/"
+    ),
+    ("GET", "/dashboard/login"): Rule(
+        Access.PUBLIC, _get(lambda ctx: "/dashboard/login"), reason="the sign-in form"
+    ),
+    ("POST", "/dashboard/login"): Rule(
+        Access.PUBLIC,
+        _post(lambda ctx: "/dashboard/login", lambda ctx, n: {"token": ctx.api.tokens["staff"]}),
+        reason="signing in: the credential is the token in the body, checked by test_dashboard_sign_in",
+    ),
+    ("GET", "/dashboard/static/{name}"): Rule(
+        Access.PUBLIC, _get(lambda ctx: f"/dashboard/static/{_static_name()}"), reason="scripts and styles"
+    ),
+    ("GET", "/dashboard/"): Rule(Access.SESSION_PAGE, _get(lambda ctx: "/dashboard/")),
+    ("GET", "/dashboard/campaigns/{campaign_id}"): Rule(
+        Access.SESSION_PAGE, _get(lambda ctx: f"/dashboard/campaigns/{ctx.seeded.auto_campaign['id']}")
+    ),
+    ("GET", "/dashboard/campaigns/{campaign_id}/export.json"): Rule(
+        Access.SESSION_PAGE,
+        _get(lambda ctx: f"/dashboard/campaigns/{ctx.seeded.auto_campaign['id']}/export.json"),
+    ),
+    ("GET", "/dashboard/campaigns/{campaign_id}/export.csv"): Rule(
+        Access.SESSION_PAGE,
+        _get(lambda ctx: f"/dashboard/campaigns/{ctx.seeded.auto_campaign['id']}/export.csv", level="trials"),
+    ),
+    ("GET", "/dashboard/wafers/{wafer_id}/order-sheet.{fmt}"): Rule(
+        Access.SESSION_PAGE, _get(lambda ctx: f"/dashboard/wafers/{ctx.seeded.wafer_id}/order-sheet.csv")
+    ),
+    ("GET", "/dashboard/robots/{robot_id}/gait"): Rule(
+        Access.SESSION_PAGE,
+        _get(lambda ctx: f"/dashboard/robots/{ctx.seeded.robot_id}/gait"),
+        prepare=lambda ctx: _upload_gait(ctx),
+    ),
+    ("GET", "/dashboard/api/campaigns/{campaign_id}/data"): Rule(
+        Access.SESSION_API,
+        _get(lambda ctx: f"/dashboard/api/campaigns/{ctx.seeded.auto_campaign['id']}/data"),
+    ),
+    ("POST", "/dashboard/api/wafers/{wafer_id}/order"): Rule(
+        Access.SESSION_API,
+        _post(
+            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/order", lambda ctx, n: {"notes": "x"}
+        ),
+        prepare=lambda ctx: _fresh_campaign(ctx, auto_fabricate=False),
+    ),
+    ("POST", "/dashboard/api/wafers/{wafer_id}/fabricated"): Rule(
+        Access.SESSION_API,
+        _post(
+            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/fabricated",
+            lambda ctx, n: {"defective_slots": "1"},
+        ),
+        prepare=_ordered_wafer,
+    ),
+    ("POST", "/dashboard/api/wafers/{wafer_id}/cancel"): Rule(
+        Access.SESSION_API,
+        _post(
+            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/cancel",
+            lambda ctx, n: {"reason": "x"},
+        ),
+        prepare=lambda ctx: _fresh_campaign(ctx, auto_fabricate=False),
+    ),
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/cancel"): Rule(
+        Access.SESSION_API,
+        _post(
+            lambda ctx: f"/dashboard/api/campaigns/{ctx.extra['campaign']['id']}/cancel",
+            lambda ctx, n: {"confirm": True},
+        ),
+        prepare=_fresh_campaign,
+    ),
+    ("POST", "/dashboard/api/robots/{robot_id}/trials"): Rule(
+        Access.SESSION_API,
+        _post(
+            lambda ctx: f"/dashboard/api/robots/{ctx.extra['robot_id']}/trials",
+            lambda ctx, n: {
+                "controller": ", ".join(str(v) for v in controller_for(ctx.seeded.grant["campaign"], 0.4)),
+                "reward": "0.5",
+                "operator": "A. Liao",
+            },
+        ),
+        prepare=lambda ctx: {"robot_id": _ready_robot(ctx)},
+    ),
+    ("POST", "/dashboard/logout"): Rule(
+        Access.SESSION_API,
+        _post(lambda ctx: "/dashboard/logout", lambda ctx, n: {}),
+        # its own session: signing out must not end the one the other routes use
+        prepare=lambda ctx: {"session": sign_in(ctx.api, ctx.api.tokens["staff"])},
+    ),
 }
 
 
@@ -276,11 +466,13 @@ def _ready_robot(ctx: Ctx) -> int:
 
 
 def _credentials(
-    api: Api, caller: str, revoked: str
+    api: Api, caller: str, revoked: str, session: Session
 ) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
     """``(headers, query params, cookies)`` of a caller."""
     worker = api.tokens["worker"]
     match caller:
+        case "staff_session":
+            return {"Cookie": f"{COOKIE_NAME}={session.cookie}", "X-CSRF-Token": session.csrf}, {}, {}
         case "anonymous":
             return {}, {}, {}
         case "malformed":
@@ -309,10 +501,16 @@ def _revoked_token(api: Api) -> str:
     return token["token"]
 
 
-def _expected_denial(rule: Rule, caller: str) -> tuple[int, str] | None:
-    """``(status, code)`` a caller must get, or ``None`` if it is let through."""
+def _expected_denial(rule: Rule, caller: str) -> tuple[int, str | None] | None:
+    """``(status, code)`` a caller must get, or ``None`` if it is let through (code ``None``: a redirect)."""
     if caller in ALLOWED[rule.access]:
         return None
+    if rule.access is Access.SESSION_PAGE:
+        return 303, None
+    if rule.access is Access.SESSION_API:
+        return 401, "sign_in_required"
+    if caller == SESSION:
+        return 401, "unauthenticated"  # a dashboard cookie is not an API credential
     if caller in UNAUTHENTICATED:
         return 401, UNAUTHENTICATED[caller]
     if rule.access is Access.OWNER and caller == "worker_b":
@@ -328,12 +526,13 @@ def test_every_route_is_declared(api: Api) -> None:
     assert not stale, f"ROUTES declares routes the app does not serve: {stale}"
     public = sorted(k for k, v in ROUTES.items() if v.access is Access.PUBLIC)
     assert all(ROUTES[k].reason for k in public), "every public route says why"
-    assert all(path == "/health" or method == "GET" for method, path in public)
+    assert all(method == "GET" or path == "/dashboard/login" for method, path in public)
 
 
 def test_auth_matrix(api: Api) -> None:
     revoked = _revoked_token(api)
     seeded = seed(api)
+    shared_session = sign_in(api, api.tokens["staff"])
     failures: list[str] = []
     cells = 0
     for key, rule in sorted(ROUTES.items(), key=lambda kv: kv[0][1]):
@@ -346,13 +545,21 @@ def test_auth_matrix(api: Api) -> None:
         got_through = []
         for n, caller in enumerate(order):
             path, body, params = rule.build(ctx, n)
-            headers, auth_params, cookies = _credentials(api, caller, revoked)
+            session = ctx.extra.get("session", shared_session)
+            headers, auth_params, cookies = _credentials(api, caller, revoked, session)
             expected = _expected_denial(rule, caller)
             before = db_snapshot(api) if expected is not None else None
             api.client.cookies.clear()
             for name, value in cookies.items():
                 api.client.cookies.set(name, value)
-            r = api.client.request(method, path, json=body, params={**params, **auth_params}, headers=headers)
+            r = api.client.request(
+                method,
+                path,
+                json=body,
+                params={**params, **auth_params},
+                headers=headers,
+                follow_redirects=False,
+            )
             api.client.cookies.clear()
             cells += 1
             where = f"{method} {template} as {caller}: {r.status_code} {r.text[:200]}"
@@ -360,15 +567,22 @@ def test_auth_matrix(api: Api) -> None:
                 failures.append(f"5xx: {where}")
                 continue
             if expected is None:
-                if r.status_code in (401, 403):
+                if r.status_code in (401, 403) or (
+                    r.status_code == 303 and r.headers.get("location", "").startswith("/dashboard/login")
+                ):
                     failures.append(f"refused an allowed caller: {where}")
-                elif r.is_success:
+                elif r.is_success or (rule.access is Access.PUBLIC and r.is_redirect):
                     got_through.append(caller)
                 continue
             status, code = expected
-            if r.status_code != status or r.json().get("code") != code:
+            if code is None:  # a dashboard page: redirected to the sign-in page, back to this page
+                location = r.headers.get("location", "")
+                if r.status_code != 303 or not location.startswith("/dashboard/login?next="):
+                    failures.append(f"expected a 303 to the sign-in page: {where} {location}")
+            elif r.status_code != status or r.json().get("code") != code:
                 failures.append(f"expected {status} {code}: {where}")
-            if status == 401 and r.headers.get("www-authenticate", "").lower() != "bearer":
+            bearer_api = rule.access not in (Access.SESSION_PAGE, Access.SESSION_API)
+            if status == 401 and bearer_api and r.headers.get("www-authenticate", "").lower() != "bearer":
                 failures.append(f"401 without 'WWW-Authenticate: Bearer': {where}")
             assert before is not None
             changed = snapshot_diff(before, db_snapshot(api))
@@ -424,3 +638,53 @@ def test_malformed_authorization_headers_are_401(api: Api, header: str) -> None:
     r = api.client.get("/api/v1/campaigns", headers={"Authorization": value.encode("utf-8")})
     assert r.status_code == 401, r.text
     assert r.json()["code"] in {"unauthenticated", "invalid_token"}
+
+
+def test_dashboard_sign_in_and_session_rules(api: Api) -> None:
+    seeded = seed(api)
+    refused = [
+        (api.tokens["worker"], 403, "forbidden"),  # worker tokens are for daemons
+        ("fbl_" + "C" * 43, 401, "invalid_token"),
+        ("not-a-token", 401, "invalid_token"),
+        (_revoked_token(api), 401, "token_revoked"),
+    ]
+    before = db_snapshot(api)
+    for token, status, code in refused:
+        r = api.client.post("/dashboard/login", json={"token": token})
+        assert (r.status_code, r.json()["code"]) == (status, code), r.text
+        assert COOKIE_NAME not in r.cookies
+    assert snapshot_diff(before, db_snapshot(api)) == {}
+
+    # a staff action needs this session's CSRF token; a read-only session may not act
+    r = api.post("/api/v1/tokens", {"role": "staff", "name": "browser"}, role="admin")
+    token = r.json()
+    session = sign_in(api, token["token"])
+    wafer = f"/dashboard/api/wafers/{seeded.wafer_id}/order"
+    cookie = {"Cookie": f"{COOKIE_NAME}={session.cookie}"}
+    before = db_snapshot(api)
+    for extra in (
+        {},
+        {"X-CSRF-Token": "wrong"},
+        {"X-CSRF-Token": session.csrf, "Origin": "https://evil.example"},
+    ):
+        r = api.client.post(wafer, json={"notes": "x"}, headers=cookie | extra)
+        assert (r.status_code, r.json()["code"]) == (403, "csrf_failed"), (extra, r.text)
+    r = api.client.post("/dashboard/login", json={"token": token["token"], "read_only": True})
+    ro_cookie = {"Cookie": f"{COOKIE_NAME}={r.cookies.get(COOKIE_NAME)}"}
+    api.client.cookies.clear()
+    page = api.client.get("/dashboard/", headers=ro_cookie)
+    ro_csrf = re.search(r'<meta name="csrf-token" content="([^"]+)">', page.text).group(1)
+    after_login = db_snapshot(api)
+    r = api.client.post(wafer, json={"notes": "x"}, headers=ro_cookie | {"X-CSRF-Token": ro_csrf})
+    assert (r.status_code, r.json()["code"]) == (403, "read_only_session"), r.text
+    assert snapshot_diff(after_login, db_snapshot(api)).keys() <= {"dashboard_session"}
+    assert snapshot_diff(before, after_login).keys() <= {"dashboard_session"}
+
+    # revoking the token ends its sessions on the next request
+    page = f"/dashboard/campaigns/{seeded.auto_campaign['id']}"
+    assert api.client.get(page, headers=cookie, follow_redirects=False).status_code == 200
+    assert api.post(f"/api/v1/tokens/{token['id']}/revoke", role="admin").status_code == 200
+    r = api.client.get(page, headers=cookie, follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"].startswith("/dashboard/login?next=")
+    r = api.client.get(f"/dashboard/api/campaigns/{seeded.auto_campaign['id']}/data", headers=cookie)
+    assert (r.status_code, r.json()["code"]) == (401, "sign_in_required")
