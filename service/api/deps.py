@@ -67,8 +67,9 @@ After = Annotated[int, Query(ge=0, le=ID_MAX, description="Cursor: the previous 
 
 
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` entries documenting ErrorBody answers."""
+    """OpenAPI ``responses`` entries documenting ErrorBody answers (400, 401 and 422 on every route)."""
     text = {
+        400: "Malformed request body (not UTF-8, not JSON, duplicate keys, nested too deep)",
         401: "Missing, malformed or revoked token",
         403: "Role not allowed, or another worker's claim",
         404: "Unknown id",
@@ -78,4 +79,4 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         422: "Invalid input",
         503: "Database or optimizer unavailable",
     }
-    return {c: {"model": ErrorBody, "description": text[c]} for c in (401, 422, *codes)}
+    return {c: {"model": ErrorBody, "description": text[c]} for c in (400, 401, 422, *codes)}
