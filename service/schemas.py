@@ -17,7 +17,15 @@ from enum import StrEnum
 from typing import Annotated, Any, Literal
 from uuid import UUID
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    field_validator,
+    model_validator,
+)
 
 #: Longest accepted name (campaign, worker, parameter, operator, station...).
 NAME_MAX = 200
@@ -219,11 +227,11 @@ class UcbSpec(_Request):
     """GP-UCB exploration settings (ALGORITHM.md: beta schedule, ``paper_compat``)."""
 
     beta_schedule: Literal["brochu", "constant"] = "brochu"
-    nu: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 0.1
-    delta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.1
+    nu: Annotated[float, BeforeValidator(_json_number), Field(gt=0, le=100, allow_inf_nan=False)] = 0.1
+    delta: Annotated[float, BeforeValidator(_json_number), Field(gt=0, lt=1, allow_inf_nan=False)] = 0.1
     #: sqrt(beta) for the ``constant`` schedule (ignored by ``brochu``).
-    sqrt_beta: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 2.0
-    paper_compat: bool = False
+    sqrt_beta: Annotated[float, BeforeValidator(_json_number), Field(gt=0, le=100, allow_inf_nan=False)] = 2.0
+    paper_compat: StrictBool = False
 
     model_config = ConfigDict(
         extra="forbid",
@@ -247,22 +255,22 @@ class CampaignCreate(_Request):
     morphology_space: SpaceSpec = Field(default_factory=_paper_morphology_space)
     controller_space: SpaceSpec = Field(default_factory=_paper_controller_space)
     #: K, robots per wafer.
-    wafer_capacity: Annotated[int, Field(ge=1, le=64)] = 5
+    wafer_capacity: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=64)] = 5
     #: Wafers (fabrication cycles) the campaign may spend, the first one included.
-    wafer_budget: Annotated[int, Field(ge=1, le=1000)] = 6
+    wafer_budget: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=1000)] = 6
     #: Controller trials per robot (the paper's N_c).
-    trials_per_robot: Annotated[int, Field(ge=1, le=10_000)] = 30
+    trials_per_robot: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=10_000)] = 30
     #: Initial random controllers before GP-UCB (the paper's init_uc).
-    n_init_controllers: Annotated[int, Field(ge=0, le=10_000)] = 5
+    n_init_controllers: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=10_000)] = 5
     init_design: Literal["sobol", "random"] = "sobol"
     ucb: UcbSpec = Field(default_factory=UcbSpec)
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
+    seed: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=2**63 - 1)] = 0
     #: Order and fabricate each proposed wafer at once, all good (simulation campaigns).
-    auto_fabricate: bool = False
+    auto_fabricate: StrictBool = False
     #: Lease L of a claim, seconds; workers heartbeat every L/3.
-    lease_s: Annotated[float, Field(ge=0.5, le=86_400, allow_inf_nan=False)] = 60.0
+    lease_s: Annotated[float, BeforeValidator(_json_number), Field(ge=0.5, le=86_400, allow_inf_nan=False)] = 60.0
     #: Claims a robot may get before it becomes ``needs_attention``.
-    max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
+    max_attempts: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
     notes: Notes = ""
 
     model_config = ConfigDict(
@@ -499,7 +507,7 @@ class TrialReport(_Request):
     provenance: Provenance = Field(default_factory=Provenance)
     #: Extra finite figures (dx, dy, final_height, saturation...).
     metrics: Metrics = Field(default_factory=dict)
-    wall_s: Annotated[float, Field(ge=0, le=86_400 * 30, allow_inf_nan=False)] = 0.0
+    wall_s: Annotated[float, BeforeValidator(_json_number), Field(ge=0, le=86_400 * 30, allow_inf_nan=False)] = 0.0
 
     model_config = ConfigDict(
         extra="forbid",
@@ -589,7 +597,7 @@ class ClaimRequest(_Request):
     #: Defaults to the token's name.
     worker_name: Name | None = None
     #: Only claim robots of this campaign.
-    campaign_id: Annotated[int, Field(ge=1)] | None = None
+    campaign_id: Annotated[int, BeforeValidator(_json_number), Field(ge=1)] | None = None
 
     model_config = ConfigDict(
         extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"worker_name": "lab-pc-3/1"}]}
@@ -645,7 +653,7 @@ class ClaimRelease(_Request):
 
     epoch: Epoch
     reason: Notes = ""
-    failed: bool = False
+    failed: StrictBool = False
 
     model_config = ConfigDict(
         extra="forbid",
