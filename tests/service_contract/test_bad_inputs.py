@@ -164,6 +164,33 @@ def _cases() -> Iterator[Case]:
     yield Case(
         "controller as a dict", 422, "list_type", _post(_TRIALS, lambda s: s.trial(controller={"a": 1}))
     )
+    # found by Schemathesis (S3): pydantic's lax mode coerced these
+    yield Case(
+        "release failed: 0",
+        422,
+        "bool_type",
+        _post(
+            lambda s: s.claim_path(action="release"),
+            lambda s: {"epoch": s.seeded.grant["epoch"], "failed": 0},
+        ),
+    )
+    yield Case("wall_s false", 422, "value_error", _post(_TRIALS, lambda s: s.trial(wall_s=False)))
+    yield Case(
+        "auto_fabricate 'true'",
+        422,
+        "bool_type",
+        _post(_CAMPAIGNS, _campaign(auto_fabricate="true")),
+        role="staff",
+    )
+    yield Case(
+        "wafer_capacity '5'",
+        422,
+        "value_error",
+        _post(_CAMPAIGNS, _campaign(wafer_capacity="5")),
+        role="staff",
+    )
+    yield Case("lease_s true", 422, "value_error", _post(_CAMPAIGNS, _campaign(lease_s=True)), role="staff")
+    yield Case("campaign_id filter true", 422, "value_error", _post(_CLAIMS, lambda s: {"campaign_id": True}))
     # --- extra fields (mass assignment)
     for extra in ("status", "worker_id", "best_reward", "created_by", "robot_id", "claim_id", "id"):
         yield Case(
