@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.orm import Session
 
 from service import campaigns, repository
@@ -555,7 +555,8 @@ def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Princip
     """Create a new campaign from an export document (one transaction; nothing written on error).
 
     Raises:
-        ImportInvalid: if the document is inconsistent or breaks a database constraint.
+        ImportInvalid: if the document is inconsistent, breaks a database constraint or holds a value
+            the database cannot store.
     """
     _check_document(doc)
 
@@ -563,7 +564,9 @@ def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Princip
         try:
             with session.begin_nested():
                 return _write_import(session, doc)
-        except IntegrityError as exc:
+        except (IntegrityError, DataError) as exc:
+            # DataError: a value the column cannot hold (an integer above INTEGER, a NUL in text on
+            # PostgreSQL) is the document's fault, not the server's
             raise ImportInvalid(f"the document breaks a constraint: {type(exc.orig).__name__}") from None
 
     campaign_id = ctx.db.write(write)

@@ -37,6 +37,9 @@ SPACE_MAX = 64
 METRICS_MAX = 64
 #: Largest page a list route returns.
 PAGE_MAX = 1000
+#: Largest row id: ids are 32-bit INTEGER keys, so a larger one names no row (and PostgreSQL refuses
+#: to compare an INTEGER column with it).
+ROW_ID_MAX = 2**31 - 1
 
 
 def _json_number(value: Any) -> Any:
@@ -268,7 +271,9 @@ class CampaignCreate(_Request):
     #: Order and fabricate each proposed wafer at once, all good (simulation campaigns).
     auto_fabricate: StrictBool = False
     #: Lease L of a claim, seconds; workers heartbeat every L/3.
-    lease_s: Annotated[float, BeforeValidator(_json_number), Field(ge=0.5, le=86_400, allow_inf_nan=False)] = 60.0
+    lease_s: Annotated[
+        float, BeforeValidator(_json_number), Field(ge=0.5, le=86_400, allow_inf_nan=False)
+    ] = 60.0
     #: Claims a robot may get before it becomes ``needs_attention``.
     max_attempts: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
     notes: Notes = ""
@@ -507,7 +512,9 @@ class TrialReport(_Request):
     provenance: Provenance = Field(default_factory=Provenance)
     #: Extra finite figures (dx, dy, final_height, saturation...).
     metrics: Metrics = Field(default_factory=dict)
-    wall_s: Annotated[float, BeforeValidator(_json_number), Field(ge=0, le=86_400 * 30, allow_inf_nan=False)] = 0.0
+    wall_s: Annotated[
+        float, BeforeValidator(_json_number), Field(ge=0, le=86_400 * 30, allow_inf_nan=False)
+    ] = 0.0
 
     model_config = ConfigDict(
         extra="forbid",
@@ -597,7 +604,7 @@ class ClaimRequest(_Request):
     #: Defaults to the token's name.
     worker_name: Name | None = None
     #: Only claim robots of this campaign.
-    campaign_id: Annotated[int, BeforeValidator(_json_number), Field(ge=1)] | None = None
+    campaign_id: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=ROW_ID_MAX)] | None = None
 
     model_config = ConfigDict(
         extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"worker_name": "lab-pc-3/1"}]}

@@ -8,7 +8,14 @@ from fastapi import APIRouter, Query, Response, status
 
 from service import campaigns, claims, exports
 from service.api.deps import After, AnyRole, CampaignId, CtxDep, Limit, StaffRole, errors
-from service.schemas import CampaignCreate, CampaignPublic, CampaignsPublic, TrialsPage, WafersPublic
+from service.schemas import (
+    ROW_ID_MAX,
+    CampaignCreate,
+    CampaignPublic,
+    CampaignsPublic,
+    TrialsPage,
+    WafersPublic,
+)
 
 router = APIRouter(prefix="/api/v1/campaigns", tags=["campaigns"])
 
@@ -25,7 +32,7 @@ def create_campaign(body: CampaignCreate, ctx: CtxDep, principal: StaffRole) -> 
 def list_campaigns(
     ctx: CtxDep,
     _: AnyRole,
-    after: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None,
+    after: Annotated[int | None, Query(ge=1, le=ROW_ID_MAX)] = None,
     limit: Limit = 100,
 ) -> CampaignsPublic:
     """List campaigns, newest first (pass ``next_cursor`` as ``after``)."""

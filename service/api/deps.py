@@ -15,7 +15,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from service import auth
 from service.auth import Principal
 from service.context import ServiceContext
-from service.schemas import PAGE_MAX, ErrorBody, Role
+from service.schemas import PAGE_MAX, ROW_ID_MAX, ErrorBody, Role
 
 _bearer = HTTPBearer(auto_error=False, description="API token: `Authorization: Bearer fbl_...`")
 
@@ -56,7 +56,7 @@ WorkerRole = Annotated[Principal, _role(Role.WORKER, Role.ADMIN)]
 #: Admin only: tokens.
 AdminRole = Annotated[Principal, _role(Role.ADMIN)]
 
-ID_MAX = 2**63 - 1
+ID_MAX = ROW_ID_MAX
 CampaignId = Annotated[int, Path(ge=1, le=ID_MAX, description="Campaign id")]
 WaferId = Annotated[int, Path(ge=1, le=ID_MAX, description="Wafer id")]
 RobotId = Annotated[int, Path(ge=1, le=ID_MAX, description="Robot id")]

@@ -41,6 +41,7 @@ from service.dashboard.schemas import (
 from service.dashboard.security import IMAGE_CSP, secure
 from service.dashboard.sessions import COOKIE_NAME, DashboardUser
 from service.errors import FabloopError
+from service.schemas import ROW_ID_MAX
 
 log = logging.getLogger(__name__)
 
@@ -250,7 +251,7 @@ def logout(request: Request, ctx: CtxDep, user: PostUserDep) -> Response:
 def campaign_list(
     ctx: CtxDep,
     user: UserDep,
-    after: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None,
+    after: Annotated[int | None, Query(ge=1, le=ROW_ID_MAX)] = None,
 ) -> Response:
     """Every campaign: status, strategy, wafers done of budget, best reward."""
     limit = 100
