@@ -10,19 +10,15 @@ from __future__ import annotations
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pg
 import pytest
 from fastapi.testclient import TestClient
-from service_helpers import Api
+from service_helpers import Api, add_tokens, make_settings
 
-from service import auth
 from service.clock import FakeClock
-from service.config import Settings
 from service.main import create_app
 from service.migrate import upgrade
-from service.schemas import Role
 
 BACKENDS = ["sqlite", "postgresql"]
 
@@ -70,27 +66,6 @@ def db_url(backend: str, request: pytest.FixtureRequest, tmp_path: Path) -> Iter
         yield url
     finally:
         pg.drop_database(name)
-
-
-def make_settings(db_url: str, **overrides: Any) -> Settings:
-    """Test settings: no reaper thread unless asked for."""
-    return Settings(**({"database_url": db_url, "reaper_enabled": False} | overrides))
-
-
-def add_tokens(app: Any) -> dict[str, str]:
-    """Create one token per role (two workers) directly in the app's database."""
-    ctx = app.state.ctx
-    out = {}
-    for key, role in (
-        ("admin", Role.ADMIN),
-        ("staff", Role.STAFF),
-        ("worker", Role.WORKER),
-        ("worker_b", Role.WORKER),
-    ):
-        out[key] = ctx.db.write(
-            lambda s, r=role, k=key: auth.create_token(s, role=r, name=k, now=ctx.clock.now())[1]
-        )
-    return out
 
 
 @pytest.fixture

@@ -8,7 +8,10 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
+from service import auth
 from service.clock import FakeClock
+from service.config import Settings
+from service.schemas import Role
 
 
 @dataclass
@@ -109,3 +112,24 @@ def run_worker(api: Api, *, role: str = "worker", max_claims: int = 1000) -> int
         tune_robot(api, r.json(), role=role)
         tuned += 1
     raise AssertionError("worker did not run out of robots")
+
+
+def make_settings(db_url: str, **overrides: Any) -> Settings:
+    """Test settings: no reaper thread unless asked for."""
+    return Settings(**({"database_url": db_url, "reaper_enabled": False} | overrides))
+
+
+def add_tokens(app: Any) -> dict[str, str]:
+    """Create one token per role (two workers) directly in the app's database."""
+    ctx = app.state.ctx
+    out = {}
+    for key, role in (
+        ("admin", Role.ADMIN),
+        ("staff", Role.STAFF),
+        ("worker", Role.WORKER),
+        ("worker_b", Role.WORKER),
+    ):
+        out[key] = ctx.db.write(
+            lambda s, r=role, k=key: auth.create_token(s, role=r, name=k, now=ctx.clock.now())[1]
+        )
+    return out

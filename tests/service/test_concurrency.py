@@ -13,9 +13,8 @@ from typing import Any
 import httpx
 import pytest
 import uvicorn
-from conftest import add_tokens, make_settings
 from fastapi.testclient import TestClient
-from service_helpers import small_campaign, trial_body
+from service_helpers import add_tokens, make_settings, small_campaign, trial_body
 from sqlalchemy import func, select
 
 from service.main import create_app

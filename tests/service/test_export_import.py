@@ -71,8 +71,8 @@ def test_export_import_round_trip(api: Api) -> None:
 
 
 def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> None:
-    from conftest import add_tokens, make_settings
     from fastapi.testclient import TestClient
+    from service_helpers import add_tokens, make_settings
 
     from service.main import create_app
     from service.migrate import upgrade
