@@ -1,65 +1,156 @@
-"""S3: Schemathesis against ``/openapi.json``, once with a staff token and once with a worker token.
+"""S3: Schemathesis against ``/openapi.json``, once with a staff token and once with a worker token,
+on SQLite and on PostgreSQL.
 
-Every operation of the schema gets positive and negative examples (schemathesis 4 Python API, the
-app called in-process over ASGI, seeded Hypothesis, ``MAX_EXAMPLES`` per operation). Each answer
-must pass: no 5xx (``not_a_server_error``), the documented status codes, content type and response
-schema (``status_code_conformance``, ``content_type_conformance``, ``response_schema_conformance``),
-and invalid input rejected with a 4xx (``negative_data_rejection``). The database is seeded first so
-that ids 1, 2, ... name real rows and the generated requests reach the handlers, not only the 404s.
+The schemathesis CLI runs against a real uvicorn server (a thread of this process, 127.0.0.1, a free
+port) serving the test's app on a seeded database, so ids 1, 2, ... name real rows and generated
+requests reach the handlers, not only the 404s. Phases: examples, coverage, fuzzing and stateful
+(OpenAPI links), positive and negative data, a fixed seed, ``MAX_EXAMPLES`` per operation. The run's
+JSON report must show: every operation tested; no failure of ``not_a_server_error`` (0 5xx),
+``status_code_conformance``, ``content_type_conformance``, ``response_schema_conformance`` or
+``negative_data_rejection`` (invalid input gets a 4xx); and "authentication failed" warnings only
+on the operations the S1 table says the role may not call.
+
+(The schemathesis pytest plugin is not used: its 4.32 release reads ``Function._nodeid``, which
+pytest 9 no longer has.)
 """
 
 from __future__ import annotations
 
+import json
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
-import pytest
-import schemathesis
+import uvicorn
 from contract_helpers import seed
-from hypothesis import HealthCheck, settings
-from schemathesis.checks import not_a_server_error
-from schemathesis.specs.openapi.checks import (
-    content_type_conformance,
-    negative_data_rejection,
-    response_schema_conformance,
-    status_code_conformance,
-)
 from service_helpers import Api
+from test_auth_matrix import ALLOWED, ROUTES
 
-#: Examples per operation and generation mode (RELIABILITY.md S3: CI 100; see the module docstring).
-MAX_EXAMPLES = 25
-SEED = 20190520  # fixed: the CI run is reproducible
-CHECKS = [
-    not_a_server_error,
-    status_code_conformance,
-    content_type_conformance,
-    response_schema_conformance,
-    negative_data_rejection,
-]
-
-
-@pytest.fixture(params=["staff", "worker"])
-def role(request: pytest.FixtureRequest) -> str:
-    """The token the generated requests carry."""
-    return request.param
-
-
-@pytest.fixture
-def contract_schema(api: Api, role: str) -> Any:
-    """The app's OpenAPI schema, loaded over ASGI, on a seeded database."""
-    seed(api)
-    return schemathesis.openapi.from_asgi("/openapi.json", api.app)
-
-
-schema = schemathesis.pytest.from_fixture("contract_schema")
-
-
-@schema.parametrize()
-@settings(
-    max_examples=MAX_EXAMPLES,
-    deadline=None,
-    derandomize=True,
-    database=None,
-    suppress_health_check=list(HealthCheck),
+#: Examples per operation (RELIABILITY.md S3 asks 100 in CI, the brief ~25-100 within ~2 min: on the
+#: shared, loaded 2-core box 20 took 2.6 min for both backends, so 15; the coverage phase adds its
+#: deterministic boundary and negative cases on top, ~2,500 requests per role and backend in all).
+MAX_EXAMPLES = 15
+SEED = 20190520
+PHASES = "examples,coverage,fuzzing,stateful"
+CHECKS = ",".join(
+    [
+        "not_a_server_error",
+        "status_code_conformance",
+        "content_type_conformance",
+        "response_schema_conformance",
+        "negative_data_rejection",
+    ]
 )
-def test_openapi_contract(case: Any, api: Api, role: str) -> None:
-    case.call_and_validate(headers=api.h(role), checks=CHECKS)
+#: The matrix caller whose token each run carries.
+CALLER = {"staff": "staff", "worker": "worker_a"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def serve(app: Any) -> Iterator[str]:
+    """Serve ``app`` with uvicorn in a thread on 127.0.0.1; yield its base URL."""
+    port = _free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app, host="127.0.0.1", port=port, log_level="warning", lifespan="off", access_log=False
+        )
+    )
+    thread = threading.Thread(target=server.run, name="schemathesis-target", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 15
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(15)
+
+
+def _operation_key(label: str) -> tuple[str, str]:
+    method, _, path = label.partition(" ")
+    return method.upper(), path
+
+
+def _forbidden_for(role: str) -> set[tuple[str, str]]:
+    caller = CALLER[role]
+    return {key for key, rule in ROUTES.items() if caller not in ALLOWED[rule.access]}
+
+
+def _command(base: str, token: str, report: Path) -> list[str]:
+    return [
+        str(Path(sys.executable).with_name("schemathesis")),
+        "run",
+        f"{base}/openapi.json",
+        "--header",
+        f"Authorization: Bearer {token}",
+        "--checks",
+        CHECKS,
+        "--phases",
+        PHASES,
+        "--max-examples",
+        str(MAX_EXAMPLES),
+        "--seed",
+        str(SEED),
+        "--workers",
+        "1",
+        "--request-timeout",
+        "30",
+        "--report",
+        "json",
+        "--report-json-path",
+        str(report),
+        "--no-color",
+    ]
+
+
+def _check_report(role: str, report_path: Path, returncode: int, output: str) -> None:
+    output = re.sub(r"Bearer \S+", "Bearer [token]", output)
+    assert report_path.exists(), f"{role}: no report (exit {returncode}):\n{output}"
+    report = json.loads(report_path.read_text())
+    assert report["complete"], output
+    ops = report["operations"]
+    assert ops["tested"] == ops["selected"] == ops["total"] >= 30, ops
+    assert ops["errored"] == 0, output
+    assert report["failures"] == [], f"{role}: schemathesis failures:\n{output}"
+    assert report["errors"] == [], f"{role}: schemathesis errors:\n{output}"
+    for phase, state in report["phases"].items():
+        assert state["status"] == "success", (role, phase, state, output)
+    assert report["test_cases"]["generated"] >= 1000, report["test_cases"]
+    # "authentication failed" (only 401/403 answers) only where the role is refused by design
+    refused = {_operation_key(op) for op in report["warnings"]["missing_auth"]}
+    unexpected = refused - _forbidden_for(role)
+    assert not unexpected, f"{role}: only 401/403 on operations it may call: {sorted(unexpected)}"
+    assert returncode == 0, output
+
+
+def test_schemathesis_finds_nothing(api: Api, tmp_path: Path) -> None:
+    """Both roles' runs at once against one server (their requests interleave, as real clients do)."""
+    seed(api)
+    roles = ("staff", "worker")
+    with serve(api.app) as base:
+        procs = {
+            role: subprocess.Popen(
+                _command(base, api.tokens[role], tmp_path / f"{role}.json"),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+            for role in roles
+        }
+        outputs = {role: proc.communicate(timeout=600)[0] for role, proc in procs.items()}
+    for role in roles:
+        _check_report(role, tmp_path / f"{role}.json", procs[role].returncode, outputs[role][-8000:])
