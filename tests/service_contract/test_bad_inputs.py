@@ -775,3 +775,41 @@ def test_the_seeded_state_accepts_the_valid_versions(api: Api) -> None:
     )
     assert api.post("/api/v1/claims", {"worker_name": "a b"}, role="worker").status_code == 201
     assert api.post("/api/v1/campaigns", small_campaign(notes="n" * 4000), role="staff").status_code == 201
+
+
+#: Import documents with a value a column cannot hold: PostgreSQL refuses them (INTEGER overflow, NUL
+#: in text), SQLite stores some of them. Either way: never a 5xx, and a refused import writes nothing.
+IMPORT_MUTATIONS: list[tuple[str, tuple[Any, ...], Any]] = [
+    ("robot n_trials 2**40", ("wafers", 0, "robots", 0, "n_trials"), 2**40),
+    ("claim epoch 2**40", ("claims", 0, "epoch"), 2**40),
+    ("trial claim_epoch 2**40", ("wafers", 0, "robots", 0, "trials", 0, "claim_epoch"), 2**40),
+    ("NUL in a claim's worker", ("claims", 0, "worker"), "x\x00y"),
+    ("NUL in wafer notes", ("wafers", 0, "notes"), "a\x00b"),
+    ("NUL in event data", ("events", 0, "data"), {"a": "\x00"}),
+    ("reward 1.7e308 (above the CHECK)", ("wafers", 0, "robots", 0, "trials", 0, "reward"), 1.7e308),
+    ("wall_s 1e300", ("wafers", 0, "robots", 0, "trials", 0, "wall_s"), 1e300),
+]
+
+
+def test_import_of_unstorable_values_is_never_a_5xx(api: Api, backend: str) -> None:
+    seeded = seed(api)
+    doc = api.get(f"/api/v1/campaigns/{seeded.auto_campaign['id']}/export").json()
+    failures = []
+    for name, path, value in IMPORT_MUTATIONS:
+        mutated = json.loads(json.dumps(doc))
+        node = mutated
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        before = db_snapshot(api)
+        r = api.post("/api/v1/campaigns/import", mutated)
+        if r.status_code >= 500:
+            failures.append(f"{name}: {r.status_code} {r.text[:200]}")
+        elif r.status_code != 201:
+            if (r.status_code, r.json()["code"]) != (422, "import_invalid"):
+                failures.append(f"{name}: {r.status_code} {r.text[:200]}")
+            if snapshot_diff(before, db_snapshot(api)):
+                failures.append(f"{name}: a refused import wrote rows")
+        elif backend == "postgresql" and name.startswith(("robot", "claim epoch", "NUL in a", "NUL in w")):
+            failures.append(f"{name}: PostgreSQL cannot store this, yet the import answered 201")
+    assert not failures, "\n".join(failures)
