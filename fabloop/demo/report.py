@@ -220,8 +220,8 @@ def markdown_report(summary: dict[str, Any], *, command: str, plot_name: str = "
         f"robots × {summary['trials_per_robot']} controller trials per robot "
         f"(episodes of {summary.get('sim_steps') or 401} control steps = "
         f"{(summary.get('sim_steps') or 401) * 0.05:.2f} s simulated).",
-        f"- One `fabloop serve` on SQLite, {summary.get('n_workers', 2)} `fabloop worker` processes "
-        "(sim evaluator, one robot each at a time) on the same machine, auto-fabricated wafers.",
+        f"- One server process on SQLite, {summary.get('n_workers', 2)} `fabloop worker` processes "
+        "(sim evaluator, one robot each at a time) on the same machine, over HTTP; auto-fabricated wafers.",
         f"- Machine: {summary.get('machine', '')}",
         "",
         "## Timing",

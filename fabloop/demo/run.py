@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import platform
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -160,7 +161,11 @@ def _episode_mean_s(log_dir: Path) -> float | None:
     return round(sum(walls) / len(walls), 3) if walls else None
 
 
-def _write_report(summary: dict[str, Any], results: Path, report_dir: Path) -> None:
+def _this_command() -> str:
+    return " ".join(["fabloop", *sys.argv[1:]]) if sys.argv and "fabloop" in sys.argv[0] else "fabloop demo"
+
+
+def _write_report(summary: dict[str, Any], results: Path, report_dir: Path, *, command: str | None = None) -> None:
     """Copy the plot and summary to ``report_dir`` and write its README.md."""
     import shutil
 
@@ -169,8 +174,7 @@ def _write_report(summary: dict[str, Any], results: Path, report_dir: Path) -> N
     report_dir.mkdir(parents=True, exist_ok=True)
     shutil.copy(results / "best_so_far.png", report_dir / "best_so_far.png")
     shutil.copy(results / "summary.json", report_dir / "summary.json")
-    command = " ".join(["fabloop", *sys.argv[1:]]) if sys.argv and "fabloop" in sys.argv[0] else "fabloop demo"
-    (report_dir / "README.md").write_text(markdown_report(summary, command=command))
+    (report_dir / "README.md").write_text(markdown_report(summary, command=command or _this_command()))
     _log(f"report written to {report_dir / 'README.md'}")
 
 
@@ -201,6 +205,8 @@ def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...]
             from fabloop.demo.report import write_results
 
             n_workers = len(list((run_dir / "logs").glob("demo-worker-*.log")))
+            notes = (*notes, f"Report re-read from the run's database with `fabloop demo --report-only {run_dir} "
+                             f"--report-dir {report_dir}`.") if report_dir is not None else notes
             summary = write_results(
                 stack.api, int(c["id"]), run_dir / "results", title=f"{c['name']}: {c['strategy']}, "
                 f"K={c['wafer_capacity']}",
@@ -213,7 +219,11 @@ def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...]
             _log(f"campaign {c['id']} {summary['status']}: {summary['n_trials']} trials; results in "
                  f"{run_dir / 'results'}")
             if report_dir is not None:
-                _write_report(summary, run_dir / "results", report_dir)
+                # Keep the command of the run itself when the report is re-written from its database.
+                previous = report_dir / "README.md"
+                match = re.search(r"^Command: `([^`]+)`", previous.read_text(), re.M) if previous.exists() else None
+                command = match.group(1) if match and "--report-only" not in match.group(1) else None
+                _write_report(summary, run_dir / "results", report_dir, command=command)
     except Interrupted:
         return 130
     finally:
@@ -222,8 +232,6 @@ def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...]
 
 
 def _sim_steps_from_notes(notes: str) -> int | None:
-    import re
-
     m = re.search(r"(\d+)-step episodes", notes or "")
     return int(m.group(1)) if m else None
 
