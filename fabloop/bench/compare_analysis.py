@@ -234,40 +234,14 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
             for m in methods
         },
     }
-    # Cycles-to-target: target = contextual HPC-BBO median at cycle 4 (or its last cycle, if shorter).
+    # Cycles-to-target: target = contextual HPC-BBO median at cycle 4 (or its last cycle, if shorter);
+    # a second, lower target (its median after the first wafer) gives a finite ratio when the baselines
+    # never reach the first.
     if TARGET_METHOD in bands:
         tb = bands[TARGET_METHOD]["cycle"]["median"]
         tcycle = min(TARGET_CYCLE, len(tb))
-        target = float(tb[tcycle - 1])
-        ctt: dict[str, Any] = {}
-        for m in methods:
-            curve = bands[m]["cycle"]["median"]
-            # not reached in an unfinished run's prefix: unknown (NaN), not "never"
-            per_seed = [
-                v if (math.isfinite(v) or c.complete) else math.nan
-                for c in groups[m]
-                for v in [first_reaching(c.by_cycle, target)]
-            ]
-            ctt[m] = {
-                "median_curve": first_reaching(curve, target),
-                "per_seed": per_seed,
-                "per_seed_median": float(np.median(per_seed)),
-                "n_reached": int(sum(math.isfinite(v) for v in per_seed)),
-                "n_unknown": int(sum(math.isnan(v) for v in per_seed)),
-                "budget_cycles": len(curve),
-            }
-        ref = ctt.get(REFERENCE_METHOD)
-        for m in methods:
-            entry = ctt[m]
-            entry["ratio_vs_standard_bo"] = (
-                _ratio(ref["median_curve"], entry["median_curve"], ref["budget_cycles"]) if ref else None
-            )
-        out["cycles_to_target"] = {
-            "target": target,
-            "target_cycle": tcycle,
-            "target_method": TARGET_METHOD,
-            "methods": ctt,
-        }
+        out["cycles_to_target"] = _cycles_to_target(groups, bands, methods, float(tb[tcycle - 1]), tcycle)
+        out["cycles_to_target_first_wafer"] = _cycles_to_target(groups, bands, methods, float(tb[0]), 1)
     # Improvement over standard BO at matched cycles (medians), §7.
     if REFERENCE_METHOD in bands:
         ref = bands[REFERENCE_METHOD]["cycle"]["median"]
@@ -304,6 +278,40 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
             },
         }
     return out
+
+
+def _cycles_to_target(
+    groups: dict[str, list[RunCurves]],
+    bands: dict[str, Any],
+    methods: Sequence[str],
+    target: float,
+    tcycle: int,
+) -> dict[str, Any]:
+    """Cycles each method needs to reach ``target``: from its median curve and per seed, and the ratio."""
+    ctt: dict[str, Any] = {}
+    for m in methods:
+        curve = bands[m]["cycle"]["median"]
+        # not reached in an unfinished run's prefix: unknown (NaN), not "never"
+        per_seed = [
+            v if (math.isfinite(v) or c.complete) else math.nan
+            for c in groups[m]
+            for v in [first_reaching(c.by_cycle, target)]
+        ]
+        ctt[m] = {
+            "median_curve": first_reaching(curve, target),
+            "per_seed": per_seed,
+            "per_seed_median": float(np.median(per_seed)),
+            "n_reached": int(sum(math.isfinite(v) for v in per_seed)),
+            "n_unknown": int(sum(math.isnan(v) for v in per_seed)),
+            "budget_cycles": len(curve),
+        }
+    ref = ctt.get(REFERENCE_METHOD)
+    for m in methods:
+        entry = ctt[m]
+        entry["ratio_vs_standard_bo"] = (
+            _ratio(ref["median_curve"], entry["median_curve"], ref["budget_cycles"]) if ref else None
+        )
+    return {"target": target, "target_cycle": tcycle, "target_method": TARGET_METHOD, "methods": ctt}
 
 
 def _ratio(ref_cycles: float, cycles: float, ref_budget: int) -> dict[str, Any]:

@@ -8,7 +8,8 @@ Reads a run directory of ``fabloop bench compare`` (finished runs only), writes 
   ``(theta_m, R*)``, each fixing one leg scale at the best morphology's;
 * ``summary.json``: every number of the report (compact; the raw rows stay in the run directory,
   with a gzipped copy ``rows.jsonl.gz`` when it is small);
-* ``README.md``: the tables, the figures and the commands that made them.
+* ``README.md``: the tables, the figures and the commands that made them (plus the hand-written
+  ``NOTES.md`` of the report directory, when there is one).
 """
 
 from __future__ import annotations
@@ -163,6 +164,8 @@ def write_report(
             rows_gz.unlink()
         summary["rows_file"] = None
     summary["headline"] = headline(summary)
+    notes_path = out_dir / "NOTES.md"
+    summary["notes"] = notes_path.read_text() if notes_path.exists() else None
     compact = jsonable(
         {k: v for k, v in summary.items() if k != "bands"} | {"bands": _compact_bands(summary["bands"])}
     )
@@ -378,6 +381,19 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
             for m, e in ctt["methods"].items()
         }
         out["target"] = tau
+    low = summary.get("cycles_to_target_first_wafer")
+    if low:
+        parts = []
+        for m in ("hpc-bbo-contextual", "hpc-bbo", "standard-bo", "cma-es", "random"):
+            if m in low["methods"]:
+                c = low["methods"][m]["median_curve"]
+                parts.append(
+                    f"{m} {'> ' + str(low['methods'][m]['budget_cycles']) if math.isinf(c) else f'{c:.0f}'}"
+                )
+        lines.append(
+            f"lower target {low['target']:.3f} m (contextual cycle-1 median), cycles: " + ", ".join(parts)
+        )
+        out["cycles_to_lower_target"] = {m: e["median_curve"] for m, e in low["methods"].items()}
     imp = summary.get("improvement_vs_standard_bo")
     if imp:
         out["improvement_vs_standard_bo"] = imp["methods"]
@@ -460,9 +476,17 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         f = summary["final"][m]
         L.append(f"| {_LABELS[m]} | " + " | ".join(cells) + f" | {f['median_best']:.2f} ({f['cycles']}) |")
     L.append("")
-    ctt = summary.get("cycles_to_target")
-    if ctt:
-        L.append("## Cycles to target\n")
+    for key, title in (
+        ("cycles_to_target", "Cycles to target"),
+        (
+            "cycles_to_target_first_wafer",
+            "Cycles to a lower target: contextual HPC-BBO after its first wafer",
+        ),
+    ):
+        ctt = summary.get(key)
+        if not ctt:
+            continue
+        L.append(f"## {title}\n")
         L.append(
             f"Target τ = **{ctt['target']:.2f} m**, the contextual HPC-BBO median best-so-far at cycle "
             f'{ctt["target_cycle"]}. "Median curve" is the first cycle at which the method\'s median curve reaches τ '
@@ -574,6 +598,10 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
             f"| {_LABELS[m]} | {f['experiments']} | {f['sim_s_per_run']:.0f} | {f['optimizer_s_per_run']:.0f} |"
         )
     L.append("")
+    notes = summary.get("notes")
+    if notes:
+        L.append("## Notes\n")
+        L.append(notes.strip() + "\n")
     L.append("## Headline, next to the paper\n")
     for line in summary["headline"]["lines"]:
         L.append(f"- {line}")
