@@ -163,6 +163,34 @@ def plot_best_so_far(data: CampaignData, path: Path, *, title: str) -> Path:
     return path
 
 
+def attach_best_gait(api: Callable[..., Any], data: CampaignData, path: Path, *,
+                     n_control_steps: int | None = None) -> Path | None:
+    """Render the best robot's gait (GIF, PyBullet CPU renderer) and attach it to the robot for the dashboard.
+
+    Returns:
+        The GIF's path, or ``None`` when the campaign has no best robot yet or the upload is refused
+        (the dashboard then shows its placeholder; the results are still written).
+    """
+    import base64
+
+    import httpx
+
+    from sim.config import SimConfig
+    from sim.render import render_gif
+
+    best = data.campaign.get("best")
+    if not best or not best.get("controller"):
+        return None
+    config = SimConfig() if not n_control_steps else SimConfig(n_control_steps=int(n_control_steps))
+    render_gif(best["morphology"], best["controller"], path, config, duration_s=min(4.0, config.n_control_steps * 0.05))
+    body = {"media_type": "image/gif", "data_base64": base64.b64encode(path.read_bytes()).decode("ascii")}
+    try:
+        api("PUT", f"/robots/{best['robot_id']}/gait", json=body)
+    except httpx.HTTPStatusError:
+        return None
+    return path
+
+
 def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, title: str,
                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write ``export.json``, ``robots.csv``, ``trials.csv``, ``best_so_far.png`` and ``summary.json``.
@@ -178,6 +206,7 @@ def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, t
         csv = api("GET", f"/campaigns/{campaign_id}/export", params={"format": "csv", "level": level})
         (out_dir / f"{level}.csv").write_text(csv if isinstance(csv, str) else json.dumps(csv))
     plot = plot_best_so_far(data, out_dir / "best_so_far.png", title=title)
+    gait = attach_best_gait(api, data, out_dir / "best_gait.gif", n_control_steps=(extra or {}).get("sim_steps"))
     summary = {
         "campaign_id": campaign_id,
         "name": data.campaign["name"],
@@ -192,7 +221,8 @@ def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, t
         "per_wafer": best_per_wafer(data),
         "timing": timing(data),
         "files": {"export": str(out_dir / "export.json"), "robots_csv": str(out_dir / "robots.csv"),
-                  "trials_csv": str(out_dir / "trials.csv"), "plot": str(plot)},
+                  "trials_csv": str(out_dir / "trials.csv"), "plot": str(plot),
+                  "gait": None if gait is None else str(gait)},
         **{k: v for k, v in (extra or {}).items() if k != "timing"},
     }
     summary["timing"].update((extra or {}).get("timing", {}))
