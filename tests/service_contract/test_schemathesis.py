@@ -90,9 +90,19 @@ def _forbidden_for(role: str) -> set[tuple[str, str]]:
     return {key for key, rule in ROUTES.items() if caller not in ALLOWED[rule.access]}
 
 
-def _command(base: str, token: str, report: Path) -> list[str]:
+#: A body above the size cap is rejected with 413 before it is read: a 4xx, so it counts as rejecting
+#: invalid data (schemathesis's default list of rejection statuses leaves 413 out).
+CONFIG = """
+[checks.negative_data_rejection]
+expected-statuses = ["400", "401", "403", "404", "405", "406", "409", "413", "415", "422", "428", "429", "5xx"]
+"""
+
+
+def _command(base: str, token: str, report: Path, config: Path) -> list[str]:
     return [
         str(Path(sys.executable).with_name("schemathesis")),
+        "--config-file",
+        str(config),
         "run",
         f"{base}/openapi.json",
         "--header",
@@ -117,15 +127,23 @@ def _command(base: str, token: str, report: Path) -> list[str]:
     ]
 
 
-def _check_report(role: str, report_path: Path, returncode: int, output: str) -> None:
+def _short(output: str) -> str:
+    """The CLI's output without tokens and with long payloads cut (a failing case can be megabytes)."""
     output = re.sub(r"Bearer \S+", "Bearer [token]", output)
+    output = re.sub(r"(\S{200})\S+", r"\1...", output)
+    return output[-6000:]
+
+
+def _check_report(role: str, report_path: Path, returncode: int, output: str) -> None:
+    output = _short(output)
     assert report_path.exists(), f"{role}: no report (exit {returncode}):\n{output}"
     report = json.loads(report_path.read_text())
     assert report["complete"], output
     ops = report["operations"]
     assert ops["tested"] == ops["selected"] == ops["total"] >= 30, ops
     assert ops["errored"] == 0, output
-    assert report["failures"] == [], f"{role}: schemathesis failures:\n{output}"
+    summary = [(f["code"], f["title"], f["operations"]) for f in report["failures"]]
+    assert report["failures"] == [], f"{role}: schemathesis failures {summary}:\n{output}"
     assert report["errors"] == [], f"{role}: schemathesis errors:\n{output}"
     for phase, state in report["phases"].items():
         assert state["status"] == "success", (role, phase, state, output)
@@ -140,11 +158,13 @@ def _check_report(role: str, report_path: Path, returncode: int, output: str) ->
 def test_schemathesis_finds_nothing(api: Api, tmp_path: Path) -> None:
     """Both roles' runs at once against one server (their requests interleave, as real clients do)."""
     seed(api)
+    config = tmp_path / "schemathesis.toml"
+    config.write_text(CONFIG)
     roles = ("staff", "worker")
     with serve(api.app) as base:
         procs = {
             role: subprocess.Popen(
-                _command(base, api.tokens[role], tmp_path / f"{role}.json"),
+                _command(base, api.tokens[role], tmp_path / f"{role}.json", config),
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
                 text=True,
@@ -153,4 +173,4 @@ def test_schemathesis_finds_nothing(api: Api, tmp_path: Path) -> None:
         }
         outputs = {role: proc.communicate(timeout=600)[0] for role, proc in procs.items()}
     for role in roles:
-        _check_report(role, tmp_path / f"{role}.json", procs[role].returncode, outputs[role][-8000:])
+        _check_report(role, tmp_path / f"{role}.json", procs[role].returncode, outputs[role])
