@@ -258,8 +258,11 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
                 if m != REFERENCE_METHOD
             },
             # each method's final best against standard BO's final best (its whole budget)
+            # (only for methods whose median curve covers their whole budget)
             "vs_final": {
                 m: improvement_pct(float(bands[m]["cycle"]["median"][-1]), float(ref[-1]))
+                if all(c.complete for c in groups[m])
+                else None
                 for m in methods
                 if m != REFERENCE_METHOD
             },

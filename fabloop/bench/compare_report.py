@@ -163,14 +163,17 @@ def write_report(
         if rows_gz.exists():
             rows_gz.unlink()
         summary["rows_file"] = None
+    summary["_groups"] = groups
     summary["headline"] = headline(summary)
     notes_path = out_dir / "NOTES.md"
     summary["notes"] = notes_path.read_text() if notes_path.exists() else None
     compact = jsonable(
-        {k: v for k, v in summary.items() if k != "bands"} | {"bands": _compact_bands(summary["bands"])}
+        {k: v for k, v in summary.items() if k not in ("bands", "_groups")}
+        | {"bands": _compact_bands(summary["bands"])}
     )
     (out_dir / "summary.json").write_text(json.dumps(compact, indent=1))
     (out_dir / "README.md").write_text(render_markdown(summary, manifest, run_dir))
+    summary.pop("_groups")
     return summary
 
 
@@ -576,18 +579,22 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
             + ".\n"
         )
     if "hpc-bbo-contextual-parallel" in methods and TARGET_METHOD in methods:
-        seq, par = summary["final"][TARGET_METHOD], summary["final"]["hpc-bbo-contextual-parallel"]
-        seq_by = dict(zip(summary["seeds"][TARGET_METHOD], seq["per_seed_best"]))
-        par_by = dict(zip(summary["seeds"]["hpc-bbo-contextual-parallel"], par["per_seed_best"]))
         L.append("## Parallel vs sequential contextual tuning\n")
-        L.append(
-            f"Sequential (the paper's order, robot k sees robots 1..k−1 of its wafer): final median {seq['median_best']:.2f} m; "
-            f"parallel (the workers' schedule, siblings' trials every {p['share_every']} rounds): {par['median_best']:.2f} m. "
-            "Per seed (sequential / parallel): "
-            + ", ".join(
-                f"seed {s}: {seq_by[s]:.2f} / {par_by[s]:.2f}" for s in sorted(set(seq_by) & set(par_by))
+        seq_runs = {c.seed: c for c in summary["_groups"][TARGET_METHOD]}
+        par_runs = {c.seed: c for c in summary["_groups"]["hpc-bbo-contextual-parallel"]}
+        common = sorted(set(seq_runs) & set(par_runs))
+        pairs = []
+        for sd in common:
+            c = min(len(seq_runs[sd].by_cycle), len(par_runs[sd].by_cycle))
+            pairs.append(
+                f"seed {sd}, cycle {c}: {seq_runs[sd].by_cycle[c - 1]:.2f} / {par_runs[sd].by_cycle[c - 1]:.2f} m"
             )
-            + ". See the tables above for the per-cycle values.\n"
+        L.append(
+            "Sequential (the paper's order: robot k of a wafer starts from robots 1..k−1) against parallel (the workers' "
+            f"schedule: the wafer's robots tuned together, siblings' trials shared every {p['share_every']} rounds), "
+            "best-so-far at the same seed and cycle (sequential / parallel): "
+            + ("; ".join(pairs) if pairs else "no common seed yet")
+            + ". The per-cycle medians are in the tables above.\n"
         )
     L.append("## Cost\n")
     L.append("| method | experiments per run | simulator s per run | optimizer s per run |")
