@@ -12,7 +12,9 @@ serve`` as a subprocess on 127.0.0.1 (a free port, the reaper on, access log off
    the granted claims (201) of these cycles, so it is a lower bound (each cycle also pays a release).
 3. **growth**: trial rows are bulk-inserted straight into the database (SQLAlchemy Core executemany on
    SQLite, ``COPY`` on PostgreSQL) into a filler campaign's robots until the table holds 100,000 and
-   then ``--grow-to`` rows, and phase 1 is measured again at each size (the server keeps running).
+   then ``--grow-to`` rows, and phase 1 is measured again at each size (the server keeps running). After
+   each load the SQLite WAL is checkpointed (PostgreSQL: ``VACUUM ANALYZE``), as in a database that grew
+   over months.
 
 Targets (issue 4): >= 250 posts/s, post p99 <= 100 ms, and post latency growth (p50 at the largest size
 over p50 at the smallest) <= 1.5x.
@@ -70,10 +72,20 @@ def register(app: typer.Typer) -> None:
         grow_to: int = typer.Option(
             1_000_000, "--grow-to", min=0, help="Trials in the database at the last latency point (0: skip)."
         ),
+        processes: int = typer.Option(
+            1, "--processes", min=1, max=16, help="Server processes (PostgreSQL only; SQLite admits one)."
+        ),
     ) -> None:
         """Posts/s, claims/s and p50/p99 latency with concurrent clients against a real server, and the
         post latency as the database grows to --grow-to trials."""
-        result = run(db=db, clients=clients, seconds=seconds, grow_to=grow_to, progress=not json_out)
+        result = run(
+            db=db,
+            clients=clients,
+            seconds=seconds,
+            grow_to=grow_to,
+            processes=processes,
+            progress=not json_out,
+        )
         if json_out:
             typer.echo(json.dumps(result))
         else:
@@ -162,7 +174,7 @@ def _free_port() -> int:
 
 
 @contextmanager
-def server_process(url: str, log_path: Path) -> Iterator[tuple[str, int]]:
+def server_process(url: str, log_path: Path, processes: int = 1) -> Iterator[tuple[str, int]]:
     """``fabloop serve`` on 127.0.0.1 in a subprocess; yields its base URL and pid once ``/health``
     answers."""
     import httpx
@@ -182,6 +194,8 @@ def server_process(url: str, log_path: Path) -> Iterator[tuple[str, int]]:
         "--no-migrate",
         "--log-level",
         "warning",
+        "--processes",
+        str(processes),
     ]
     env = dict(os.environ, FABLOOP_DATABASE_URL=url)
     with open(log_path, "wb") as log:
@@ -210,13 +224,30 @@ def server_process(url: str, log_path: Path) -> Iterator[tuple[str, int]]:
             proc.wait(5)
 
 
+def _process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (Linux ``/proc``)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for children in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                todo.extend(int(c) for c in children.read_text().split())
+            except (OSError, ValueError):
+                pass
+    return out
+
+
 def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds a process has used (Linux ``/proc``; ``None`` elsewhere)."""
+    """User + system CPU seconds used by a process and its children (Linux ``/proc``; else ``None``)."""
+    total = 0.0
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        for p in _process_tree(pid):
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
+    return total
 
 
 def _tail(path: Path, n: int = 2000) -> str:
@@ -490,6 +521,15 @@ def grow(url: str, campaign_id: int, robot_ids: list[int], start: dict[int, int]
                 conn.execute(
                     update(Robot).where(Robot.id == robot_id).values(n_trials=count, best_reward_any=best)
                 )
+        # A database that grew over months has checkpointed its WAL and kept its statistics current;
+        # settle the bulk load the same way so the next window measures the size, not the backlog.
+        with engine.connect() as conn:
+            if engine.dialect.name == "sqlite":
+                conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+            else:
+                conn.execution_options(isolation_level="AUTOCOMMIT").exec_driver_sql(
+                    "VACUUM ANALYZE controller_trial"
+                )
     finally:
         engine.dispose()
     return time.perf_counter() - t0
@@ -541,7 +581,9 @@ def _checkpoints(grow_to: int) -> list[int]:
 # ----------------------------------------------------------------------------- the run
 
 
-def run(*, db: str, clients: int, seconds: float, grow_to: int, progress: bool = True) -> dict[str, Any]:
+def run(
+    *, db: str, clients: int, seconds: float, grow_to: int, processes: int = 1, progress: bool = True
+) -> dict[str, Any]:
     """Run the benchmark and return its figures (see the module docstring)."""
 
     def say(msg: str) -> None:
@@ -552,6 +594,7 @@ def run(*, db: str, clients: int, seconds: float, grow_to: int, progress: bool =
         "clients": clients,
         "seconds": seconds,
         "grow_to": grow_to,
+        "processes": processes,
         "targets": {"posts_per_s": TARGET_POSTS_PER_S, "p99_ms": TARGET_P99_MS, "growth": TARGET_GROWTH},
     }
     with fresh_database(db) as database, tempfile.TemporaryDirectory(prefix="fabloop-bench-log-") as tmp:
@@ -559,7 +602,7 @@ def run(*, db: str, clients: int, seconds: float, grow_to: int, progress: bool =
         staff, workers = _create_tokens(database.url, clients)
         log_path = Path(tmp) / "server.log"
         say(f"starting fabloop serve on {database.kind} ...")
-        with server_process(database.url, log_path) as (base, pid):
+        with server_process(database.url, log_path, processes) as (base, pid):
 
             def measured_window(fn: Callable[[float], Window]) -> dict[str, Any]:
                 """A window's summary plus the server's CPU milliseconds per acknowledged request (the
@@ -632,7 +675,10 @@ def _print_report(r: dict[str, Any]) -> None:
             f"errors {sum(s['errors'].values())}"
         )
 
-    print(f"fabloop bench service — {r['db']}, {r['clients']} clients, {r['seconds']:g} s windows")
+    print(
+        f"fabloop bench service — {r['db']}, {r['processes']} server process(es), {r['clients']} clients, "
+        f"{r['seconds']:g} s windows"
+    )
     print(line("trial posts", r["posts"]))
     print(line("claims (+release)", r["claims"]))
     for g in r.get("growth", []):
