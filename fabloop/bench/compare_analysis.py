@@ -258,11 +258,9 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
                 if m != REFERENCE_METHOD
             },
             # each method's final best against standard BO's final best (its whole budget)
-            # (only for methods whose median curve covers their whole budget)
+            # (medians over the finished runs only: an unfinished run has no final value)
             "vs_final": {
-                m: improvement_pct(float(bands[m]["cycle"]["median"][-1]), float(ref[-1]))
-                if all(c.complete for c in groups[m])
-                else None
+                m: improvement_pct(_final_median(groups[m]), _final_median(groups[REFERENCE_METHOD]))
                 for m in methods
                 if m != REFERENCE_METHOD
             },
@@ -281,6 +279,12 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
             },
         }
     return out
+
+
+def _final_median(runs: Sequence[RunCurves]) -> float:
+    """Median final best-so-far of the finished runs (NaN without any)."""
+    finals = [float(c.by_cycle[-1]) for c in runs if c.complete]
+    return float(np.median(finals)) if finals else math.nan
 
 
 def _cycles_to_target(

@@ -521,7 +521,7 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
         L.append(
             "| method | "
             + " | ".join(f"cycle {c}" for c in cyc)
-            + f" | own final vs standard BO at cycle {ref_end} |"
+            + f" | own final vs standard BO at cycle {ref_end} (finished runs) |"
         )
         L.append("|---|" + "---|" * (len(cyc) + 1))
         for m, vals in imp["methods"].items():
