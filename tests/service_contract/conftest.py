@@ -37,9 +37,3 @@ pg_template = _service.pg_template
 backend = _service.backend
 db_url = _service.db_url
 api = _service.api
-
-# Re-exported helpers: tests/service modules do ``from conftest import add_tokens, make_settings``, which
-# resolves to whichever conftest was imported last; when both folders are given on one command line,
-# that can be this one.
-add_tokens = _service.add_tokens
-make_settings = _service.make_settings
