@@ -397,7 +397,7 @@ class LifecycleMachine(RuleBasedStateMachine):
         self._add_wafer(campaign, w)
 
     @precondition(lambda self: any(r.status == "ready" for r in self.robots.values()))
-    @rule(worker=st.sampled_from("AB"), only=st.integers(0, 3), stale=st.integers(0, 7))
+    @rule(worker=st.sampled_from("AB"), only=st.integers(0, 3), stale=st.integers(0, 3))
     def claim(self, worker: str, only: int, stale: int) -> None:
         token = self.revoked[0] if stale == 0 and self.revoked else self.tokens[worker]
         ids = sorted(self.campaigns)
@@ -647,9 +647,9 @@ class LifecycleMachine(RuleBasedStateMachine):
         return None
 
     @precondition(lambda self: self.claims)
-    @rule(worker=st.sampled_from("AB"), go=st.integers(0, 15))
+    @rule(worker=st.sampled_from("AB"), go=st.integers(0, 7))
     def revoke_token(self, worker: str, go: int) -> None:
-        """Revoke a worker's token (one draw in sixteen) and issue the worker a new one at once.
+        """Revoke a worker's token (one draw in eight) and issue the worker a new one at once.
 
         The old token stays the owner of its claims, so later requests with it must get 401, and
         requests with the new token on those claims 403.
