@@ -99,8 +99,14 @@ class Cluster(Deployment):
         raise RuntimeError(f"no replica answered {method} {path}: {last!r}")
 
     def worker_client(self, replica: int) -> httpx.Client:
-        """An HTTP client with the worker token, on one replica."""
+        """An HTTP client with the worker token, on one replica.
+
+        No keep-alive: the tests pause longer than uvicorn's 5 s keep-alive between bursts, and reusing a
+        connection the server is closing at that instant fails with "Server disconnected" (a claim is not
+        safe to resend blindly, so the tests avoid the race rather than retry).
+        """
         return httpx.Client(base_url=self.servers[replica].url + "/api/v1", timeout=30.0,
+                            limits=httpx.Limits(max_keepalive_connections=0),
                             headers={"Authorization": f"Bearer {self.tokens['worker']}"})
 
     # -- the database, read directly --------------------------------------------------------------------

@@ -57,12 +57,20 @@ def _start_demo(run_dir: Path, *args: str) -> subprocess.Popen[str]:
 
 
 def _wait_for_workers(proc: subprocess.Popen[str], run_dir: Path) -> set[int]:
-    """Block until the demo's workers have posted a trial; return the demo's descendants then."""
+    """Block until both demo workers are up and one has posted a trial; return the demo's descendants then.
+
+    Waiting for both (not just the first to post) matters on a loaded machine: a worker still starting
+    when SIGINT arrives has logged nothing, and the graceful-stop check would read an empty log.
+    """
 
     def posted() -> bool:
         assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-        logs = list((run_dir / "logs").glob("demo-worker-*.log"))
-        return any('"trial_posted"' in p.read_text(errors="replace") for p in logs)
+        texts = [p.read_text(errors="replace") for p in (run_dir / "logs").glob("demo-worker-*.log")]
+        return (
+            len(texts) >= 2
+            and all('"worker_started"' in t for t in texts)
+            and any('"trial_posted"' in t for t in texts)
+        )
 
     wait_for(posted, timeout_s=150, interval_s=0.3, what="the demo's first trial")
     kids = _children_of(proc.pid)
