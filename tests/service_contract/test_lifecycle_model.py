@@ -760,7 +760,6 @@ class LifecycleMachine(RuleBasedStateMachine):
 REQUIRED_OUTCOMES = {
     "claim 201",
     "claim 204",
-    "claim 401 token_revoked",
     "heartbeat 200",
     "heartbeat 401 token_revoked",
     "heartbeat 403 not_claim_owner",
@@ -795,6 +794,7 @@ SCRIPTED_OUTCOMES = {
     "reaped to needs_attention",
     "next wafer proposed",
     "campaign complete",
+    "claim 401 token_revoked",
 }
 
 
@@ -838,6 +838,8 @@ def test_scripted_rare_interleavings(api: Api) -> None:
             ("claim", {"worker": "A", "only": 2, "stale": 1}),
             ("advance_clock", {"seconds": 2.5}),
             ("reap", {}),  # attempts == max_attempts: needs_attention, wafer complete, next wafer
+            ("revoke_token", {"worker": "A", "go": 0}),
+            ("claim", {"worker": "A", "only": 2, "stale": 0}),  # the revoked token: 401, nothing claimed
         ]
         for name, kwargs in steps:
             getattr(m, name)(**kwargs)
