@@ -805,7 +805,10 @@ def test_lifecycle_state_machine(api: Api) -> None:
         run_state_machine_as_test(LifecycleMachine, settings=PROFILES[PROFILE])
     finally:
         LifecycleMachine.API = None
-    missing = REQUIRED_OUTCOMES - set(LifecycleMachine.OUTCOMES)
+    # The rarest paths (SCRIPTED_OUTCOMES) are proven deterministically by the scripted run below; the
+    # exploratory run's path through them differed between a lone run and the full suite, so only the
+    # other outcomes are required here.
+    missing = REQUIRED_OUTCOMES - SCRIPTED_OUTCOMES - set(LifecycleMachine.OUTCOMES)
     assert not missing, f"the run never produced {sorted(missing)}; seen: {dict(LifecycleMachine.OUTCOMES)}"
 
 
