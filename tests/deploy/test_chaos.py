@@ -1,7 +1,7 @@
 """Chaos (R2 + R5 + R6 + R8 at once): a campaign on 2 replicas and 6 workers survives kill -9 and a DB restart.
 
 PostgreSQL, 2 ``fabloop serve`` replicas (each with its reaper), 6 ``fabloop worker`` processes
-(round-robin over the replicas), one auto-fabricated contextual campaign of 3 wafers × 5 robots × 10
+(round-robin over the replicas), one auto-fabricated contextual campaign of 6 wafers × 5 robots × 10
 trials with short episodes. While it runs: at least 10 random ``kill -9`` of workers (each restarted
 under a new name), at least 2 ``kill -9`` of a replica (restarted on its port), one PostgreSQL restart
 (``pg_ctlcluster ... restart -m fast``). At the end, from the workers' logs (the client-side ledger of
@@ -37,9 +37,11 @@ LEASE_S = 2.0
 REAPER_S = 0.5
 BOUND_S = LEASE_S + REAPER_S + 1.0
 N_WORKERS = 6
-WAFERS, K, TRIALS = 3, 5, 10
+WAFERS, K, TRIALS = 6, 5, 10
 SIM_STEPS = int(os.environ.get("FABLOOP_CHAOS_SIM_STEPS", "120"))
 WORKER_KILLS, SERVER_KILLS = 12, 2
+#: Fraction of the campaign's trials over which the faults are spread.
+FAULT_SPAN = 0.4
 SEED = int(os.environ.get("FABLOOP_CHAOS_SEED", "20190520"))
 
 
@@ -134,19 +136,22 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
         chaos.rng.shuffle(plan)
         plan.insert(len(plan) // 2, "database")
         # Faults are paced by the campaign's progress, not the clock, so they spread over the run on a fast
-        # machine as on a slow one: fault j waits for 75 % * j / n of the trials (no wait when behind).
+        # machine as on a slow one: fault j waits for FAULT_SPAN * j / n of the trials (no wait when behind).
+        # The faults themselves take ~40 s (restarts, health waits), so the span is short and the campaign
+        # long: with 3 wafers and a 75 % span a quiet machine finished first; with 5 wafers and 50 % the
+        # faults ended at trial 198 of 250.
         total = WAFERS * K * TRIALS
         wait_for(lambda: cluster.campaign(cid)["counts"]["trials"] >= 3, timeout_s=90, what="first trials")
         faults_started = time.monotonic()
         for j, action in enumerate(plan):
-            threshold = int(0.75 * total * j / len(plan))
+            threshold = int(FAULT_SPAN * total * j / len(plan))
             wait_for(lambda t=threshold: (c := cluster.campaign(cid))["status"] != "active"
                      or c["counts"]["trials"] >= t, timeout_s=120, what=f"{threshold} trials")
             assert cluster.campaign(cid)["status"] == "active", \
                 f"the campaign finished before the faults did ({len(plan) - j} pending)"
             {"worker": chaos.kill_worker, "server": chaos.kill_server, "database": chaos.restart_database}[action]()
-            time.sleep(chaos.rng.uniform(0.3, 1.0))
         faults_s = time.monotonic() - faults_started
+        trials_after_faults = cluster.campaign(cid)["counts"]["trials"]
 
         final = cluster.wait_campaign_complete(cid, timeout_s=240)
         run_s = time.monotonic() - t0
@@ -183,7 +188,7 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
               f"p50 {percentile(latencies, 0.5):.2f} s, max {max(latencies, default=float('nan')):.2f} s "
               f"(bound L+S+1 = {BOUND_S:g} s); claims {len(claims)}, expired {expired_total}")
         print(f"chaos: campaign {final['status']} with {final['counts']['trials']} trials; faults over "
-              f"{faults_s:.0f} s; whole test {run_s:.0f} s")
+              f"{faults_s:.0f} s (done at trial {trials_after_faults} of {total}); whole test {run_s:.0f} s")
 
         assert chaos.worker_kills >= 10 and chaos.server_kills >= 2 and chaos.pg_restart is not None
         assert report.ok, report
