@@ -15,7 +15,6 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import update
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service import campaigns, repository, views
@@ -32,7 +31,7 @@ from service.errors import (
     StaleEpoch,
     TrialIndexTaken,
 )
-from service.models import Campaign, Claim, ControllerTrial, Robot, Wafer
+from service.models import Claim, ControllerTrial, Wafer
 from service.schemas import (
     ClaimComplete,
     ClaimGranted,
@@ -88,13 +87,12 @@ def _check_owner(claim: Claim, principal: Principal) -> None:
         raise NotClaimOwner(f"claim {claim.id} belongs to another worker")
 
 
-def check_controller(campaign: Campaign, controller: list[float]) -> list[float]:
-    """Check a controller against the campaign's controller space (length and bounds).
+def check_controller(space: list[dict[str, Any]], controller: list[float]) -> list[float]:
+    """Check a controller against a campaign's controller space (length and bounds).
 
     Raises:
         ControllerOutOfSpace: naming the first offending parameter.
     """
-    space = campaign.controller_space
     if len(controller) != len(space):
         raise ControllerOutOfSpace(
             f"controller has {len(controller)} values; the campaign's space has {len(space)} "
@@ -112,64 +110,51 @@ def check_controller(campaign: Campaign, controller: list[float]) -> list[float]
     return out
 
 
-def _same_trial(row: ControllerTrial, fields: dict[str, Any]) -> bool:
-    return all(getattr(row, k) == v for k, v in fields.items())
+def _controller_space(ctx: ServiceContext, session: Session, campaign_id: int) -> list[dict[str, Any]]:
+    """The campaign's controller space, cached in the process (it is fixed when the campaign is made)."""
+    key = ("controller_space", campaign_id)
+    space = ctx.cache.get(key)
+    if space is None:
+        space = ctx.cache[key] = repository.controller_space(session, campaign_id)
+    return space
 
 
-def _insert_trial(
-    session: Session, robot: Robot, fields: dict[str, Any], *, existing: ControllerTrial | None
-) -> tuple[ControllerTrial, bool]:
-    """Insert a trial idempotently; update the robot's running figures.
-
-    ``existing`` is the row already stored under ``fields["trial_id"]``, if any (the caller looked it up).
-
-    Returns:
-        ``(row, created)``; ``created`` is False when the same trial was already stored.
+def _match_stored(stored: ControllerTrial | None, fields: dict[str, Any]) -> ControllerTrial:
+    """The stored trial a post collided with, if the post repeats it exactly.
 
     Raises:
         IdempotencyConflict: same ``trial_id``, different payload.
-        TrialIndexTaken: new ``trial_id`` at an index the robot already has.
+        TrialIndexTaken: no trial under this ``trial_id``, so the robot's index was taken.
     """
-    if existing is not None:
-        if _same_trial(existing, {k: v for k, v in fields.items() if k in _COMPARED}):
-            return existing, False
-        raise IdempotencyConflict(
-            f"trial {fields['trial_id']} was already stored with a different payload",
-            detail={"stored_id": existing.id},
-        )
-    if repository.trial_index_taken(session, robot.id, fields["index"]):
-        raise TrialIndexTaken(f"robot {robot.id} already has a trial at index {fields['index']}")
-    row = ControllerTrial(**fields)
-    if session.get_bind().dialect.name == "sqlite":
-        # The write lock is ours: the checks above cannot be raced, so no savepoint is needed.
-        session.add(row)
-        session.flush()
-        return _count_trial(robot, row), True
-    try:
-        with session.begin_nested():
-            session.add(row)
-    except IntegrityError:
-        # A concurrent identical post won the race on UNIQUE(trial_id) / UNIQUE(robot_id, index).
-        existing = repository.find_trial(session, fields["trial_id"])
-        if existing is not None and _same_trial(
-            existing, {k: v for k, v in fields.items() if k in _COMPARED}
-        ):
-            return existing, False
-        if existing is not None:
-            raise IdempotencyConflict(
-                f"trial {fields['trial_id']} was stored with a different payload"
-            ) from None
-        raise TrialIndexTaken(f"robot {robot.id} already has a trial at index {fields['index']}") from None
-    return _count_trial(robot, row), True
-
-
-def _count_trial(robot: Robot, row: ControllerTrial) -> ControllerTrial:
-    """Update the robot's running trial count and best-of-all reward."""
-    robot.n_trials += 1
-    robot.best_reward_any = (
-        row.reward if robot.best_reward_any is None else max(robot.best_reward_any, row.reward)
+    if stored is None:
+        raise TrialIndexTaken(f"robot {fields['robot_id']} already has a trial at index {fields['index']}")
+    if all(getattr(stored, k) == fields[k] for k in _COMPARED):
+        return stored
+    raise IdempotencyConflict(
+        f"trial {fields['trial_id']} was already stored with a different payload",
+        detail={"stored_id": stored.id},
     )
-    return row
+
+
+def _insert_trial(session: Session, fields: dict[str, Any]) -> tuple[ControllerTrial, list[Any] | None]:
+    """Insert a trial idempotently and count it on its robot.
+
+    One conditional INSERT (``ON CONFLICT DO NOTHING``) and one UPDATE of the robot on the fast path; only
+    a collision reads the stored row. The caller holds the lock that serialises posts on this robot (the
+    claim row, or the robot row), so a collision is a retry, a conflict or a taken index, never a race.
+
+    Returns:
+        ``(row, morphology)``: ``morphology`` is the robot's when the trial is new, ``None`` when the
+        same trial was already stored (``row`` is then the stored one).
+
+    Raises:
+        IdempotencyConflict, TrialIndexTaken.
+    """
+    new_id = repository.insert_trial_if_new(session, fields)
+    if new_id is None:
+        return _match_stored(repository.find_trial(session, fields["trial_id"]), fields), None
+    morphology = repository.count_trial(session, fields["robot_id"], fields["reward"])
+    return ControllerTrial(id=new_id, **fields), morphology
 
 
 #: Fields a retry must repeat exactly (the idempotency payload).
@@ -278,20 +263,24 @@ def record_trial(
 
     def write(session: Session) -> tuple[TrialPublic, bool]:
         now = ctx.clock.now()
-        claim = repository.get_claim(session, claim_id, lock=True)
+        claim = repository.fence_claim(session, claim_id)
         _check_owner(claim, principal)
-        stored = repository.find_trial(session, body.trial_id)
-        if stored is None or stored.robot_id != claim.robot_id:
+        try:
             _check_live(claim, body.epoch, now)
-        controller = check_controller(repository.get_campaign(session, claim.campaign_id), body.controller)
-        robot = repository.get_robot(session, claim.robot_id, lock=True)
+            live = True
+        except (ClaimNotActive, StaleEpoch, LeaseExpired):
+            # A retry of an acknowledged post is answered even after its claim ended.
+            stored = repository.find_trial(session, body.trial_id)
+            if stored is None or stored.robot_id != claim.robot_id:
+                raise
+            live = False
         fields = {
             "trial_id": body.trial_id,
-            "robot_id": robot.id,
-            "campaign_id": robot.campaign_id,
+            "robot_id": claim.robot_id,
+            "campaign_id": claim.campaign_id,
             "claim_id": claim.id,
             "index": body.index,
-            "controller": controller,
+            "controller": check_controller(_controller_space(ctx, session, claim.campaign_id), body.controller),
             "reward": float(body.reward),
             "phase": body.phase.value,
             "provenance_kind": body.provenance.kind,
@@ -302,9 +291,13 @@ def record_trial(
             "notes": "",
             "created_at": now,
         }
-        row, created = _insert_trial(session, robot, fields, existing=stored)
-        session.flush()
-        return views.trial_public(row, robot.morphology), created
+        if not live:
+            row = _match_stored(stored, fields)
+            return views.trial_public(row, row.robot.morphology), False
+        row, morphology = _insert_trial(session, fields)
+        if morphology is None:
+            return views.trial_public(row, row.robot.morphology), False
+        return views.trial_public(row, morphology), True
 
     return ctx.db.write(write)
 
@@ -491,8 +484,7 @@ def record_manual_trial(
     def write(session: Session) -> tuple[TrialPublic, bool]:
         now = ctx.clock.now()
         robot = repository.get_robot(session, robot_id, lock=True)
-        campaign = repository.get_campaign(session, robot.campaign_id)
-        controller = check_controller(campaign, body.controller)
+        controller = check_controller(_controller_space(ctx, session, robot.campaign_id), body.controller)
         provenance = {
             "kind": "real",
             "config_hash": None,
@@ -518,15 +510,15 @@ def record_manual_trial(
         stored = repository.find_trial(session, trial_id)
         if stored is not None:
             fields["index"] = stored.index
-        else:
-            if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.DEFECTIVE):
-                raise RobotNotTestable(f"robot {robot.id} is {robot.status}; it cannot be tested")
-            if robot.status == RobotStatus.CLAIMED:
-                raise RobotNotTestable(
-                    f"robot {robot.id} is claimed by {robot.claimed_by}; wait or release it"
-                )
-            fields["index"] = repository.next_trial_index(session, robot.id)
-        row, created = _insert_trial(session, robot, fields, existing=stored)
+            row = _match_stored(stored, fields)
+            return views.trial_public(row, robot.morphology), False
+        if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.DEFECTIVE):
+            raise RobotNotTestable(f"robot {robot.id} is {robot.status}; it cannot be tested")
+        if robot.status == RobotStatus.CLAIMED:
+            raise RobotNotTestable(f"robot {robot.id} is claimed by {robot.claimed_by}; wait or release it")
+        fields["index"] = repository.next_trial_index(session, robot.id)
+        row, morphology = _insert_trial(session, fields)
+        created = morphology is not None
         if created:
             if robot.status == RobotStatus.DONE:
                 session.flush()

@@ -14,7 +14,8 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import Row, bindparam, case, func, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -217,6 +218,89 @@ def best_robot(session: Session, campaign_id: int) -> Robot | None:
 def find_trial(session: Session, trial_id: uuid.UUID) -> ControllerTrial | None:
     """The trial stored under a client ``trial_id``, if any."""
     return session.scalars(select(ControllerTrial).where(ControllerTrial.trial_id == trial_id)).first()
+
+
+# The statements of a trial post are built once with bind parameters: building one per call cost as much
+# Python time as executing it.
+_FENCE_CLAIM = (
+    select(
+        Claim.id,
+        Claim.robot_id,
+        Claim.campaign_id,
+        Claim.token_id,
+        Claim.worker,
+        Claim.status,
+        Claim.epoch,
+        Claim.lease_expires_at,
+    )
+    .where(Claim.id == bindparam("claim_id"))
+    .with_for_update(key_share=True)
+)
+_ROBOT = Robot.__table__
+_COUNT_TRIAL = (
+    update(_ROBOT)
+    .where(_ROBOT.c.id == bindparam("robot_id"))
+    .values(
+        n_trials=_ROBOT.c.n_trials + 1,
+        best_reward_any=case(
+            (_ROBOT.c.best_reward_any.is_(None), bindparam("reward")),
+            (_ROBOT.c.best_reward_any < bindparam("reward"), bindparam("reward")),
+            else_=_ROBOT.c.best_reward_any,
+        ),
+    )
+    .returning(_ROBOT.c.morphology)
+)
+_TRIAL = ControllerTrial.__table__
+_INSERT_TRIAL_IF_NEW = {
+    "postgresql": postgresql.insert(_TRIAL).on_conflict_do_nothing().returning(_TRIAL.c.id),
+    "sqlite": sqlite.insert(_TRIAL).on_conflict_do_nothing().returning(_TRIAL.c.id),
+}
+
+
+def fence_claim(session: Session, claim_id: int) -> Row[Any]:
+    """The fencing fields of a claim, its row locked: what a trial post checks (one Core statement).
+
+    Raises:
+        ClaimNotFound: if there is no such claim.
+    """
+    row = session.execute(_FENCE_CLAIM, {"claim_id": claim_id}).first()
+    if row is None:
+        raise ClaimNotFound(f"claim {claim_id} does not exist")
+    return row
+
+
+def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]:
+    """The campaign's controller space (fixed when the campaign is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    space = session.scalar(select(Campaign.controller_space).where(Campaign.id == campaign_id))
+    if space is None:
+        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
+    return list(space)
+
+
+def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:
+    """Insert a trial unless its ``trial_id`` or its (robot, index) is taken; one statement, no savepoint.
+
+    Returns:
+        The new row's id, or ``None`` when a unique key was already taken (nothing written).
+    """
+    stmt = _INSERT_TRIAL_IF_NEW[session.get_bind().dialect.name]
+    return session.execute(stmt, fields).scalar()
+
+
+def count_trial(session: Session, robot_id: int, reward: float) -> list[Any]:
+    """Add one trial to the robot's running count and best-of-all reward; returns its morphology.
+
+    Raises:
+        RobotNotFound: if there is no such robot.
+    """
+    morphology = session.execute(_COUNT_TRIAL, {"robot_id": robot_id, "reward": reward}).scalar()
+    if morphology is None:
+        raise RobotNotFound(f"robot {robot_id} does not exist")
+    return list(morphology)
 
 
 def trial_index_taken(session: Session, robot_id: int, index: int) -> bool:

@@ -18,7 +18,7 @@ from service_helpers import add_tokens, make_settings, small_campaign, trial_bod
 from sqlalchemy import func, select
 
 from service.main import create_app
-from service.models import Claim, Robot, Wafer
+from service.models import Claim, ControllerTrial, Robot, Wafer
 
 
 def _free_port() -> int:
@@ -192,3 +192,40 @@ def test_two_apps_on_one_database_reap_each_claim_once(db_url: str, n: int) -> N
         assert db.read(lambda s: s.scalar(select(func.count()).where(Robot.status == "ready"))) == 10
     for app in apps[1:]:
         app.state.ctx.db.dispose()
+
+
+def test_racing_retries_of_one_trial_store_it_once(db_url: str) -> None:
+    """8 connections post the same trial at once (a client's retries racing its first try), then 8 post
+    different trials at one index: one row each time, the others answered 200 (retry) or 409."""
+    with live_server(db_url) as (base, app, tokens):
+        staff = {"Authorization": f"Bearer {tokens['staff']}"}
+        worker = {"Authorization": f"Bearer {tokens['worker']}"}
+        with httpx.Client(base_url=base, headers=staff, timeout=30) as c:
+            assert c.post("/api/v1/campaigns", json=small_campaign(lease_s=600)).status_code == 201
+        with httpx.Client(base_url=base, headers=worker, timeout=30) as c:
+            g = c.post("/api/v1/claims", json={}).json()
+        barrier = threading.Barrier(8)
+
+        def post(body: dict[str, Any]) -> tuple[int, Any]:
+            with httpx.Client(base_url=base, headers=worker, timeout=30) as c:
+                barrier.wait()
+                r = c.post(f"/api/v1/claims/{g['claim_id']}/trials", json=body)
+                return r.status_code, r.json()
+
+        same = trial_body(g, 0, 1.5)
+        first = _run_threads(8, lambda i: post(same))
+        assert sorted(code for code, _ in first) == [200] * 7 + [201], first
+        assert len({body["id"] for _, body in first}) == 1
+        others = _run_threads(8, lambda i: post(trial_body(g, 1, 2.0 + i)))
+        assert sorted(code for code, _ in others) == [201] + [409] * 7, others
+        assert {body["code"] for code, body in others if code == 409} == {"trial_index_taken"}
+        winner = next(body for code, body in others if code == 201)
+
+        robot_id = g["robot"]["id"]
+
+        def stored(s: Any) -> tuple[int, int, float]:
+            n = s.scalar(select(func.count()).select_from(ControllerTrial).where(ControllerTrial.robot_id == robot_id))
+            robot = s.get(Robot, robot_id)
+            return n, robot.n_trials, robot.best_reward_any
+
+        assert app.state.ctx.db.read(stored) == (2, 2, winner["reward"])
