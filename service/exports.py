@@ -19,7 +19,7 @@ import io
 import json
 import uuid
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import select
@@ -45,15 +45,19 @@ EXPORT_FORMAT = "fabloop-campaign"
 EXPORT_VERSION = 1
 
 _Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
+#: Every integer of a document fits the database's INTEGER (SQLite would store more, PostgreSQL not), so
+#: an out-of-range value is a 422 on both.
+Int32 = Annotated[int, Field(ge=0, le=2**31 - 1)]
+Positive32 = Annotated[int, Field(ge=1, le=2**31 - 1)]
 
 
 class TrialExport(BaseModel):
     """One trial of an exported robot."""
 
     model_config = _Strict
-    id: int | None = None
+    id: Int32 | None = None
     trial_id: uuid.UUID
-    index: int = Field(ge=0, le=2**31 - 1)
+    index: Int32
     controller: list[float] = Field(max_length=64)
     reward: float
     phase: TrialPhase
@@ -62,7 +66,7 @@ class TrialExport(BaseModel):
     wall_s: float = Field(ge=0)
     worker: str | None = Field(default=None, max_length=200)
     notes: str = Field(default="", max_length=4000)
-    claim_epoch: int | None = None
+    claim_epoch: Positive32 | None = None
     created_at: datetime
 
 
@@ -70,16 +74,16 @@ class RobotExport(BaseModel):
     """One exported robot with its trials."""
 
     model_config = _Strict
-    id: int | None = None
+    id: Int32 | None = None
     slot: int = Field(ge=0, le=1000)
     morphology: list[float] = Field(max_length=64)
     status: RobotStatus
     attempts: int = Field(ge=0, le=10_000)
-    epoch: int = Field(ge=0, le=2**31 - 1)
+    epoch: Int32
     best_reward: float | None
     best_reward_any: float | None
     best_trial_id: uuid.UUID | None
-    n_trials: int = Field(ge=0)
+    n_trials: Int32
     claimed_by: str | None = Field(default=None, max_length=200)
     ready_at: datetime | None
     done_at: datetime | None
@@ -90,7 +94,7 @@ class WaferExport(BaseModel):
     """One exported wafer with its robots."""
 
     model_config = _Strict
-    id: int | None = None
+    id: Int32 | None = None
     index: int = Field(ge=0, le=100_000)
     status: WaferStatus
     notes: str = Field(max_length=100_000)
@@ -106,12 +110,12 @@ class ClaimExport(BaseModel):
     """One exported claim (lease history)."""
 
     model_config = _Strict
-    id: int | None = None
-    wafer_index: int
-    slot: int
+    id: Int32 | None = None
+    wafer_index: int = Field(ge=0, le=100_000)
+    slot: int = Field(ge=0, le=1000)
     worker: str = Field(max_length=200)
-    epoch: int = Field(ge=1)
-    attempt: int = Field(ge=1)
+    epoch: Positive32
+    attempt: Positive32
     status: ClaimStatus
     claimed_at: datetime
     lease_expires_at: datetime
@@ -124,12 +128,12 @@ class EventExport(BaseModel):
     """One exported event of the audit log."""
 
     model_config = _Strict
-    id: int | None = None
+    id: Int32 | None = None
     at: datetime
     kind: str = Field(max_length=48)
-    wafer_index: int | None
+    wafer_index: Annotated[int, Field(ge=0, le=100_000)] | None
     #: ``[wafer index, slot]`` of the event's robot.
-    robot_at: tuple[int, int] | None
+    robot_at: tuple[Annotated[int, Field(ge=0, le=100_000)], Annotated[int, Field(ge=0, le=1000)]] | None
     actor: str = Field(max_length=200)
     data: dict[str, Any]
 
@@ -138,22 +142,22 @@ class CampaignConfigExport(BaseModel):
     """The exported campaign row."""
 
     model_config = _Strict
-    id: int | None = None
+    id: Int32 | None = None
     name: str
     strategy: str
     status: CampaignStatus
     morphology_space: list[dict[str, Any]]
     controller_space: list[dict[str, Any]]
     ucb: dict[str, Any]
-    wafer_capacity: int
-    wafer_budget: int
-    trials_per_robot: int
-    n_init_controllers: int
+    wafer_capacity: Positive32
+    wafer_budget: Positive32
+    trials_per_robot: Positive32
+    n_init_controllers: Int32
     init_design: str
-    seed: int
+    seed: int = Field(ge=0, le=2**63 - 1)
     auto_fabricate: bool
     lease_s: float
-    max_attempts: int
+    max_attempts: Positive32
     notes: str
     code_version: str
     created_at: datetime

@@ -99,6 +99,17 @@ def test_import_rejects_bad_documents_and_writes_nothing(api: Api) -> None:
     r = api.post("/api/v1/campaigns/import", dup)
     assert r.status_code == 422 and r.json()["code"] == "import_invalid"
     assert api.post("/api/v1/campaigns/import", doc, role="worker").status_code == 403
+    # Integers beyond the database's INTEGER: the same 422 on SQLite (which could store them) and PostgreSQL.
+    big = 2**31
+    robot0 = doc["wafers"][0]["robots"][0]
+    overflows = [
+        doc | {"campaign": doc["campaign"] | {"trials_per_robot": big}},
+        doc | {"wafers": [doc["wafers"][0] | {"robots": [robot0 | {"n_trials": big}]}, *doc["wafers"][1:]]},
+        doc | {"claims": [doc["claims"][0] | {"epoch": big}, *doc["claims"][1:]]},
+    ]
+    for bad in overflows:
+        r = api.post("/api/v1/campaigns/import", bad)
+        assert r.status_code == 422, r.text
     assert len(api.get("/api/v1/campaigns").json()["items"]) == n
 
 
