@@ -2,7 +2,8 @@
 
 The plaintext exists once, in the answer that creates it. A request presents it in the
 ``Authorization: Bearer`` header (nowhere else); the server hashes it, looks the hash up and compares
-with :func:`hmac.compare_digest`.
+with :func:`hmac.compare_digest`. A token may carry an expiry (``expires_at``): from that instant on it
+is refused with ``token_expired``, by the database lookup and by the per-process cache alike.
 """
 
 from __future__ import annotations
@@ -32,11 +33,16 @@ TOKEN_CACHE_TTL_S = 1.0
 
 @dataclass(frozen=True)
 class Principal:
-    """Who is calling: the token's id, name and role."""
+    """Who is calling: the token's id, name and role, and when the token expires (``None``: never)."""
 
     token_id: int
     name: str
     role: Role
+    expires_at: datetime | None = None
+
+    def expired(self, now: datetime) -> bool:
+        """Whether the token is expired at ``now`` (an expiry is exclusive: at ``expires_at`` it is over)."""
+        return is_expired(self.expires_at, now)
 
     @property
     def actor(self) -> str:
@@ -54,10 +60,23 @@ def new_token() -> str:
     return TOKEN_PREFIX + secrets.token_urlsafe(32)
 
 
-def create_token(session: Session, *, role: Role, name: str, now: datetime) -> tuple[ApiToken, str]:
-    """Store a new token's hash and return the row and the plaintext (shown once)."""
+def is_expired(expires_at: datetime | None, now: datetime) -> bool:
+    """Whether a token with this expiry is expired at ``now`` (``None`` never expires)."""
+    return expires_at is not None and expires_at <= now
+
+
+def create_token(
+    session: Session, *, role: Role, name: str, now: datetime, expires_at: datetime | None = None
+) -> tuple[ApiToken, str]:
+    """Store a new token's hash and return the row and the plaintext (shown once).
+
+    Args:
+        expires_at: When the token stops working (aware UTC); ``None``: never.
+    """
     token = new_token()
-    row = ApiToken(name=name, role=role.value, token_hash=hash_token(token), created_at=now)
+    row = ApiToken(
+        name=name, role=role.value, token_hash=hash_token(token), created_at=now, expires_at=expires_at
+    )
     session.add(row)
     session.flush()
     return row, token
@@ -80,11 +99,14 @@ def parse_bearer(header: str | None) -> str:
     return token
 
 
-def authenticate(session: Session, header: str | None) -> Principal:
+def authenticate(session: Session, header: str | None, *, now: datetime) -> Principal:
     """Resolve an ``Authorization`` header to a :class:`Principal`.
 
+    Args:
+        now: The current time (the service's clock), against which the token's expiry is checked.
+
     Raises:
-        Unauthenticated: for a missing, malformed, unknown or revoked token.
+        Unauthenticated: for a missing, malformed, unknown, revoked or expired token.
     """
     token = parse_bearer(header)
     digest = hash_token(token)
@@ -93,7 +115,9 @@ def authenticate(session: Session, header: str | None) -> Principal:
         raise Unauthenticated("unknown token", code="invalid_token")
     if row.revoked_at is not None:
         raise Unauthenticated("token revoked", code="token_revoked")
-    return Principal(token_id=row.id, name=row.name, role=Role(row.role))
+    if is_expired(row.expires_at, now):
+        raise Unauthenticated("token expired", code="token_expired")
+    return Principal(token_id=row.id, name=row.name, role=Role(row.role), expires_at=row.expires_at)
 
 
 def authenticate_cached(
@@ -101,6 +125,7 @@ def authenticate_cached(
     header: str | None,
     resolve: Callable[[str | None], Principal],
     *,
+    now: datetime,
     ttl_s: float = TOKEN_CACHE_TTL_S,
 ) -> Principal:
     """:func:`authenticate` with a short per-process cache of successful lookups.
@@ -108,7 +133,9 @@ def authenticate_cached(
     Args:
         cache: Process-local mapping (``ServiceContext.cache``).
         header: The ``Authorization`` header value.
-        resolve: Looks the header up in the database (``authenticate`` in a read transaction).
+        resolve: Looks the header up in the database (``authenticate`` in a read transaction, at ``now``).
+        now: The current time (the service's clock); a hit whose token has expired by then is not
+            served but looked up again (and refused with ``token_expired``).
         ttl_s: How long a hit is trusted; :func:`forget_token` drops it at once in this process.
 
     Raises:
@@ -116,11 +143,13 @@ def authenticate_cached(
     """
     key = ("token", hash_token(parse_bearer(header)))
     hit = cache.get(key)
-    now = time.monotonic()
-    if hit is not None and hit[1] > now:
-        return hit[0]
+    tick = time.monotonic()
+    if hit is not None and hit[1] > tick:
+        if not hit[0].expired(now):
+            return hit[0]
+        cache.pop(key, None)
     principal = resolve(header)
-    cache[key] = (principal, now + ttl_s)
+    cache[key] = (principal, tick + ttl_s)
     return principal
 
 

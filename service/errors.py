@@ -27,7 +27,7 @@ class FabloopError(Exception):
 
 
 class Unauthenticated(FabloopError):
-    """No bearer token, a malformed one, an unknown one or a revoked one."""
+    """No bearer token, a malformed one, an unknown one, a revoked one or an expired one."""
 
     status = 401
     code = "unauthenticated"

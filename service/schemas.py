@@ -40,6 +40,8 @@ PAGE_MAX = 1000
 #: Largest row id: ids are 32-bit INTEGER keys, so a larger one names no row (and PostgreSQL refuses
 #: to compare an INTEGER column with it).
 ROW_ID_MAX = 2**31 - 1
+#: Longest lifetime a token may be given at creation, in days (ten years).
+TOKEN_EXPIRY_DAYS_MAX = 3650
 
 
 def _json_number(value: Any) -> Any:
@@ -673,15 +675,24 @@ class ClaimRelease(_Request):
 
 
 class TokenCreate(_Request):
-    """Admin creates an API token."""
+    """Admin creates an API token, optionally expiring ``expires_in_days`` days from now."""
 
     role: Role
     name: Name
+    #: Whole days until the token stops working; omitted or ``null``: it never expires.
+    expires_in_days: (
+        Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=TOKEN_EXPIRY_DAYS_MAX)] | None
+    ) = None
 
     model_config = ConfigDict(
         extra="forbid",
         allow_inf_nan=False,
-        json_schema_extra={"examples": [{"role": "worker", "name": "lab-pc-3"}]},
+        json_schema_extra={
+            "examples": [
+                {"role": "worker", "name": "lab-pc-3"},
+                {"role": "staff", "name": "visiting-student", "expires_in_days": 90},
+            ]
+        },
     )
 
 
@@ -693,6 +704,8 @@ class TokenPublic(_Response):
     role: Role
     created_at: datetime
     revoked_at: datetime | None = None
+    #: When the token stops working; ``None``: never.
+    expires_at: datetime | None = None
     token: str | None = None
 
 

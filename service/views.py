@@ -150,5 +150,6 @@ def token_public(token: ApiToken, secret: str | None = None) -> TokenPublic:
         role=token.role,
         created_at=token.created_at,
         revoked_at=token.revoked_at,
+        expires_at=token.expires_at,
         token=secret,
     )

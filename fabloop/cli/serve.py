@@ -23,6 +23,8 @@ DbOption = Annotated[
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
 ServerOption = Annotated[str, typer.Option("--server", envvar="FABLOOP_SERVER", help="Server URL.")]
+#: Longest ``--expires-days`` (service.schemas.TOKEN_EXPIRY_DAYS_MAX; not imported, to keep the CLI light).
+TOKEN_EXPIRY_DAYS_MAX = 3650
 TokenOption = Annotated[str | None, typer.Option("--token", envvar="FABLOOP_TOKEN", help="Staff API token.")]
 
 
@@ -150,10 +152,21 @@ def register(app: typer.Typer) -> None:
     def token_create(
         role: Annotated[str, typer.Option(help="admin | staff | worker")],
         name: Annotated[str | None, typer.Option(help="Who holds it (default: the role).")] = None,
+        expires_days: Annotated[
+            int | None,
+            typer.Option(
+                "--expires-days",
+                min=1,
+                max=TOKEN_EXPIRY_DAYS_MAX,
+                help="Days until the token stops working (default: it never expires).",
+            ),
+        ] = None,
         db: DbOption = None,
         as_json: JsonOption = False,
     ) -> None:
         """Create an API token; it is printed once, alone on the last line (only its hash is stored)."""
+        from datetime import timedelta
+
         from service import auth
         from service.clock import utc_now
         from service.config import Settings
@@ -164,22 +177,35 @@ def register(app: typer.Typer) -> None:
             parsed = Role(role)
         except ValueError:
             _fail(f"unknown role {role!r}; use admin, staff or worker", 2)
+        now = utc_now()
+        expires_at = None if expires_days is None else now + timedelta(days=expires_days)
         database = Database(Settings(database_url=_url(db), reaper_enabled=False))
         try:
             row_id, secret = database.write(
                 lambda s: (lambda r: (r[0].id, r[1]))(
-                    auth.create_token(s, role=parsed, name=name or role, now=utc_now())
+                    auth.create_token(s, role=parsed, name=name or role, now=now, expires_at=expires_at)
                 )
             )
         finally:
             database.dispose()
+        expiry = None if expires_at is None else expires_at.isoformat()
         if as_json:
             typer.echo(
-                json.dumps({"id": row_id, "role": parsed.value, "name": name or role, "token": secret})
+                json.dumps(
+                    {
+                        "id": row_id,
+                        "role": parsed.value,
+                        "name": name or role,
+                        "expires_at": expiry,
+                        "token": secret,
+                    }
+                )
             )
         else:
+            until = "never expires" if expiry is None else f"expires {expiry}"
             typer.echo(
-                f"created {parsed.value} token #{row_id} for {name or role}; store it now, it is not shown again:"
+                f"created {parsed.value} token #{row_id} for {name or role} ({until}); "
+                "store it now, it is not shown again:"
             )
             typer.echo(secret)
 

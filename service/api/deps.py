@@ -33,10 +33,11 @@ def get_principal(
     ctx: CtxDep,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
 ) -> Principal:
-    """Authenticate the ``Authorization: Bearer`` header (401 otherwise)."""
+    """Authenticate the ``Authorization: Bearer`` header (401 otherwise; expiry checked at ``ctx.clock``)."""
     header = request.headers.get("authorization")
+    now = ctx.clock.now()
     return auth.authenticate_cached(
-        ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h))
+        ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h, now=now)), now=now
     )
 
 
@@ -70,7 +71,7 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` entries documenting ErrorBody answers (400, 401 and 422 on every route)."""
     text = {
         400: "Malformed request body (not UTF-8, not JSON, duplicate keys, nested too deep)",
-        401: "Missing, malformed or revoked token",
+        401: "Missing, malformed, revoked or expired token",
         403: "Role not allowed, or another worker's claim",
         404: "Unknown id",
         409: "Conflicts with the current state (stale epoch, lapsed lease, illegal transition...)",

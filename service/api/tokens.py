@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 from fastapi import APIRouter, status
 from sqlalchemy.orm import Session
 
@@ -14,10 +16,17 @@ router = APIRouter(prefix="/api/v1/tokens", tags=["tokens"])
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=TokenPublic, responses=errors(403))
 def create_token(body: TokenCreate, ctx: CtxDep, _: AdminRole) -> TokenPublic:
-    """Create a token; its secret is in ``token`` of this answer only."""
+    """Create a token; its secret is in ``token`` of this answer only.
+
+    With ``expires_in_days`` the token is refused (401 ``token_expired``) from ``expires_at`` on.
+    """
 
     def write(session: Session) -> TokenPublic:
-        row, secret = auth.create_token(session, role=body.role, name=body.name, now=ctx.clock.now())
+        now = ctx.clock.now()
+        expires_at = None if body.expires_in_days is None else now + timedelta(days=body.expires_in_days)
+        row, secret = auth.create_token(
+            session, role=body.role, name=body.name, now=now, expires_at=expires_at
+        )
         return views.token_public(row, secret)
 
     return ctx.db.write(write)

@@ -81,25 +81,28 @@ def sign_in(ctx: ServiceContext, token: str, *, read_only: bool) -> tuple[str, D
         ``(cookie_secret, user)``; the secret goes in the cookie and nowhere else.
 
     Raises:
-        Unauthenticated: for a malformed, unknown or revoked token.
+        Unauthenticated: for a malformed, unknown, revoked or expired token.
         Forbidden: for a worker token.
     """
     secret = secrets.token_urlsafe(32)
     csrf = secrets.token_urlsafe(32)
 
     def write(session: Session) -> DashboardUser:
-        principal = auth.authenticate(session, f"Bearer {token.strip()}")
+        now = ctx.clock.now()
+        principal = auth.authenticate(session, f"Bearer {token.strip()}", now=now)
         if principal.role == Role.WORKER:
             raise Forbidden("worker tokens cannot sign in to the dashboard; use a staff or admin token")
-        now = ctx.clock.now()
         session.execute(delete(DashboardSession).where(DashboardSession.expires_at <= now))
+        expires_at = now + SESSION_TTL
+        if principal.expires_at is not None:
+            expires_at = min(expires_at, principal.expires_at)  # a session never outlives its token
         row = DashboardSession(
             session_hash=_hash(secret),
             token_id=principal.token_id,
             csrf_token=csrf,
             read_only=read_only,
             created_at=now,
-            expires_at=now + SESSION_TTL,
+            expires_at=expires_at,
         )
         session.add(row)
         session.flush()
@@ -118,7 +121,7 @@ def resolve(ctx: ServiceContext, cookie: str | None) -> DashboardUser:
     """The user of a request's session cookie (one indexed query).
 
     Raises:
-        SignInRequired: no cookie, an unknown or expired session, or a revoked token.
+        SignInRequired: no cookie, an unknown or expired session, or a revoked or expired token.
     """
     if not cookie or len(cookie) > _COOKIE_MAX:
         raise SignInRequired("please sign in")
@@ -134,11 +137,16 @@ def resolve(ctx: ServiceContext, cookie: str | None) -> DashboardUser:
         if found is None or not hmac.compare_digest(found[0].session_hash, digest):
             raise SignInRequired("your session has ended; please sign in again")
         row, token = found
-        if row.expires_at <= ctx.clock.now():
+        now = ctx.clock.now()
+        if row.expires_at <= now:
             raise SignInRequired("your session expired; please sign in again")
         if token.revoked_at is not None:
             raise SignInRequired("the token of this session was revoked; sign in with another one")
-        principal = Principal(token_id=token.id, name=token.name, role=Role(token.role))
+        if auth.is_expired(token.expires_at, now):
+            raise SignInRequired("the token of this session expired; sign in with another one")
+        principal = Principal(
+            token_id=token.id, name=token.name, role=Role(token.role), expires_at=token.expires_at
+        )
         return DashboardUser(
             session_id=row.id,
             principal=principal,

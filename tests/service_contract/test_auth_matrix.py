@@ -19,6 +19,7 @@ import re
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import timedelta
 from enum import Enum
 from typing import Any
 
@@ -26,7 +27,9 @@ import pytest
 from contract_helpers import Seeded, db_snapshot, route_table, seed, snapshot_diff
 from service_helpers import Api, controller_for, small_campaign, trial_body
 
+from service import auth
 from service.dashboard.sessions import COOKIE_NAME
+from service.schemas import Role
 
 
 class Access(Enum):
@@ -57,6 +60,8 @@ UNAUTHENTICATED: dict[str, str] = {
     "wrong_scheme": "invalid_token",
     "unknown": "invalid_token",
     "revoked": "token_revoked",
+    # A token (admin, the strongest role) whose expires_at has passed by the service's clock.
+    "expired": "token_expired",
     # A valid worker token in the query string (and a cookie), no header: tokens only count in the header.
     "query_string": "unauthenticated",
 }
@@ -466,7 +471,7 @@ def _ready_robot(ctx: Ctx) -> int:
 
 
 def _credentials(
-    api: Api, caller: str, revoked: str, session: Session
+    api: Api, caller: str, revoked: str, session: Session, expired: str = ""
 ) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
     """``(headers, query params, cookies)`` of a caller."""
     worker = api.tokens["worker"]
@@ -483,6 +488,9 @@ def _credentials(
             return {"Authorization": "Bearer fbl_" + "A" * 43}, {}, {}
         case "revoked":
             return {"Authorization": f"Bearer {revoked}"}, {}, {}
+        case "expired":
+            assert expired
+            return {"Authorization": f"Bearer {expired}"}, {}, {}
         case "query_string":
             params = {"token": worker, "access_token": worker, "authorization": f"Bearer {worker}"}
             return {}, params, {"token": worker, "Authorization": f"Bearer {worker}"}
@@ -499,6 +507,21 @@ def _revoked_token(api: Api) -> str:
     token = r.json()
     assert api.post(f"/api/v1/tokens/{token['id']}/revoke", role="admin").status_code == 200
     return token["token"]
+
+
+def _expired_token(api: Api, *, role: Role = Role.STAFF, ago_s: float = 1.0) -> str:
+    """A token of ``role`` that expired ``ago_s`` seconds ago by the app's (fake) clock.
+
+    Written straight to the database: the API only creates tokens that expire in the future, and
+    moving the shared fake clock a day ahead would also lapse the leases and sessions of the test.
+    """
+    ctx = api.ctx
+    expires_at = ctx.clock.now() - timedelta(seconds=ago_s)
+    return ctx.db.write(
+        lambda s: auth.create_token(
+            s, role=role, name="expired", now=expires_at - timedelta(days=1), expires_at=expires_at
+        )[1]
+    )
 
 
 def _expected_denial(rule: Rule, caller: str) -> tuple[int, str | None] | None:
@@ -531,6 +554,7 @@ def test_every_route_is_declared(api: Api) -> None:
 
 def test_auth_matrix(api: Api) -> None:
     revoked = _revoked_token(api)
+    expired = _expired_token(api, role=Role.ADMIN)
     seeded = seed(api)
     shared_session = sign_in(api, api.tokens["staff"])
     failures: list[str] = []
@@ -546,7 +570,7 @@ def test_auth_matrix(api: Api) -> None:
         for n, caller in enumerate(order):
             path, body, params = rule.build(ctx, n)
             session = ctx.extra.get("session", shared_session)
-            headers, auth_params, cookies = _credentials(api, caller, revoked, session)
+            headers, auth_params, cookies = _credentials(api, caller, revoked, session, expired)
             expected = _expected_denial(rule, caller)
             before = db_snapshot(api) if expected is not None else None
             api.client.cookies.clear()
@@ -647,6 +671,7 @@ def test_dashboard_sign_in_and_session_rules(api: Api) -> None:
         ("fbl_" + "C" * 43, 401, "invalid_token"),
         ("not-a-token", 401, "invalid_token"),
         (_revoked_token(api), 401, "token_revoked"),
+        (_expired_token(api), 401, "token_expired"),
     ]
     before = db_snapshot(api)
     for token, status, code in refused:
