@@ -27,6 +27,8 @@ from pydantic import (
     model_validator,
 )
 
+from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, Space
+
 #: Longest accepted name (campaign, worker, parameter, operator, station...).
 NAME_MAX = 200
 #: Longest accepted free-text notes.
@@ -196,29 +198,14 @@ class ParamSpec(_Request):
 SpaceSpec = Annotated[list[ParamSpec], Field(min_length=1, max_length=SPACE_MAX)]
 
 
-def _paper_morphology_space() -> list[ParamSpec]:
-    return [
-        ParamSpec(name=f"leg_scale_{pair}", low=0.7, high=1.4, unit="") for pair in ("front", "mid", "rear")
-    ]
-
-
-def _paper_controller_space() -> list[ParamSpec]:
-    return [
-        ParamSpec(name="cpg_freq", low=1.0, high=45.0, unit="rad/s"),
-        ParamSpec(name="phase_offset", low=-math.pi, high=math.pi, unit="rad"),
-        ParamSpec(name="amp_vert", low=0.0, high=0.4, unit=""),
-        ParamSpec(name="amp_horiz", low=0.0, high=0.4, unit=""),
-        ParamSpec(name="offset_vert", low=0.0, high=0.4, unit=""),
-        ParamSpec(name="offset_horiz", low=0.0, high=0.4, unit=""),
-        ParamSpec(name="gain_left", low=0.5, high=1.0, unit=""),
-        ParamSpec(name="gain_right", low=0.5, high=1.0, unit=""),
-    ]
+def _specs(space: Space) -> list[ParamSpec]:
+    return [ParamSpec(name=p.name, low=p.low, high=p.high, unit=p.unit) for p in space.params]
 
 
 #: The paper's morphology space: 3 leg-pair scales in [0.7, 1.4] (ALGORITHM.md §8.1).
-PAPER_MORPHOLOGY_SPEC: tuple[ParamSpec, ...] = tuple(_paper_morphology_space())
+PAPER_MORPHOLOGY_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_MORPHOLOGY_SPACE))
 #: The paper's controller space: the 8 CPG parameters (ALGORITHM.md §8.1).
-PAPER_CONTROLLER_SPEC: tuple[ParamSpec, ...] = tuple(_paper_controller_space())
+PAPER_CONTROLLER_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_CONTROLLER_SPACE))
 
 
 def _check_unique_names(space: list[ParamSpec], label: str) -> list[ParamSpec]:
@@ -257,8 +244,8 @@ class CampaignCreate(_Request):
 
     name: Name
     strategy: Strategy = Strategy.HPC_BBO_CONTEXTUAL
-    morphology_space: SpaceSpec = Field(default_factory=_paper_morphology_space)
-    controller_space: SpaceSpec = Field(default_factory=_paper_controller_space)
+    morphology_space: SpaceSpec = Field(default_factory=lambda: list(PAPER_MORPHOLOGY_SPEC))
+    controller_space: SpaceSpec = Field(default_factory=lambda: list(PAPER_CONTROLLER_SPEC))
     #: K, robots per wafer.
     wafer_capacity: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=64)] = 5
     #: Wafers (fabrication cycles) the campaign may spend, the first one included.
