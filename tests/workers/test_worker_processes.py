@@ -138,11 +138,15 @@ def test_kill9_worker_mid_robot_is_reclaimed_with_nothing_lost(tmp_path: Path, b
         assert report.ok, report
         assert report.acked >= sum(victim_posted.values())
         _assert_robots_fully_tuned(d, campaign["id"], budget)
-        # The rescuer resumed: it never re-ran an index the victim had posted.
-        victim_slots = {(e["robot_id"], e["index"]) for e in victim.posted()}
+        # The rescuer resumed: it never re-ran an index the victim had stored. What the victim stored is
+        # read from the database: a post in flight at the kill can be stored without its acknowledgement
+        # reaching the victim's log (the ledger allows it as in-flight).
+        victim_acked = {(e["robot_id"], e["index"]) for e in victim.posted()}
+        victim_stored = {(r["robot_id"], r["index"]) for r in d.trial_rows() if r["worker"].startswith("victim")}
         rescuer_slots = {(e["robot_id"], e["index"]) for e in rescuer.posted()}
-        assert not victim_slots & rescuer_slots
-        assert len(victim_slots) + len(rescuer_slots) == 2 * budget
+        assert victim_acked <= victim_stored and len(victim_stored) - len(victim_acked) <= 2
+        assert not victim_stored & rescuer_slots
+        assert len(victim_stored) + len(rescuer_slots) == 2 * budget
 
 
 # ------------------------------------------------------------------------------------------------ SIGSTOP
