@@ -779,6 +779,7 @@ def test_the_seeded_state_accepts_the_valid_versions(api: Api) -> None:
 
 #: Import documents with a value a column cannot hold: PostgreSQL refuses them (INTEGER overflow, NUL
 #: in text), SQLite stores some of them. Either way: never a 5xx, and a refused import writes nothing.
+#: Integers above INTEGER are refused by the document schema itself, on both databases alike.
 IMPORT_MUTATIONS: list[tuple[str, tuple[Any, ...], Any]] = [
     ("robot n_trials 2**40", ("wafers", 0, "robots", 0, "n_trials"), 2**40),
     ("claim epoch 2**40", ("claims", 0, "epoch"), 2**40),
@@ -789,6 +790,12 @@ IMPORT_MUTATIONS: list[tuple[str, tuple[Any, ...], Any]] = [
     ("reward 1.7e308 (above the CHECK)", ("wafers", 0, "robots", 0, "trials", 0, "reward"), 1.7e308),
     ("wall_s 1e300", ("wafers", 0, "robots", 0, "trials", 0, "wall_s"), 1e300),
 ]
+#: Mutations every backend must refuse with this (status, code).
+IMPORT_REFUSED_EVERYWHERE = {
+    "robot n_trials 2**40": (422, "less_than_equal"),
+    "claim epoch 2**40": (422, "less_than_equal"),
+    "trial claim_epoch 2**40": (422, "less_than_equal"),
+}
 
 
 def test_import_of_unstorable_values_is_never_a_5xx(api: Api, backend: str) -> None:
@@ -803,13 +810,16 @@ def test_import_of_unstorable_values_is_never_a_5xx(api: Api, backend: str) -> N
         node[path[-1]] = value
         before = db_snapshot(api)
         r = api.post("/api/v1/campaigns/import", mutated)
+        expected = IMPORT_REFUSED_EVERYWHERE.get(name)
         if r.status_code >= 500:
             failures.append(f"{name}: {r.status_code} {r.text[:200]}")
         elif r.status_code != 201:
-            if (r.status_code, r.json()["code"]) != (422, "import_invalid"):
+            if (r.status_code, r.json()["code"]) != (expected or (422, "import_invalid")):
                 failures.append(f"{name}: {r.status_code} {r.text[:200]}")
             if snapshot_diff(before, db_snapshot(api)):
                 failures.append(f"{name}: a refused import wrote rows")
-        elif backend == "postgresql" and name.startswith(("robot", "claim epoch", "NUL in a", "NUL in w")):
+        elif expected is not None:
+            failures.append(f"{name}: answered 201, expected {expected}")
+        elif backend == "postgresql" and name.startswith(("NUL in a", "NUL in w")):
             failures.append(f"{name}: PostgreSQL cannot store this, yet the import answered 201")
     assert not failures, "\n".join(failures)
