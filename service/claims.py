@@ -265,15 +265,14 @@ def record_trial(
         now = ctx.clock.now()
         claim = repository.fence_claim(session, claim_id)
         _check_owner(claim, principal)
+        ended_retry = None
         try:
             _check_live(claim, body.epoch, now)
-            live = True
         except (ClaimNotActive, StaleEpoch, LeaseExpired):
             # A retry of an acknowledged post is answered even after its claim ended.
-            stored = repository.find_trial(session, body.trial_id)
-            if stored is None or stored.robot_id != claim.robot_id:
+            ended_retry = repository.find_trial(session, body.trial_id)
+            if ended_retry is None or ended_retry.robot_id != claim.robot_id:
                 raise
-            live = False
         fields = {
             "trial_id": body.trial_id,
             "robot_id": claim.robot_id,
@@ -291,10 +290,10 @@ def record_trial(
             "notes": "",
             "created_at": now,
         }
-        if not live:
-            row = _match_stored(stored, fields)
-            return views.trial_public(row, row.robot.morphology), False
-        row, morphology = _insert_trial(session, fields)
+        if ended_retry is not None:
+            row, morphology = _match_stored(ended_retry, fields), None
+        else:
+            row, morphology = _insert_trial(session, fields)
         if morphology is None:
             return views.trial_public(row, row.robot.morphology), False
         return views.trial_public(row, morphology), True

@@ -303,14 +303,6 @@ def count_trial(session: Session, robot_id: int, reward: float) -> list[Any]:
     return list(morphology)
 
 
-def trial_index_taken(session: Session, robot_id: int, index: int) -> bool:
-    """Whether the robot already has a trial at ``index``."""
-    stmt = select(ControllerTrial.id).where(
-        ControllerTrial.robot_id == robot_id, ControllerTrial.index == index
-    )
-    return session.scalars(stmt).first() is not None
-
-
 def next_trial_index(session: Session, robot_id: int) -> int:
     """One past the robot's highest trial index (0 when it has none)."""
     top = session.scalar(select(func.max(ControllerTrial.index)).where(ControllerTrial.robot_id == robot_id))
