@@ -279,7 +279,9 @@ def record_trial(
             "campaign_id": claim.campaign_id,
             "claim_id": claim.id,
             "index": body.index,
-            "controller": check_controller(_controller_space(ctx, session, claim.campaign_id), body.controller),
+            "controller": check_controller(
+                _controller_space(ctx, session, claim.campaign_id), body.controller
+            ),
             "reward": float(body.reward),
             "phase": body.phase.value,
             "provenance_kind": body.provenance.kind,

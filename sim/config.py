@@ -118,13 +118,28 @@ class SimConfig:
             value = getattr(self, f.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise ValueError(f"SimConfig.{f.name} must be finite, got {value!r}")
-        positive = ("time_step_s", "control_period_s", "gravity_m_s2", "stroke_m", "lift_max_rad",
-                    "swing_max_rad", "motor_torque_factor", "position_gain", "fall_tilt_rad")
+        positive = (
+            "time_step_s",
+            "control_period_s",
+            "gravity_m_s2",
+            "stroke_m",
+            "lift_max_rad",
+            "swing_max_rad",
+            "motor_torque_factor",
+            "position_gain",
+            "fall_tilt_rad",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        non_negative = ("settle_s", "lateral_penalty", "ground_friction", "foot_friction", "body_friction",
-                        "velocity_gain")
+        non_negative = (
+            "settle_s",
+            "lateral_penalty",
+            "ground_friction",
+            "foot_friction",
+            "body_friction",
+            "velocity_gain",
+        )
         for name in non_negative:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -137,7 +152,9 @@ class SimConfig:
         if not isinstance(self.n_control_steps, int) or self.n_control_steps < 1:
             raise ValueError(f"SimConfig.n_control_steps must be an int >= 1, got {self.n_control_steps!r}")
         if not isinstance(self.solver_iterations, int) or self.solver_iterations < 1:
-            raise ValueError(f"SimConfig.solver_iterations must be an int >= 1, got {self.solver_iterations!r}")
+            raise ValueError(
+                f"SimConfig.solver_iterations must be an int >= 1, got {self.solver_iterations!r}"
+            )
         ratio = self.control_period_s / self.time_step_s
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(

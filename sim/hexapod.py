@@ -39,7 +39,9 @@ class Hexapod:
         visual: Give the links coloured visual shapes (rendering only; physics is identical).
     """
 
-    def __init__(self, client: int, morphology: Morphology, config: SimConfig, *, visual: bool = False) -> None:
+    def __init__(
+        self, client: int, morphology: Morphology, config: SimConfig, *, visual: bool = False
+    ) -> None:
         self.client = client
         self.config = config
         self.legs = leg_layout(morphology, config.geometry)
@@ -58,8 +60,9 @@ class Hexapod:
         body_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
         body_visual = -1
         if visual:
-            body_visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=_BODY_RGBA,
-                                              physicsClientId=cid)
+            body_visual = p.createVisualShape(
+                p.GEOM_BOX, halfExtents=half, rgbaColor=_BODY_RGBA, physicsClientId=cid
+            )
         hip_shape = p.createCollisionShape(p.GEOM_SPHERE, radius=geo.hip_radius_m, physicsClientId=cid)
         masses, shapes, visuals, positions, orientations = [], [], [], [], []
         inertial_pos, inertial_orn, parents, joint_types, axes = [], [], [], [], []
@@ -79,18 +82,30 @@ class Hexapod:
             # Leg link on the lift joint (about the hip's x axis; positive = foot outward and up). The
             # capsule runs from the pivot to the foot, tilted outward by the splay angle.
             tilt = _quat_about_x(leg.side * geo.leg_splay_rad)
-            centre = [0.0, leg.side * math.sin(geo.leg_splay_rad) * leg.length_m / 2.0,
-                      -math.cos(geo.leg_splay_rad) * leg.length_m / 2.0]
+            centre = [
+                0.0,
+                leg.side * math.sin(geo.leg_splay_rad) * leg.length_m / 2.0,
+                -math.cos(geo.leg_splay_rad) * leg.length_m / 2.0,
+            ]
             cyl = leg.length_m - 2.0 * geo.leg_radius_m
             leg_shape = p.createCollisionShape(
-                p.GEOM_CAPSULE, radius=geo.leg_radius_m, height=cyl, collisionFramePosition=centre,
-                collisionFrameOrientation=tilt, physicsClientId=cid,
+                p.GEOM_CAPSULE,
+                radius=geo.leg_radius_m,
+                height=cyl,
+                collisionFramePosition=centre,
+                collisionFrameOrientation=tilt,
+                physicsClientId=cid,
             )
             leg_visual = -1
             if visual:
                 leg_visual = p.createVisualShape(
-                    p.GEOM_CAPSULE, radius=geo.leg_radius_m, length=cyl, visualFramePosition=centre,
-                    visualFrameOrientation=tilt, rgbaColor=_LEG_RGBA[k], physicsClientId=cid,
+                    p.GEOM_CAPSULE,
+                    radius=geo.leg_radius_m,
+                    length=cyl,
+                    visualFramePosition=centre,
+                    visualFrameOrientation=tilt,
+                    rgbaColor=_LEG_RGBA[k],
+                    physicsClientId=cid,
                 )
             masses.append(leg.mass_kg)
             shapes.append(leg_shape)
@@ -125,10 +140,17 @@ class Hexapod:
         )
         p.changeDynamics(body, -1, lateralFriction=cfg.body_friction, restitution=0.0, physicsClientId=cid)
         for k in range(6):
-            p.changeDynamics(body, 2 * k, lateralFriction=cfg.foot_friction, restitution=0.0,
-                             physicsClientId=cid)
-            p.changeDynamics(body, 2 * k + 1, lateralFriction=cfg.foot_friction, restitution=0.0,
-                             localInertiaDiagonal=self._leg_inertia[k], physicsClientId=cid)
+            p.changeDynamics(
+                body, 2 * k, lateralFriction=cfg.foot_friction, restitution=0.0, physicsClientId=cid
+            )
+            p.changeDynamics(
+                body,
+                2 * k + 1,
+                lateralFriction=cfg.foot_friction,
+                restitution=0.0,
+                localInertiaDiagonal=self._leg_inertia[k],
+                physicsClientId=cid,
+            )
         return body
 
     def place(self, lift_rad: Sequence[float], swing_rad: Sequence[float], clearance_m: float = 1e-3) -> None:
@@ -150,15 +172,22 @@ class Hexapod:
             for leg, lift in zip(self.legs, lift_rad, strict=True)
         )
         drop = max(drop, geo.body_size_m[2] / 2.0)
-        p.resetBasePositionAndOrientation(self.body_id, [0.0, 0.0, drop + clearance_m], [0.0, 0.0, 0.0, 1.0],
-                                          physicsClientId=cid)
+        p.resetBasePositionAndOrientation(
+            self.body_id, [0.0, 0.0, drop + clearance_m], [0.0, 0.0, 0.0, 1.0], physicsClientId=cid
+        )
 
     def command(self, lift_rad: FloatArray, swing_rad: FloatArray) -> None:
         """Set the 12 position targets (swing then lift, motor order), held until the next command."""
         targets = [float(v) for v in swing_rad] + [float(v) for v in lift_rad]
         p.setJointMotorControlArray(
-            self.body_id, self.joint_indices, p.POSITION_CONTROL, targetPositions=targets,
-            forces=self._forces, positionGains=self._kp, velocityGains=self._kd, physicsClientId=self.client,
+            self.body_id,
+            self.joint_indices,
+            p.POSITION_CONTROL,
+            targetPositions=targets,
+            forces=self._forces,
+            positionGains=self._kp,
+            velocityGains=self._kd,
+            physicsClientId=self.client,
         )
 
     def pose(self) -> tuple[FloatArray, float]:

@@ -26,7 +26,11 @@ from sim.morphology import Morphology
 from sim.rollout import SimEvaluator
 
 #: Three contrasting morphologies: nominal, long front legs, long rear legs.
-DEFAULT_MORPHOLOGIES: tuple[tuple[float, float, float], ...] = ((1.0, 1.0, 1.0), (1.4, 0.85, 0.7), (0.7, 1.2, 1.4))
+DEFAULT_MORPHOLOGIES: tuple[tuple[float, float, float], ...] = (
+    (1.0, 1.0, 1.0),
+    (1.4, 0.85, 0.7),
+    (0.7, 1.2, 1.4),
+)
 #: |reward| below this is "did not move", m.
 NEAR_ZERO_M = 0.05
 #: A controller is "saturated" when at least this fraction of its motor targets hit the stroke limits.
@@ -107,19 +111,25 @@ class Landscape:
         for k, m in enumerate(self.morphologies):
             r = self.rewards[k]
             pct = np.percentile(r, [10, 25, 50, 75, 90])
-            per.append({
-                "morphology": [float(v) for v in m],
-                "reward_p10": float(pct[0]), "reward_p25": float(pct[1]), "reward_p50": float(pct[2]),
-                "reward_p75": float(pct[3]), "reward_p90": float(pct[4]),
-                "reward_min": float(r.min()), "reward_max": float(r.max()),
-                "frac_positive": float(np.mean(r > 0.0)),
-                "frac_near_zero": float(np.mean(np.abs(r) < NEAR_ZERO_M)),
-                "frac_saturated": float(np.mean(self.saturation[k] >= SATURATED_FRACTION)),
-                "saturation_mean": float(self.saturation[k].mean()),
-                "frac_fell_over": float(np.mean(self.fell_over[k])),
-                "best_index": int(np.argmax(r)),
-                "best_over_median_m": float(r.max() - pct[2]),
-            })
+            per.append(
+                {
+                    "morphology": [float(v) for v in m],
+                    "reward_p10": float(pct[0]),
+                    "reward_p25": float(pct[1]),
+                    "reward_p50": float(pct[2]),
+                    "reward_p75": float(pct[3]),
+                    "reward_p90": float(pct[4]),
+                    "reward_min": float(r.min()),
+                    "reward_max": float(r.max()),
+                    "frac_positive": float(np.mean(r > 0.0)),
+                    "frac_near_zero": float(np.mean(np.abs(r) < NEAR_ZERO_M)),
+                    "frac_saturated": float(np.mean(self.saturation[k] >= SATURATED_FRACTION)),
+                    "saturation_mean": float(self.saturation[k].mean()),
+                    "frac_fell_over": float(np.mean(self.fell_over[k])),
+                    "best_index": int(np.argmax(r)),
+                    "best_over_median_m": float(r.max() - pct[2]),
+                }
+            )
             if self.top_sensitivity_m.size:
                 sens = self.top_sensitivity_m[k]
                 per[-1]["top_sensitivity_m_median"] = float(np.median(sens))
@@ -188,7 +198,11 @@ def sample_landscape(
             for i, ctrl in enumerate(controllers):
                 t0 = time.perf_counter()
                 res = evaluator.evaluate(morph, ctrl)
-                rewards[k, i], saturation[k, i], fell[k, i] = res.reward, res.saturation_fraction, res.fell_over
+                rewards[k, i], saturation[k, i], fell[k, i] = (
+                    res.reward,
+                    res.saturation_fraction,
+                    res.fell_over,
+                )
                 wall[k, i] = time.perf_counter() - t0
                 done += 1
                 if progress is not None:

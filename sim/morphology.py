@@ -111,13 +111,22 @@ class HexapodGeometry:
     hip_radius_m: float = 0.03
 
     def __post_init__(self) -> None:
-        positive = ("body_mass_kg", "hip_y_m", "leg_length_m", "leg_radius_m", "leg_mass_kg", "hip_mass_kg",
-                    "hip_radius_m")
+        positive = (
+            "body_mass_kg",
+            "hip_y_m",
+            "leg_length_m",
+            "leg_radius_m",
+            "leg_mass_kg",
+            "hip_mass_kg",
+            "hip_radius_m",
+        )
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"HexapodGeometry.{name} must be > 0, got {getattr(self, name)!r}")
         if len(self.body_size_m) != 3 or min(self.body_size_m) <= 0.0:
-            raise ValueError(f"HexapodGeometry.body_size_m must be 3 positive extents, got {self.body_size_m!r}")
+            raise ValueError(
+                f"HexapodGeometry.body_size_m must be 3 positive extents, got {self.body_size_m!r}"
+            )
         if len(self.hip_x_m) != 3:
             raise ValueError(f"HexapodGeometry.hip_x_m must hold 3 positions, got {self.hip_x_m!r}")
         if not 0.0 <= self.leg_splay_rad < 1.2:
@@ -156,7 +165,9 @@ def leg_layout(morphology: Morphology, geometry: HexapodGeometry) -> tuple[LegSp
         ``(6,)`` leg specs (FL, ML, RL, RR, MR, FR).
     """
     legs = []
-    for name, pair, side, scale in zip(LEG_NAMES, LEG_PAIR_INDEX, LEG_SIDE, morphology.leg_scales(), strict=True):
+    for name, pair, side, scale in zip(
+        LEG_NAMES, LEG_PAIR_INDEX, LEG_SIDE, morphology.leg_scales(), strict=True
+    ):
         legs.append(
             LegSpec(
                 name=name,

@@ -53,13 +53,25 @@ class Camera:
         target, _ = robot.pose()
         target = [float(target[0]), float(target[1]), 0.15]
         view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=target, distance=self.distance_m, yaw=self.yaw_deg, pitch=self.pitch_deg,
-            roll=0.0, upAxisIndex=2,
+            cameraTargetPosition=target,
+            distance=self.distance_m,
+            yaw=self.yaw_deg,
+            pitch=self.pitch_deg,
+            roll=0.0,
+            upAxisIndex=2,
         )
-        proj = p.computeProjectionMatrixFOV(fov=self.fov_deg, aspect=width / height, nearVal=0.05, farVal=30.0)
+        proj = p.computeProjectionMatrixFOV(
+            fov=self.fov_deg, aspect=width / height, nearVal=0.05, farVal=30.0
+        )
         _, _, rgba, _, _ = p.getCameraImage(
-            width, height, viewMatrix=view, projectionMatrix=proj, renderer=p.ER_TINY_RENDERER,
-            lightDirection=[0.4, -0.6, 1.0], shadow=1, physicsClientId=robot.client,
+            width,
+            height,
+            viewMatrix=view,
+            projectionMatrix=proj,
+            renderer=p.ER_TINY_RENDERER,
+            lightDirection=[0.4, -0.6, 1.0],
+            shadow=1,
+            physicsClientId=robot.client,
         )
         pixels = np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))
         return Image.fromarray(pixels[:, :, :3], mode="RGB")
@@ -186,6 +198,13 @@ def render_gif(
     out = Path(path_gif)
     out.parent.mkdir(parents=True, exist_ok=True)
     frame_ms = round(1000.0 * every * cfg.control_period_s)
-    quantized[0].save(out, format="GIF", save_all=True, append_images=quantized[1:], duration=frame_ms,
-                      loop=0, optimize=True)
+    quantized[0].save(
+        out,
+        format="GIF",
+        save_all=True,
+        append_images=quantized[1:],
+        duration=frame_ms,
+        loop=0,
+        optimize=True,
+    )
     return out

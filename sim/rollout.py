@@ -176,8 +176,14 @@ class SimEvaluator:
 
         def targets() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             t_v, t_h = cpg.motor_targets()
-            return stroke_to_angles(t_v, t_h, stroke_m=cfg.stroke_m, lift_max_rad=cfg.lift_max_rad,
-                                    swing_max_rad=cfg.swing_max_rad, polarity=cfg.stroke_polarity)
+            return stroke_to_angles(
+                t_v,
+                t_h,
+                stroke_m=cfg.stroke_m,
+                lift_max_rad=cfg.lift_max_rad,
+                swing_max_rad=cfg.swing_max_rad,
+                polarity=cfg.stroke_polarity,
+            )
 
         lift, swing, _ = targets()
         robot.place(lift, swing)

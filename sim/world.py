@@ -112,8 +112,9 @@ class World:
         self.ground_id = p.createMultiBody(
             baseMass=0.0, baseCollisionShapeIndex=shape, baseVisualShapeIndex=visual, physicsClientId=cid
         )
-        p.changeDynamics(self.ground_id, -1, lateralFriction=cfg.ground_friction, restitution=0.0,
-                         physicsClientId=cid)
+        p.changeDynamics(
+            self.ground_id, -1, lateralFriction=cfg.ground_friction, restitution=0.0, physicsClientId=cid
+        )
 
     def close(self) -> None:
         """Disconnect the client (idempotent)."""

@@ -38,7 +38,12 @@ T = TypeVar("T")
 BIN = Path(sys.executable).parent
 FABLOOP = str(BIN / "fabloop") if (BIN / "fabloop").exists() else shutil.which("fabloop") or "fabloop"
 #: Environment every child gets: one BLAS thread (the box has 2 cores shared by everyone).
-BASE_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+BASE_ENV = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "PYTHONUNBUFFERED": "1",
+}
 
 
 def free_port() -> int:
@@ -48,7 +53,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_for(predicate: Callable[[], T], *, timeout_s: float, interval_s: float = 0.1, what: str = "condition") -> T:
+def wait_for(
+    predicate: Callable[[], T], *, timeout_s: float, interval_s: float = 0.1, what: str = "condition"
+) -> T:
     """Poll ``predicate`` until it returns something truthy; raise ``TimeoutError`` after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     last_exc: Exception | None = None
@@ -60,8 +67,10 @@ def wait_for(predicate: Callable[[], T], *, timeout_s: float, interval_s: float 
         except Exception as exc:  # transient (server restarting...): keep polling until the deadline
             last_exc = exc
         time.sleep(interval_s)
-    raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}" + (f" (last error: {last_exc!r})"
-                                                                                if last_exc else ""))
+    raise TimeoutError(
+        f"timed out after {timeout_s:g} s waiting for {what}"
+        + (f" (last error: {last_exc!r})" if last_exc else "")
+    )
 
 
 # ------------------------------------------------------------------------------------------------ processes
@@ -78,8 +87,15 @@ class Proc:
         stdout_path: Separate file for stdout.
     """
 
-    def __init__(self, argv: list[str], log_path: Path, *, env: dict[str, str] | None = None,
-                 stdin: int | None = subprocess.DEVNULL, stdout_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        argv: list[str],
+        log_path: Path,
+        *,
+        env: dict[str, str] | None = None,
+        stdin: int | None = subprocess.DEVNULL,
+        stdout_path: Path | None = None,
+    ) -> None:
         self.argv = argv
         self.log_path = log_path
         self.stdout_path = stdout_path
@@ -93,8 +109,15 @@ class Proc:
         log = open(self.log_path, "ab")
         out = open(self.stdout_path, "ab") if self.stdout_path else log
         try:
-            self.popen = subprocess.Popen(self.argv, stdout=out, stderr=log, stdin=self.stdin_mode, env=self.env,
-                                          start_new_session=True, cwd=Path(__file__).resolve().parent.parent)
+            self.popen = subprocess.Popen(
+                self.argv,
+                stdout=out,
+                stderr=log,
+                stdin=self.stdin_mode,
+                env=self.env,
+                start_new_session=True,
+                cwd=Path(__file__).resolve().parent.parent,
+            )
         finally:
             log.close()
             if out is not log:
@@ -178,8 +201,10 @@ class ServerProc(Proc):
 
         def healthy() -> bool:
             if not self.alive():
-                raise RuntimeError(f"server exited with {self.popen.poll() if self.popen else None}:\n"
-                                   f"{self.log_text()[-3000:]}")
+                raise RuntimeError(
+                    f"server exited with {self.popen.poll() if self.popen else None}:\n"
+                    f"{self.log_text()[-3000:]}"
+                )
             try:
                 return httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200
             except httpx.HTTPError:
@@ -193,7 +218,9 @@ class ServerProc(Proc):
 
 def _serve_available() -> bool:
     try:
-        out = subprocess.run([FABLOOP, "serve", "--help"], capture_output=True, timeout=60, env={**os.environ, **BASE_ENV})
+        out = subprocess.run(
+            [FABLOOP, "serve", "--help"], capture_output=True, timeout=60, env={**os.environ, **BASE_ENV}
+        )
     except (OSError, subprocess.TimeoutExpired):
         return False
     return out.returncode == 0 and b"--port" in out.stdout
@@ -209,8 +236,19 @@ def server_command(port: int) -> list[str]:
         _SERVE = _serve_available()
     if _SERVE:
         return [FABLOOP, "serve", "--host", "127.0.0.1", "--port", str(port)]
-    return [sys.executable, "-m", "uvicorn", "--factory", "service.main:create_app", "--host", "127.0.0.1",
-            "--port", str(port), "--log-level", "warning"]
+    return [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "service.main:create_app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+    ]
 
 
 @dataclass
@@ -271,8 +309,10 @@ class LedgerReport:
 
     def summary(self) -> str:
         """One line for test output."""
-        return (f"acked={self.acked} stored={self.stored} lost={len(self.lost)} duplicated={len(self.duplicated)} "
-                f"unexpected={len(self.unexpected)} repeated_indices={len(self.repeated_indices)}")
+        return (
+            f"acked={self.acked} stored={self.stored} lost={len(self.lost)} duplicated={len(self.duplicated)} "
+            f"unexpected={len(self.unexpected)} repeated_indices={len(self.repeated_indices)}"
+        )
 
 
 class Ledger:
@@ -336,8 +376,14 @@ class Deployment:
         server_env: Extra ``FABLOOP_*`` settings of the server.
     """
 
-    def __init__(self, workdir: Path, *, backend: str = "sqlite", reaper_interval_s: float = 0.5,
-                 server_env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        *,
+        backend: str = "sqlite",
+        reaper_interval_s: float = 0.5,
+        server_env: dict[str, str] | None = None,
+    ) -> None:
         self.workdir = workdir
         self.backend = backend
         self.reaper_interval_s = reaper_interval_s
@@ -380,16 +426,23 @@ class Deployment:
             raise ValueError(f"unknown backend {self.backend!r}")
         upgrade(self.db_url)
         self.tokens = self._create_tokens()
-        self.server = ServerProc(free_port(), self.workdir / "server.log", env={
-            "FABLOOP_DATABASE_URL": self.db_url,
-            "FABLOOP_REAPER_ENABLED": "true",
-            "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
-            **self.server_env,
-        })
+        self.server = ServerProc(
+            free_port(),
+            self.workdir / "server.log",
+            env={
+                "FABLOOP_DATABASE_URL": self.db_url,
+                "FABLOOP_REAPER_ENABLED": "true",
+                "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
+                **self.server_env,
+            },
+        )
         self.procs.append(self.server)
         self.server.start()
-        self.http = httpx.Client(base_url=self.server.url, timeout=10.0,
-                                 headers={"Authorization": f"Bearer {self.tokens['staff']}"})
+        self.http = httpx.Client(
+            base_url=self.server.url,
+            timeout=10.0,
+            headers={"Authorization": f"Bearer {self.tokens['staff']}"},
+        )
 
     def _create_tokens(self) -> dict[str, str]:
         from service import auth
@@ -402,8 +455,11 @@ class Deployment:
         try:
             out = {}
             for key, role in (("admin", Role.ADMIN), ("staff", Role.STAFF), ("worker", Role.WORKER)):
-                out[key] = db.write(lambda s, r=role, k=key: auth.create_token(s, role=r, name=f"harness-{k}",
-                                                                                  now=utc_now())[1])
+                out[key] = db.write(
+                    lambda s, r=role, k=key: auth.create_token(s, role=r, name=f"harness-{k}", now=utc_now())[
+                        1
+                    ]
+                )
             return out
         finally:
             db.dispose()
@@ -431,17 +487,44 @@ class Deployment:
 
     # -- processes -----------------------------------------------------------------------------------
 
-    def start_worker(self, name: str, *args: str, sim_steps: int = 40, idle_s: float = 0.3,
-                     env: dict[str, str] | None = None, stdin: int | None = subprocess.DEVNULL,
-                     token: str | None = None) -> WorkerProc:
+    def start_worker(
+        self,
+        name: str,
+        *args: str,
+        sim_steps: int = 40,
+        idle_s: float = 0.3,
+        env: dict[str, str] | None = None,
+        stdin: int | None = subprocess.DEVNULL,
+        token: str | None = None,
+    ) -> WorkerProc:
         """Start ``fabloop worker`` against the server with JSON logs to ``<name>.log``."""
         assert self.server is not None
-        argv = [FABLOOP, "worker", "--server", self.server.url, "--name", name, "--log-json", "--no-progress",
-                "--sim-steps", str(sim_steps), "--idle", str(idle_s), *args]
-        worker = WorkerProc(argv, self.workdir / f"{name}.log", stdin=stdin,
-                            stdout_path=self.workdir / f"{name}.out",
-                            env={"FABLOOP_WORKER_TOKEN": token or self.tokens["worker"],
-                                 "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0", **(env or {})})
+        argv = [
+            FABLOOP,
+            "worker",
+            "--server",
+            self.server.url,
+            "--name",
+            name,
+            "--log-json",
+            "--no-progress",
+            "--sim-steps",
+            str(sim_steps),
+            "--idle",
+            str(idle_s),
+            *args,
+        ]
+        worker = WorkerProc(
+            argv,
+            self.workdir / f"{name}.log",
+            stdin=stdin,
+            stdout_path=self.workdir / f"{name}.out",
+            env={
+                "FABLOOP_WORKER_TOKEN": token or self.tokens["worker"],
+                "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0",
+                **(env or {}),
+            },
+        )
         worker.start()
         self.workers.append(worker)
         self.procs.append(worker)
@@ -489,8 +572,12 @@ class Deployment:
 
     def wait_campaign_complete(self, campaign_id: int, timeout_s: float) -> dict[str, Any]:
         """Block until the campaign is ``complete``."""
-        return wait_for(lambda: (c := self.campaign(campaign_id))["status"] == "complete" and c,
-                        timeout_s=timeout_s, interval_s=0.25, what=f"campaign {campaign_id} to complete")
+        return wait_for(
+            lambda: (c := self.campaign(campaign_id))["status"] == "complete" and c,
+            timeout_s=timeout_s,
+            interval_s=0.25,
+            what=f"campaign {campaign_id} to complete",
+        )
 
     # -- the database, read directly -------------------------------------------------------------------
 
@@ -506,14 +593,20 @@ class Deployment:
     def trial_rows(self, campaign_id: int | None = None) -> list[dict[str, Any]]:
         """Every stored trial row (``trial_id``, ``robot_id``, ``index``, ``claim_id``, ``worker``, ...)."""
         where = "" if campaign_id is None else " WHERE campaign_id = :c"
-        return self.sql('SELECT id, trial_id, robot_id, claim_id, "index", reward, worker, created_at '
-                        f"FROM controller_trial{where} ORDER BY id", c=campaign_id)
+        return self.sql(
+            'SELECT id, trial_id, robot_id, claim_id, "index", reward, worker, created_at '
+            f"FROM controller_trial{where} ORDER BY id",
+            c=campaign_id,
+        )
 
     def claim_rows(self, robot_id: int | None = None) -> list[dict[str, Any]]:
         """Every claim row (optionally of one robot), in id order."""
         where = "" if robot_id is None else " WHERE robot_id = :r"
-        return self.sql("SELECT id, robot_id, worker, epoch, attempt, status, claimed_at, ended_at, end_reason "
-                        f"FROM claim{where} ORDER BY id", r=robot_id)
+        return self.sql(
+            "SELECT id, robot_id, worker, epoch, attempt, status, claimed_at, ended_at, end_reason "
+            f"FROM claim{where} ORDER BY id",
+            r=robot_id,
+        )
 
     def ledger(self, campaign_id: int | None = None) -> LedgerReport:
         """The RELIABILITY ledger check over every worker started so far."""

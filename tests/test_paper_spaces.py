@@ -19,7 +19,9 @@ from sim.morphology import MORPHOLOGY_PARAMS
     ],
     ids=["morphology", "controller"],
 )
-def test_optimizer_sim_and_service_agree_on_the_paper_spaces(optimizer_space, sim_params, service_spec) -> None:
+def test_optimizer_sim_and_service_agree_on_the_paper_spaces(
+    optimizer_space, sim_params, service_spec
+) -> None:
     expected = [(p.name, p.low, p.high, p.unit) for p in optimizer_space.params]
     assert [(p.name, p.low, p.high, p.unit) for p in sim_params] == expected
     assert [(p.name, p.low, p.high, p.unit) for p in service_spec] == expected

@@ -65,8 +65,14 @@ class ServerUnavailable(ClientError):
         retry_after_s: The server's ``Retry-After`` hint, seconds, if it sent one.
     """
 
-    def __init__(self, message: str, *, status: int | None = None, code: str | None = None,
-                 retry_after_s: float | None = None) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        status: int | None = None,
+        code: str | None = None,
+        retry_after_s: float | None = None,
+    ) -> None:
         super().__init__(message, status=status, code=code)
         self.retry_after_s = retry_after_s
 
@@ -155,8 +161,15 @@ class ServiceClient:
 
     # ------------------------------------------------------------------------------------------- plumbing
 
-    def _request(self, method: str, path: str, *, json: Any = None, params: dict[str, Any] | None = None,
-                 timeout_s: float | None = None) -> httpx.Response:
+    def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        json: Any = None,
+        params: dict[str, Any] | None = None,
+        timeout_s: float | None = None,
+    ) -> httpx.Response:
         try:
             response = self.http.request(
                 method,
@@ -197,8 +210,13 @@ class ServiceClient:
 
     # ------------------------------------------------------------------------------------------- protocol
 
-    def claim(self, *, worker_name: str | None = None, campaign_id: int | None = None,
-              timeout_s: float | None = None) -> ClaimGranted | None:
+    def claim(
+        self,
+        *,
+        worker_name: str | None = None,
+        campaign_id: int | None = None,
+        timeout_s: float | None = None,
+    ) -> ClaimGranted | None:
         """``POST /claims``: lease the next ready robot.
 
         Returns:
@@ -227,7 +245,9 @@ class ServiceClient:
         response = self._request("POST", f"/claims/{claim_id}/heartbeat", json=body, timeout_s=timeout_s)
         return self._parse(LeaseStatus, response)
 
-    def post_trial(self, claim_id: int, report: TrialReport, *, timeout_s: float | None = None) -> TrialPublic:
+    def post_trial(
+        self, claim_id: int, report: TrialReport, *, timeout_s: float | None = None
+    ) -> TrialPublic:
         """``POST /claims/{id}/trials``: record one trial (idempotent by ``report.trial_id``).
 
         Re-sending the same report after a lost answer returns the stored row.
@@ -256,8 +276,15 @@ class ServiceClient:
             self._request("POST", f"/claims/{claim_id}/complete", json=body, timeout_s=timeout_s)
         )
 
-    def release(self, claim_id: int, epoch: int, *, reason: str = "", failed: bool = False,
-                timeout_s: float | None = None) -> dict[str, Any]:
+    def release(
+        self,
+        claim_id: int,
+        epoch: int,
+        *,
+        reason: str = "",
+        failed: bool = False,
+        timeout_s: float | None = None,
+    ) -> dict[str, Any]:
         """``POST /claims/{id}/release``: give the robot back (or mark it broken with ``failed``).
 
         Raises:
@@ -268,8 +295,14 @@ class ServiceClient:
             self._request("POST", f"/claims/{claim_id}/release", json=body, timeout_s=timeout_s)
         )
 
-    def campaign_trials(self, campaign_id: int, *, after: int | None = None, limit: int | None = None,
-                        timeout_s: float | None = None) -> TrialsPage:
+    def campaign_trials(
+        self,
+        campaign_id: int,
+        *,
+        after: int | None = None,
+        limit: int | None = None,
+        timeout_s: float | None = None,
+    ) -> TrialsPage:
         """``GET /campaigns/{id}/trials?after=``: one page of the campaign's trials in id order.
 
         Raises:
@@ -280,11 +313,19 @@ class ServiceClient:
             params["after"] = after
         if limit is not None:
             params["limit"] = limit
-        response = self._request("GET", f"/campaigns/{campaign_id}/trials", params=params, timeout_s=timeout_s)
+        response = self._request(
+            "GET", f"/campaigns/{campaign_id}/trials", params=params, timeout_s=timeout_s
+        )
         return self._parse(TrialsPage, response)
 
-    def iter_campaign_trials(self, campaign_id: int, *, after: int | None = None, limit: int | None = None,
-                             timeout_s: float | None = None) -> Iterator[TrialPublic]:
+    def iter_campaign_trials(
+        self,
+        campaign_id: int,
+        *,
+        after: int | None = None,
+        limit: int | None = None,
+        timeout_s: float | None = None,
+    ) -> Iterator[TrialPublic]:
         """Every trial of the campaign with id above ``after``, following ``next_cursor`` page by page."""
         cursor = after
         while True:

@@ -124,7 +124,8 @@ class RobotTuner:
             if not self.contextual or t.trial_id in self._told:
                 continue
             self.search.tell(
-                np.asarray(t.controller, dtype=float), float(t.reward),
+                np.asarray(t.controller, dtype=float),
+                float(t.reward),
                 morphology=np.asarray(t.morphology, dtype=float),
             )
             self._told.add(t.trial_id)

@@ -39,8 +39,12 @@ def make_evaluator_factory(settings: WorkerSettings) -> EvaluatorFactory:
         command = settings.command
 
         def command_factory() -> TrialEvaluator:
-            return CommandEvaluator(command, timeout_s=settings.command_timeout_s, station=settings.station,
-                                    operator=settings.operator)
+            return CommandEvaluator(
+                command,
+                timeout_s=settings.command_timeout_s,
+                station=settings.station,
+                operator=settings.operator,
+            )
 
         return command_factory
     raise ValueError(f"unknown evaluator {settings.evaluator!r}")
@@ -57,12 +61,15 @@ def run_daemon(settings: WorkerSettings, *, install_signals: bool = True) -> tup
         ``(exit_code, summary)``: 0 after a normal or signalled stop, 2 after a fatal error (bad token,
         bad settings); the summary counts claims, trials and robot outcomes.
     """
-    progress = SlotProgress(settings.concurrency, enabled=settings.progress and settings.evaluator != "manual")
+    progress = SlotProgress(
+        settings.concurrency, enabled=settings.progress and settings.evaluator != "manual"
+    )
     configure_logging(json_lines=settings.log_json, level=settings.log_level, stream=_Stderr())  # type: ignore[arg-type]
     from workers.client import ServiceClient
 
-    client = ServiceClient.connect(settings.server_url, settings.token.get_secret_value(),
-                                   timeout_s=settings.request_timeout_s)
+    client = ServiceClient.connect(
+        settings.server_url, settings.token.get_secret_value(), timeout_s=settings.request_timeout_s
+    )
     worker = Worker(client, settings, make_evaluator_factory(settings), progress=progress)
     if install_signals:
         worker.install_signal_handlers()
@@ -81,5 +88,7 @@ def format_summary(summary: dict[str, Any]) -> str:
     """One human-readable line of a worker's summary."""
     robots = summary.get("robots", {})
     parts = ", ".join(f"{k} {v}" for k, v in robots.items() if v) if isinstance(robots, dict) else ""
-    line = f"worker stopped: {summary.get('claims', 0)} claims, {summary.get('trials_posted', 0)} trials posted"
+    line = (
+        f"worker stopped: {summary.get('claims', 0)} claims, {summary.get('trials_posted', 0)} trials posted"
+    )
     return line + (f" ({parts})" if parts else "")

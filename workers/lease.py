@@ -29,8 +29,9 @@ class Lease:
         cancel: Set when the lease is lost (shared with the evaluator and the retry loops).
     """
 
-    def __init__(self, *, claim_id: int, epoch: int, lease_s: float, heartbeat_s: float,
-                 cancel: threading.Event) -> None:
+    def __init__(
+        self, *, claim_id: int, epoch: int, lease_s: float, heartbeat_s: float, cancel: threading.Event
+    ) -> None:
         self.claim_id = claim_id
         self.epoch = epoch
         self.lease_s = float(lease_s)
@@ -128,8 +129,13 @@ class Heartbeater(threading.Thread):
                 self.n_failed += 1
                 # Try again soon: renewing as soon as the server is back keeps the lease (RELIABILITY R5).
                 wait = random.uniform(0.2, 0.5) * self.lease.heartbeat_s
-                emit(logging.WARNING, "heartbeat_failed", claim_id=self.lease.claim_id,
-                     lease_age_s=round(self.lease.age_s(), 3), error=str(exc)[:300])
+                emit(
+                    logging.WARNING,
+                    "heartbeat_failed",
+                    claim_id=self.lease.claim_id,
+                    lease_age_s=round(self.lease.age_s(), 3),
+                    error=str(exc)[:300],
+                )
             except Exception as exc:  # a bug must not kill the thread silently while the robot runs
                 self.n_failed += 1
                 wait = self.lease.heartbeat_s

@@ -29,7 +29,11 @@ class JsonFormatter(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         """Render ``record`` as one JSON line."""
-        out: dict[str, Any] = {"ts": round(record.created, 6), "level": record.levelname, "event": record.getMessage()}
+        out: dict[str, Any] = {
+            "ts": round(record.created, 6),
+            "level": record.levelname,
+            "event": record.getMessage(),
+        }
         fields = getattr(record, "fields", None)
         if isinstance(fields, dict):
             for key, value in fields.items():
@@ -55,7 +59,9 @@ class TextFormatter(logging.Formatter):
         return line
 
 
-def configure_logging(*, json_lines: bool, level: str = "INFO", stream: IO[str] | None = None) -> logging.Handler:
+def configure_logging(
+    *, json_lines: bool, level: str = "INFO", stream: IO[str] | None = None
+) -> logging.Handler:
     """Send the worker's events to ``stream`` (stderr by default), replacing earlier handlers.
 
     Returns:

@@ -156,9 +156,19 @@ class RobotRun:
         stats: Counters to update.
     """
 
-    def __init__(self, *, client: ServiceClient, claim: ClaimGranted, evaluator: TrialEvaluator,
-                 settings: WorkerSettings, stop: StopSignal, worker_name: str, progress: SlotProgress,
-                 slot: int, stats: SlotStats) -> None:
+    def __init__(
+        self,
+        *,
+        client: ServiceClient,
+        claim: ClaimGranted,
+        evaluator: TrialEvaluator,
+        settings: WorkerSettings,
+        stop: StopSignal,
+        worker_name: str,
+        progress: SlotProgress,
+        slot: int,
+        stats: SlotStats,
+    ) -> None:
         self.client = client
         self.claim = claim
         self.evaluator = evaluator
@@ -169,8 +179,13 @@ class RobotRun:
         self.slot = slot
         self.stats = stats
         self.cancel = threading.Event()
-        self.lease = Lease(claim_id=claim.claim_id, epoch=claim.epoch, lease_s=claim.lease_s,
-                           heartbeat_s=claim.heartbeat_s, cancel=self.cancel)
+        self.lease = Lease(
+            claim_id=claim.claim_id,
+            epoch=claim.epoch,
+            lease_s=claim.lease_s,
+            heartbeat_s=claim.heartbeat_s,
+            cancel=self.cancel,
+        )
         # Requests of this claim must answer well inside the lease.
         self.timeout_s = max(0.5, min(settings.request_timeout_s, claim.lease_s / 2))
         self._cursor: int | None = None
@@ -179,12 +194,23 @@ class RobotRun:
 
     def _fields(self) -> dict[str, object]:
         c = self.claim
-        return {"worker": self.worker_name, "claim_id": c.claim_id, "epoch": c.epoch, "robot_id": c.robot.id,
-                "campaign_id": c.campaign.id}
+        return {
+            "worker": self.worker_name,
+            "claim_id": c.claim_id,
+            "epoch": c.epoch,
+            "robot_id": c.robot.id,
+            "campaign_id": c.campaign.id,
+        }
 
     def _retry(self, fn: Callable[[], object], what: str, *, deadline_s: float | None = None) -> object:
-        return call_with_retry(fn, what=what, backoff_max_s=self.settings.backoff_max_s, interrupt=self.cancel,
-                               deadline_s=deadline_s, extra=self._fields())
+        return call_with_retry(
+            fn,
+            what=what,
+            backoff_max_s=self.settings.backoff_max_s,
+            interrupt=self.cancel,
+            deadline_s=deadline_s,
+            extra=self._fields(),
+        )
 
     def _ensure_lease(self, heartbeater: Heartbeater) -> None:
         """Confirm the lease before an experiment starts (a synchronous heartbeat unless just renewed).
@@ -206,7 +232,9 @@ class RobotRun:
         campaign_id = self.claim.campaign.id
 
         def fetch() -> list[object]:
-            return list(self.client.iter_campaign_trials(campaign_id, after=self._cursor, timeout_s=self.timeout_s))
+            return list(
+                self.client.iter_campaign_trials(campaign_id, after=self._cursor, timeout_s=self.timeout_s)
+            )
 
         items = self._retry(fetch, "campaign_trials")
         assert isinstance(items, list)
@@ -221,8 +249,9 @@ class RobotRun:
         if tuner is None:
             self.progress.update(self.slot, status=status)
         else:
-            self.progress.update(self.slot, status=status, done=tuner.n_done, total=tuner.budget,
-                                 best=tuner.best_reward)
+            self.progress.update(
+                self.slot, status=status, done=tuner.n_done, total=tuner.budget, best=tuner.best_reward
+            )
 
     def _release(self, reason: str, *, failed: bool = False) -> RobotOutcome:
         """Give the robot back; returns RELEASED/FAILED, or ABANDONED if the server could not be told.
@@ -231,12 +260,23 @@ class RobotRun:
         once its lease lapses.
         """
         self.lease.closing.set()
-        deadline_s = min(2.0, self.settings.shutdown_grace_s) if self.stop.abort.is_set() else self.settings.shutdown_grace_s
+        deadline_s = (
+            min(2.0, self.settings.shutdown_grace_s)
+            if self.stop.abort.is_set()
+            else self.settings.shutdown_grace_s
+        )
         try:
             call_with_retry(
-                lambda: self.client.release(self.claim.claim_id, self.claim.epoch, reason=reason[:1000],
-                                            failed=failed, timeout_s=self.timeout_s),
-                what="release", backoff_max_s=self.settings.backoff_max_s, deadline_s=deadline_s,
+                lambda: self.client.release(
+                    self.claim.claim_id,
+                    self.claim.epoch,
+                    reason=reason[:1000],
+                    failed=failed,
+                    timeout_s=self.timeout_s,
+                ),
+                what="release",
+                backoff_max_s=self.settings.backoff_max_s,
+                deadline_s=deadline_s,
                 extra=self._fields(),
             )
         except LeaseLost:
@@ -253,14 +293,24 @@ class RobotRun:
     def run(self) -> RobotOutcome:
         """Tune the robot; never raises for protocol or evaluation errors (they end the run)."""
         self.stop.subscribe(self.cancel)
-        heartbeater = Heartbeater(self.client, self.lease, timeout_s=min(self.timeout_s, self.lease.heartbeat_s))
+        heartbeater = Heartbeater(
+            self.client, self.lease, timeout_s=min(self.timeout_s, self.lease.heartbeat_s)
+        )
         heartbeater.start()
         tuner: RobotTuner | None = None
         try:
             tuner = RobotTuner(self.claim)
-            emit(logging.INFO, "claimed", **self._fields(), lease_s=self.claim.lease_s,
-                 heartbeat_s=self.claim.heartbeat_s, contextual=tuner.contextual, posted=tuner.n_done,
-                 budget=tuner.budget, attempts=self.claim.robot.attempts)
+            emit(
+                logging.INFO,
+                "claimed",
+                **self._fields(),
+                lease_s=self.claim.lease_s,
+                heartbeat_s=self.claim.heartbeat_s,
+                contextual=tuner.contextual,
+                posted=tuner.n_done,
+                budget=tuner.budget,
+                attempts=self.claim.robot.attempts,
+            )
             self._sync_shared(tuner)
             since_sync = 0
             while tuner.remaining > 0:
@@ -274,9 +324,17 @@ class RobotRun:
                     self._sync_shared(tuner)
                     since_sync = 0
             self.lease.closing.set()
-            self._retry(lambda: self.client.complete(self.claim.claim_id, self.claim.epoch, timeout_s=self.timeout_s),
-                        "complete")
-            emit(logging.INFO, "completed", **self._fields(), trials=tuner.n_done, best_reward=tuner.best_reward)
+            self._retry(
+                lambda: self.client.complete(self.claim.claim_id, self.claim.epoch, timeout_s=self.timeout_s),
+                "complete",
+            )
+            emit(
+                logging.INFO,
+                "completed",
+                **self._fields(),
+                trials=tuner.n_done,
+                best_reward=tuner.best_reward,
+            )
             return RobotOutcome.COMPLETED
         except LeaseLost as exc:
             self.lease.lose(str(exc))
@@ -302,7 +360,9 @@ class RobotRun:
                 self.lease.lose(str(exc))
                 return RobotOutcome.LEASE_LOST
             return self._release(f"worker error: {exc}")
-        except Exception as exc:  # a bug in the tuner or evaluator: give the robot back, keep the daemon alive
+        except (
+            Exception
+        ) as exc:  # a bug in the tuner or evaluator: give the robot back, keep the daemon alive
             logging.getLogger("fabloop.worker").exception("robot_crashed", extra={"fields": self._fields()})
             return self._release(f"worker error: {type(exc).__name__}: {exc}")
         finally:
@@ -322,8 +382,12 @@ class RobotRun:
         controller, phase = tuner.ask()
         index = tuner.next_index
         spec = TrialSpec(
-            campaign_id=claim.campaign.id, robot_id=claim.robot.id, index=index, n_trials=tuner.budget,
-            morphology=tuple(claim.robot.morphology), controller=tuple(controller),
+            campaign_id=claim.campaign.id,
+            robot_id=claim.robot.id,
+            index=index,
+            n_trials=tuner.budget,
+            morphology=tuple(claim.robot.morphology),
+            controller=tuple(controller),
             morphology_space=tuple(claim.campaign.morphology_space),
             controller_space=tuple(claim.campaign.controller_space),
         )
@@ -332,23 +396,40 @@ class RobotRun:
         if self.lease.lost.is_set():
             raise LeaseLost(self.lease.lost_reason or "lease lost during the trial")
         report = TrialReport(
-            epoch=claim.epoch, trial_id=uuid.uuid4(), index=index, controller=controller, reward=outcome.reward,
-            phase=phase, provenance=outcome.provenance, metrics=outcome.metrics, wall_s=round(outcome.wall_s, 6),
+            epoch=claim.epoch,
+            trial_id=uuid.uuid4(),
+            index=index,
+            controller=controller,
+            reward=outcome.reward,
+            phase=phase,
+            provenance=outcome.provenance,
+            metrics=outcome.metrics,
+            wall_s=round(outcome.wall_s, 6),
         )
         fields = {**self._fields(), "trial_id": str(report.trial_id), "index": index}
         emit(logging.INFO, "trial_posting", **fields, reward=outcome.reward)
         try:
-            stored = self._retry(lambda: self.client.post_trial(claim.claim_id, report, timeout_s=self.timeout_s),
-                                 "post_trial")
+            stored = self._retry(
+                lambda: self.client.post_trial(claim.claim_id, report, timeout_s=self.timeout_s), "post_trial"
+            )
         except LeaseLost as exc:
             emit(logging.WARNING, "trial_rejected", **fields, status=exc.status, error=str(exc)[:300])
             raise
         self.stats.trials_posted += 1
         tuner.tell_own([stored])  # type: ignore[list-item]
         self._show(tuner, f"robot {claim.robot.id} ")
-        emit(logging.INFO, "trial_posted", **fields, reward=outcome.reward, phase=phase.value,
-             server_id=getattr(stored, "id", None), n_done=tuner.n_done, budget=tuner.budget,
-             best_reward=tuner.best_reward, wall_s=round(outcome.wall_s, 3))
+        emit(
+            logging.INFO,
+            "trial_posted",
+            **fields,
+            reward=outcome.reward,
+            phase=phase.value,
+            server_id=getattr(stored, "id", None),
+            n_done=tuner.n_done,
+            budget=tuner.budget,
+            best_reward=tuner.best_reward,
+            wall_s=round(outcome.wall_s, 3),
+        )
 
 
 class Worker:
@@ -362,8 +443,15 @@ class Worker:
         progress: Live display (off by default).
     """
 
-    def __init__(self, client: ServiceClient, settings: WorkerSettings, evaluator_factory: EvaluatorFactory, *,
-                 stop: StopSignal | None = None, progress: SlotProgress | None = None) -> None:
+    def __init__(
+        self,
+        client: ServiceClient,
+        settings: WorkerSettings,
+        evaluator_factory: EvaluatorFactory,
+        *,
+        stop: StopSignal | None = None,
+        progress: SlotProgress | None = None,
+    ) -> None:
         self.client = client
         self.settings = settings
         self.evaluator_factory = evaluator_factory
@@ -397,9 +485,14 @@ class Worker:
 
     def _claim(self, slot: int) -> ClaimGranted | None:
         return call_with_retry(  # type: ignore[return-value]
-            lambda: self.client.claim(worker_name=self.slot_name(slot), campaign_id=self.settings.campaign_id,
-                                      timeout_s=self.settings.request_timeout_s),
-            what="claim", backoff_max_s=self.settings.backoff_max_s, interrupt=self.stop.graceful,
+            lambda: self.client.claim(
+                worker_name=self.slot_name(slot),
+                campaign_id=self.settings.campaign_id,
+                timeout_s=self.settings.request_timeout_s,
+            ),
+            what="claim",
+            backoff_max_s=self.settings.backoff_max_s,
+            interrupt=self.stop.graceful,
             extra={"worker": self.slot_name(slot)},
         )
 
@@ -427,9 +520,17 @@ class Worker:
                     self._idle(self.settings.idle_s)
                     continue
                 stats.claims += 1
-                outcome = RobotRun(client=self.client, claim=claim, evaluator=evaluator, settings=self.settings,
-                                   stop=self.stop, worker_name=self.slot_name(slot), progress=self.progress,
-                                   slot=slot, stats=stats).run()
+                outcome = RobotRun(
+                    client=self.client,
+                    claim=claim,
+                    evaluator=evaluator,
+                    settings=self.settings,
+                    stop=self.stop,
+                    worker_name=self.slot_name(slot),
+                    progress=self.progress,
+                    slot=slot,
+                    stats=stats,
+                ).run()
                 stats.robots[outcome.value] += 1
                 if self.settings.once:
                     break
@@ -439,14 +540,27 @@ class Worker:
             try:
                 evaluator.close()
             except Exception as exc:
-                emit(logging.WARNING, "evaluator_close_failed", worker=self.slot_name(slot), error=repr(exc)[:300])
+                emit(
+                    logging.WARNING,
+                    "evaluator_close_failed",
+                    worker=self.slot_name(slot),
+                    error=repr(exc)[:300],
+                )
 
     def run(self) -> int:
         """Run every slot until they finish (``once``) or the stop signal; returns the exit code."""
-        emit(logging.INFO, "worker_started", worker=self.settings.name, server=self.settings.server_url,
-             concurrency=self.settings.concurrency, evaluator=self.settings.evaluator)
-        threads = [threading.Thread(target=self.run_slot, args=(slot,), name=f"slot-{slot}", daemon=True)
-                   for slot in range(self.settings.concurrency)]
+        emit(
+            logging.INFO,
+            "worker_started",
+            worker=self.settings.name,
+            server=self.settings.server_url,
+            concurrency=self.settings.concurrency,
+            evaluator=self.settings.evaluator,
+        )
+        threads = [
+            threading.Thread(target=self.run_slot, args=(slot,), name=f"slot-{slot}", daemon=True)
+            for slot in range(self.settings.concurrency)
+        ]
         self.progress.start()
         try:
             for t in threads:
@@ -458,8 +572,14 @@ class Worker:
             self.progress.stop()
             self.stop.cancel_timer()
         total = {o.value: sum(s.robots[o.value] for s in self.stats) for o in RobotOutcome}
-        emit(logging.INFO, "worker_stopped", worker=self.settings.name, exit_code=self.exit_code,
-             trials_posted=sum(s.trials_posted for s in self.stats), robots=total)
+        emit(
+            logging.INFO,
+            "worker_stopped",
+            worker=self.settings.name,
+            exit_code=self.exit_code,
+            trials_posted=sum(s.trials_posted for s in self.stats),
+            robots=total,
+        )
         return self.exit_code
 
     def summary(self) -> dict[str, object]:

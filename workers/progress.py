@@ -58,8 +58,15 @@ class SlotProgress:
         if self._progress is not None:
             self._progress.stop()
 
-    def update(self, slot: int, *, status: str, done: int | None = None, total: int | None = None,
-               best: float | None = None) -> None:
+    def update(
+        self,
+        slot: int,
+        *,
+        status: str,
+        done: int | None = None,
+        total: int | None = None,
+        best: float | None = None,
+    ) -> None:
         """Show ``status`` (e.g. ``"robot 7 trial"``) with ``done`` of ``total`` and the best reward."""
         if self._progress is None:
             return
@@ -67,5 +74,6 @@ class SlotProgress:
             fields: dict[str, Any] = {"best": "-" if best is None else f"{best:.4g}"}
             if total is None:  # idle: an empty bar
                 done, total = 0, 1
-            self._progress.update(self._tasks[slot], description=status, completed=done or 0, total=total,
-                                  **fields)
+            self._progress.update(
+                self._tasks[slot], description=status, completed=done or 0, total=total, **fields
+            )

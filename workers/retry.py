@@ -69,8 +69,15 @@ def call_with_retry(
     def _before_sleep(state: RetryCallState) -> None:
         exc = state.outcome.exception() if state.outcome else None
         wait = state.next_action.sleep if state.next_action else 0.0
-        emit(logging.WARNING, "server_unavailable", call=what, attempt=state.attempt_number,
-             wait_s=round(wait, 3), error=str(exc)[:300], **(extra or {}))
+        emit(
+            logging.WARNING,
+            "server_unavailable",
+            call=what,
+            attempt=state.attempt_number,
+            wait_s=round(wait, 3),
+            error=str(exc)[:300],
+            **(extra or {}),
+        )
 
     retrying = Retrying(
         retry=retry_if_exception_type(ServerUnavailable),

@@ -34,7 +34,9 @@ def register(app: typer.Typer) -> None:
         landscape: bool = typer.Option(
             False, "--landscape", help="Also sample the reward landscape (3 morphologies x --controllers)."
         ),
-        controllers: int = typer.Option(200, "--controllers", min=2, help="Random controllers of --landscape."),
+        controllers: int = typer.Option(
+            200, "--controllers", min=2, help="Random controllers of --landscape."
+        ),
         seed: int = typer.Option(0, help="Seed of the random controllers."),
     ) -> None:
         """Time simulated episodes (p50, p90, real-time factor); with --landscape, sample the rewards."""
@@ -107,12 +109,17 @@ def landscape_figures(n_controllers: int, *, seed: int = 0, progress: bool = Fal
 
     def report(done: int, total: int) -> None:
         if done % 25 == 0 or done == total:
-            print(f"\r  landscape: {done}/{total} episodes", end="" if done < total else "\n", file=sys.stderr,
-                  flush=True)
+            print(
+                f"\r  landscape: {done}/{total} episodes",
+                end="" if done < total else "\n",
+                file=sys.stderr,
+                flush=True,
+            )
 
     t0 = time.perf_counter()
-    land = sample_landscape(n_controllers, seed=seed, n_sensitivity=min(5, n_controllers),
-                            progress=report if progress else None)
+    land = sample_landscape(
+        n_controllers, seed=seed, n_sensitivity=min(5, n_controllers), progress=report if progress else None
+    )
     summary = land.summary()
     summary["wall_s"] = time.perf_counter() - t0
     return summary
@@ -121,16 +128,24 @@ def landscape_figures(n_controllers: int, *, seed: int = 0, progress: bool = Fal
 def _print(result: dict[str, Any]) -> None:
     ok = "yes" if result["meets_target"] else "NO"
     typer.echo(f"episodes timed         {result['n']}  ({result['episode_s']:.2f} s simulated each)")
-    typer.echo(f"episode wall p50/p90   {result['episode_wall_s_p50']:.3f} s / {result['episode_wall_s_p90']:.3f} s")
-    typer.echo(f"real-time factor       {result['real_time_factor']:.0f}x  (target >= {TARGET_REAL_TIME_FACTOR:.0f}x: {ok})")
-    typer.echo(f"episode CPU time p50   {result['episode_cpu_s_p50']:.3f} s  ({result['real_time_factor_cpu']:.0f}x real time on one core)")
+    typer.echo(
+        f"episode wall p50/p90   {result['episode_wall_s_p50']:.3f} s / {result['episode_wall_s_p90']:.3f} s"
+    )
+    typer.echo(
+        f"real-time factor       {result['real_time_factor']:.0f}x  (target >= {TARGET_REAL_TIME_FACTOR:.0f}x: {ok})"
+    )
+    typer.echo(
+        f"episode CPU time p50   {result['episode_cpu_s_p50']:.3f} s  ({result['real_time_factor_cpu']:.0f}x real time on one core)"
+    )
     typer.echo(f"load average (1 min)   {result['load_avg_1min']:.1f} on {result['n_cpus']} CPUs")
     typer.echo(f"client connect         {result['connect_s'] * 1000:.0f} ms")
     typer.echo(f"config hash            {result['config_hash']}")
     land = result.get("landscape")
     if not land:
         return
-    typer.echo(f"\nlandscape: {land['n_controllers']} random controllers x {land['n_morphologies']} morphologies")
+    typer.echo(
+        f"\nlandscape: {land['n_controllers']} random controllers x {land['n_morphologies']} morphologies"
+    )
     typer.echo("  morphology          p10     p50     p90     max   >0    ~0   sat  fell")
     for m in land["morphologies"]:
         name = ",".join(f"{v:.2f}" for v in m["morphology"])
@@ -142,9 +157,15 @@ def _print(result: dict[str, Any]) -> None:
         typer.echo("  reward change of the 5 best controllers under a 1e-6 nudge (median / max, m):")
         for m in land["morphologies"]:
             name = ",".join(f"{v:.2f}" for v in m["morphology"])
-            typer.echo(f"    {name:<16} {m['top_sensitivity_m_median']:.4f} / {m['top_sensitivity_m_max']:.4f}")
-    typer.echo(f"  distinct best controllers: {land['best_controllers_distinct']} of {land['n_morphologies']}")
+            typer.echo(
+                f"    {name:<16} {m['top_sensitivity_m_median']:.4f} / {m['top_sensitivity_m_max']:.4f}"
+            )
+    typer.echo(
+        f"  distinct best controllers: {land['best_controllers_distinct']} of {land['n_morphologies']}"
+    )
     typer.echo("  transplant loss % (rows = best controller of morphology i, columns = morphology j):")
     for row in land["transplant_loss_pct"]:
         typer.echo("    " + " ".join(f"{v:8.1f}" for v in row))
-    typer.echo(f"  mean off-diagonal loss {land['transplant_loss_pct_mean']:.1f} %, worst {land['transplant_loss_pct_worst']:.1f} %")
+    typer.echo(
+        f"  mean off-diagonal loss {land['transplant_loss_pct_mean']:.1f} %, worst {land['transplant_loss_pct_worst']:.1f} %"
+    )

@@ -18,7 +18,9 @@ app = typer.Typer(
 serve.register(app)  # serve, db, token, campaign
 worker.register(app)  # worker
 demo.register(app)  # demo
-app.add_typer(sim.app, name="sim", help="Simulated hexapod: evaluate a (morphology, controller), render a gait.")
+app.add_typer(
+    sim.app, name="sim", help="Simulated hexapod: evaluate a (morphology, controller), render a gait."
+)
 app.add_typer(bench.app, name="bench", help="Benchmarks that print figures (--json for scripts).")
 
 

@@ -18,7 +18,9 @@ if TYPE_CHECKING:
 
 app = typer.Typer(no_args_is_help=True)
 
-_MORPHOLOGY_HELP = "3 comma-separated leg scales: leg_scale_front,leg_scale_mid,leg_scale_rear, each in [0.7, 1.4]."
+_MORPHOLOGY_HELP = (
+    "3 comma-separated leg scales: leg_scale_front,leg_scale_mid,leg_scale_rear, each in [0.7, 1.4]."
+)
 _CONTROLLER_HELP = (
     "8 comma-separated CPG parameters: cpg_freq,phase_offset,amp_vert,amp_horiz,offset_vert,offset_horiz,"
     "gain_left,gain_right (see `fabloop sim params`)."
@@ -94,7 +96,9 @@ def evaluate_cmd(
     typer.echo(f"final height         {result.final_height_m:10.4f} m")
     typer.echo(f"fell over            {result.fell_over!s:>10}")
     typer.echo(f"saturated commands   {100.0 * result.saturation_fraction:9.1f} %")
-    typer.echo(f"wall time            {result.wall_s:10.3f} s  ({config.episode_s / result.wall_s:.0f}x real time)")
+    typer.echo(
+        f"wall time            {result.wall_s:10.3f} s  ({config.episode_s / result.wall_s:.0f}x real time)"
+    )
     typer.echo(f"config hash          {result.config_hash:>10}")
 
 
@@ -103,7 +107,9 @@ def render_cmd(
     morphology: str = typer.Option("1.0,1.0,1.0", "--morphology", "-m", help=_MORPHOLOGY_HELP),
     controller: str = typer.Option(..., "--controller", "-c", help=_CONTROLLER_HELP),
     out: Path = typer.Option(Path("gait.gif"), "--out", "-o", help="Output file: .gif (animation) or .png."),
-    duration_s: float = typer.Option(4.0, "--duration-s", help="GIF length, s (a PNG is taken at this time)."),
+    duration_s: float = typer.Option(
+        4.0, "--duration-s", help="GIF length, s (a PNG is taken at this time)."
+    ),
     fps: float = typer.Option(10.0, "--fps", help="GIF frame rate (at most 20)."),
     width: int = typer.Option(320, "--width", help="Image width, px."),
     height: int = typer.Option(240, "--height", help="Image height, px."),
@@ -134,7 +140,9 @@ def render_cmd(
 
 
 @app.command("params")
-def params_cmd(json_out: bool = typer.Option(False, "--json", help="Print one JSON object and nothing else.")) -> None:
+def params_cmd(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object and nothing else."),
+) -> None:
     """List the morphology and controller parameters with their bounds and units."""
     from sim.cpg import CONTROLLER_PARAMS
     from sim.morphology import MORPHOLOGY_PARAMS

@@ -47,15 +47,17 @@ def best_per_wafer(data: CampaignData) -> list[dict[str, Any]]:
         best = max(rewards) if rewards else None
         if best is not None:
             best_so_far = max(best_so_far, best)
-        rows.append({
-            "cycle": wafer["index"] + 1,
-            "wafer_id": wafer["id"],
-            "status": wafer["status"],
-            "robots_done": sum(r["status"] == "done" for r in wafer["robots"]),
-            "robots": len(wafer["robots"]),
-            "best_reward": best,
-            "best_so_far": best_so_far if math.isfinite(best_so_far) else None,
-        })
+        rows.append(
+            {
+                "cycle": wafer["index"] + 1,
+                "wafer_id": wafer["id"],
+                "status": wafer["status"],
+                "robots_done": sum(r["status"] == "done" for r in wafer["robots"]),
+                "robots": len(wafer["robots"]),
+                "best_reward": best,
+                "best_so_far": best_so_far if math.isfinite(best_so_far) else None,
+            }
+        )
     return rows
 
 
@@ -117,7 +119,9 @@ def best_robot(data: CampaignData) -> dict[str, Any] | None:
     best = data.campaign.get("best")
     if not best:
         return None
-    cycle = next((w["index"] + 1 for w in data.wafers for r in w["robots"] if r["id"] == best["robot_id"]), None)
+    cycle = next(
+        (w["index"] + 1 for w in data.wafers for r in w["robots"] if r["id"] == best["robot_id"]), None
+    )
     return {
         "robot_id": best["robot_id"],
         "cycle": cycle,
@@ -163,8 +167,9 @@ def plot_best_so_far(data: CampaignData, path: Path, *, title: str) -> Path:
     return path
 
 
-def attach_best_gait(api: Callable[..., Any], data: CampaignData, path: Path, *,
-                     n_control_steps: int | None = None) -> Path | None:
+def attach_best_gait(
+    api: Callable[..., Any], data: CampaignData, path: Path, *, n_control_steps: int | None = None
+) -> Path | None:
     """Render the best robot's gait (GIF, PyBullet CPU renderer) and attach it to the robot for the dashboard.
 
     Returns:
@@ -182,7 +187,13 @@ def attach_best_gait(api: Callable[..., Any], data: CampaignData, path: Path, *,
     if not best or not best.get("controller"):
         return None
     config = SimConfig() if not n_control_steps else SimConfig(n_control_steps=int(n_control_steps))
-    render_gif(best["morphology"], best["controller"], path, config, duration_s=min(4.0, config.n_control_steps * 0.05))
+    render_gif(
+        best["morphology"],
+        best["controller"],
+        path,
+        config,
+        duration_s=min(4.0, config.n_control_steps * 0.05),
+    )
     body = {"media_type": "image/gif", "data_base64": base64.b64encode(path.read_bytes()).decode("ascii")}
     try:
         api("PUT", f"/robots/{best['robot_id']}/gait", json=body)
@@ -191,8 +202,14 @@ def attach_best_gait(api: Callable[..., Any], data: CampaignData, path: Path, *,
     return path
 
 
-def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, title: str,
-                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def write_results(
+    api: Callable[..., Any],
+    campaign_id: int,
+    out_dir: Path,
+    *,
+    title: str,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Write ``export.json``, ``robots.csv``, ``trials.csv``, ``best_so_far.png`` and ``summary.json``.
 
     Returns:
@@ -206,7 +223,9 @@ def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, t
         csv = api("GET", f"/campaigns/{campaign_id}/export", params={"format": "csv", "level": level})
         (out_dir / f"{level}.csv").write_text(csv if isinstance(csv, str) else json.dumps(csv))
     plot = plot_best_so_far(data, out_dir / "best_so_far.png", title=title)
-    gait = attach_best_gait(api, data, out_dir / "best_gait.gif", n_control_steps=(extra or {}).get("sim_steps"))
+    gait = attach_best_gait(
+        api, data, out_dir / "best_gait.gif", n_control_steps=(extra or {}).get("sim_steps")
+    )
     summary = {
         "campaign_id": campaign_id,
         "name": data.campaign["name"],
@@ -220,9 +239,13 @@ def write_results(api: Callable[..., Any], campaign_id: int, out_dir: Path, *, t
         "best_robot": best_robot(data),
         "per_wafer": best_per_wafer(data),
         "timing": timing(data),
-        "files": {"export": str(out_dir / "export.json"), "robots_csv": str(out_dir / "robots.csv"),
-                  "trials_csv": str(out_dir / "trials.csv"), "plot": str(plot),
-                  "gait": None if gait is None else str(gait)},
+        "files": {
+            "export": str(out_dir / "export.json"),
+            "robots_csv": str(out_dir / "robots.csv"),
+            "trials_csv": str(out_dir / "trials.csv"),
+            "plot": str(plot),
+            "gait": None if gait is None else str(gait),
+        },
         **{k: v for k, v in (extra or {}).items() if k != "timing"},
     }
     summary["timing"].update((extra or {}).get("timing", {}))
@@ -264,9 +287,14 @@ def markdown_report(summary: dict[str, Any], *, command: str, plot_name: str = "
         f"- Wafer durations (proposal to completion): mean {_fmt(t.get('mean_wafer_s'), 0)} s, "
         f"min {_fmt(min(t.get('wafer_s') or [0]), 0)} s, max {_fmt(max(t.get('wafer_s') or [0]), 0)} s.",
         f"- Mean episode wall time in the workers: {_fmt(t.get('mean_episode_s'), 2)} s.",
-        *([f"- Not complete: {t['wafers_left']} wafers left; at the measured mean wafer duration the whole "
-           f"campaign would take **{t['extrapolated_total_s'] / 60:.0f} min** (extrapolated)."]
-          if t.get("extrapolated_total_s") else []),
+        *(
+            [
+                f"- Not complete: {t['wafers_left']} wafers left; at the measured mean wafer duration the whole "
+                f"campaign would take **{t['extrapolated_total_s'] / 60:.0f} min** (extrapolated)."
+            ]
+            if t.get("extrapolated_total_s")
+            else []
+        ),
         "",
         "## Best robot",
         "",
@@ -280,8 +308,10 @@ def markdown_report(summary: dict[str, Any], *, command: str, plot_name: str = "
         "|---:|---|---:|---:|---:|",
     ]
     for w in summary["per_wafer"]:
-        lines.append(f"| {w['cycle']} | {w['status']} | {w['robots_done']}/{w['robots']} | "
-                     f"{_fmt(w['best_reward'])} | {_fmt(w['best_so_far'])} |")
+        lines.append(
+            f"| {w['cycle']} | {w['status']} | {w['robots_done']}/{w['robots']} | "
+            f"{_fmt(w['best_reward'])} | {_fmt(w['best_so_far'])} |"
+        )
     lines += ["", f"![best so far vs cycles]({plot_name})", ""]
     if summary.get("notes"):
         lines += ["## Notes", "", *[f"- {n}" for n in summary["notes"]], ""]

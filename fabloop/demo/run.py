@@ -67,8 +67,17 @@ class DemoConfig:
 #: Named settings: ``demo`` (a few minutes on 2 cores) and ``paper`` (ALGORITHM.md: 21 × 5 × 50, 401 steps).
 PRESETS: dict[str, dict[str, Any]] = {
     "demo": {},
-    "paper": {"wafers": 21, "robots": 5, "trials": 50, "n_init": 5, "sim_steps": 401, "workers": 2,
-              "lease_s": 60.0, "timeout_s": 6 * 3600.0, "name": "paper-scale"},
+    "paper": {
+        "wafers": 21,
+        "robots": 5,
+        "trials": 50,
+        "n_init": 5,
+        "sim_steps": 401,
+        "workers": 2,
+        "lease_s": 60.0,
+        "timeout_s": 6 * 3600.0,
+        "name": "paper-scale",
+    },
 }
 
 
@@ -116,9 +125,11 @@ class Progress:
         done = sum(w["status"] == "complete" for w in wafers)
         best = c.get("best") or {}
         total = c["wafer_budget"] * c["wafer_capacity"] * c["trials_per_robot"]
-        return (f"wafers {done}/{c['wafer_budget']}  robots tuned {counts['robots_done']}/"
-                f"{c['wafer_budget'] * c['wafer_capacity']}  trials {counts['trials']}/~{total}  "
-                f"best reward {best.get('reward', float('nan')):.3f}  ({time.monotonic() - self.started:.0f} s)")
+        return (
+            f"wafers {done}/{c['wafer_budget']}  robots tuned {counts['robots_done']}/"
+            f"{c['wafer_budget'] * c['wafer_capacity']}  trials {counts['trials']}/~{total}  "
+            f"best reward {best.get('reward', float('nan')):.3f}  ({time.monotonic() - self.started:.0f} s)"
+        )
 
     def _render(self, c: dict[str, Any] | None, wafers: list[dict[str, Any]]) -> Any:
         from rich.console import Group
@@ -136,7 +147,8 @@ class Progress:
             running = [r["best_reward_any"] for r in robots if r.get("best_reward_any") is not None]
             shown = max(rewards) if rewards else (max(running) if running else None)
             table.add_row(
-                str(w["index"] + 1), w["status"],
+                str(w["index"] + 1),
+                w["status"],
                 f"{sum(r['status'] == 'done' for r in robots)}/{len(robots)}",
                 str(sum(r["n_trials"] for r in robots)),
                 "–" if shown is None else f"{shown:.3f}",
@@ -165,7 +177,9 @@ def _this_command() -> str:
     return " ".join(["fabloop", *sys.argv[1:]]) if sys.argv and "fabloop" in sys.argv[0] else "fabloop demo"
 
 
-def _write_report(summary: dict[str, Any], results: Path, report_dir: Path, *, command: str | None = None) -> None:
+def _write_report(
+    summary: dict[str, Any], results: Path, report_dir: Path, *, command: str | None = None
+) -> None:
     """Copy the plot and summary to ``report_dir`` and write its README.md."""
     import shutil
 
@@ -205,23 +219,41 @@ def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...]
             from fabloop.demo.report import write_results
 
             n_workers = len(list((run_dir / "logs").glob("demo-worker-*.log")))
-            notes = (*notes, f"Report re-read from the run's database with `fabloop demo --report-only {run_dir} "
-                             f"--report-dir {report_dir}`.") if report_dir is not None else notes
-            summary = write_results(
-                stack.api, int(c["id"]), run_dir / "results", title=f"{c['name']}: {c['strategy']}, "
-                f"K={c['wafer_capacity']}",
-                extra={"sim_steps": config.get("sim_steps") or _sim_steps_from_notes(c["notes"]),
-                       "n_workers": n_workers or None, "config": config,
-                       "timing": {"mean_episode_s": _episode_mean_s(run_dir / "logs")},
-                       "machine": f"{platform.node()} {platform.machine()}, Python {platform.python_version()}",
-                       "notes": list(notes)},
+            notes = (
+                (
+                    *notes,
+                    f"Report re-read from the run's database with `fabloop demo --report-only {run_dir} "
+                    f"--report-dir {report_dir}`.",
+                )
+                if report_dir is not None
+                else notes
             )
-            _log(f"campaign {c['id']} {summary['status']}: {summary['n_trials']} trials; results in "
-                 f"{run_dir / 'results'}")
+            summary = write_results(
+                stack.api,
+                int(c["id"]),
+                run_dir / "results",
+                title=f"{c['name']}: {c['strategy']}, K={c['wafer_capacity']}",
+                extra={
+                    "sim_steps": config.get("sim_steps") or _sim_steps_from_notes(c["notes"]),
+                    "n_workers": n_workers or None,
+                    "config": config,
+                    "timing": {"mean_episode_s": _episode_mean_s(run_dir / "logs")},
+                    "machine": f"{platform.node()} {platform.machine()}, Python {platform.python_version()}",
+                    "notes": list(notes),
+                },
+            )
+            _log(
+                f"campaign {c['id']} {summary['status']}: {summary['n_trials']} trials; results in "
+                f"{run_dir / 'results'}"
+            )
             if report_dir is not None:
                 # Keep the command of the run itself when the report is re-written from its database.
                 previous = report_dir / "README.md"
-                match = re.search(r"^Command: `([^`]+)`", previous.read_text(), re.M) if previous.exists() else None
+                match = (
+                    re.search(r"^Command: `([^`]+)`", previous.read_text(), re.M)
+                    if previous.exists()
+                    else None
+                )
                 command = match.group(1) if match and "--report-only" not in match.group(1) else None
                 _write_report(summary, run_dir / "results", report_dir, command=command)
     except Interrupted:
@@ -291,17 +323,25 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
     stack.start_server()
     _log(f"server up at {stack.url} (SQLite {run_dir / 'fabloop.db'})")
     body = {
-        "name": config.name, "strategy": config.strategy, "wafer_capacity": config.robots,
-        "wafer_budget": config.wafers, "trials_per_robot": config.trials,
-        "n_init_controllers": min(config.n_init, config.trials), "seed": config.seed, "auto_fabricate": True,
-        "lease_s": config.lease_s, "max_attempts": 3,
+        "name": config.name,
+        "strategy": config.strategy,
+        "wafer_capacity": config.robots,
+        "wafer_budget": config.wafers,
+        "trials_per_robot": config.trials,
+        "n_init_controllers": min(config.n_init, config.trials),
+        "seed": config.seed,
+        "auto_fabricate": True,
+        "lease_s": config.lease_s,
+        "max_attempts": 3,
         "notes": f"fabloop demo: {config.sim_steps}-step episodes, {config.workers} workers",
     }
     campaign = stack.api("POST", "/campaigns", json=body)
     cid = int(campaign["id"])
     created = time.monotonic()
-    _log(f"campaign {cid} created: {config.wafers} wafers × {config.robots} robots × {config.trials} trials "
-         f"({config.strategy}, {config.sim_steps}-step episodes)")
+    _log(
+        f"campaign {cid} created: {config.wafers} wafers × {config.robots} robots × {config.trials} trials "
+        f"({config.strategy}, {config.sim_steps}-step episodes)"
+    )
     for i in range(config.workers):
         stack.start_worker(f"demo-worker-{i + 1}", campaign_id=cid, sim_steps=config.sim_steps)
     _log(f"{config.workers} simulation workers started (logs in {run_dir / 'logs'})")
@@ -329,10 +369,17 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
 
     results = run_dir / "results"
     summary = write_results(
-        stack.api, cid, results, title=f"{config.name}: {config.strategy}, K={config.robots}",
+        stack.api,
+        cid,
+        results,
+        title=f"{config.name}: {config.strategy}, K={config.robots}",
         extra={
-            "sim_steps": config.sim_steps, "n_workers": config.workers,
-            "timing": {"mean_episode_s": _episode_mean_s(run_dir / "logs"), "monitor_wall_s": round(wall_s, 1)},
+            "sim_steps": config.sim_steps,
+            "n_workers": config.workers,
+            "timing": {
+                "mean_episode_s": _episode_mean_s(run_dir / "logs"),
+                "monitor_wall_s": round(wall_s, 1),
+            },
             "machine": f"{platform.node()} {platform.machine()}, Python {platform.python_version()}",
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
             "notes": list(config.notes),
@@ -343,8 +390,10 @@ def _run(stack: LocalStack, config: DemoConfig, run_dir: Path, *, live: bool) ->
         _write_report(summary, results, config.report_dir)
     ok = c["status"] == "complete"
     if config.keep_serving:
-        _log(f"--keep-serving: the server stays up at {stack.url} until Ctrl-C "
-             f"(staff token in {run_dir / 'tokens.json'})")
+        _log(
+            f"--keep-serving: the server stays up at {stack.url} until Ctrl-C "
+            f"(staff token in {run_dir / 'tokens.json'})"
+        )
         try:
             while stack.server is not None and stack.server.alive():
                 time.sleep(1.0)
@@ -366,11 +415,22 @@ def _print_result(summary: dict[str, Any], stack: LocalStack, wall_s: float, *, 
         f"Best robot: #{best.get('robot_id')} from wafer {best.get('cycle')}, reward {best.get('reward', 0):.4f}",
         "  morphology: " + ", ".join(f"{k}={v:.3f}" for k, v in (best.get("morphology") or {}).items()),
         "  controller: " + ", ".join(f"{k}={v:.3f}" for k, v in (best.get("controller") or {}).items()),
-        "Best reward per wafer: " + ", ".join(
-            f"{w['cycle']}: {w['best_reward']:.3f}" for w in summary["per_wafer"] if w["best_reward"] is not None),
-        (f"Dashboard: {dash} (sign in with the staff token in {stack.run_dir / 'tokens.json'}; "
-         + ("up until Ctrl-C)" if keep_serving else "up while the demo runs: add --keep-serving to browse it)"))
-        if dash else f"Dashboard: not served by this build; API docs at {stack.url}/docs",
+        "Best reward per wafer: "
+        + ", ".join(
+            f"{w['cycle']}: {w['best_reward']:.3f}"
+            for w in summary["per_wafer"]
+            if w["best_reward"] is not None
+        ),
+        (
+            f"Dashboard: {dash} (sign in with the staff token in {stack.run_dir / 'tokens.json'}; "
+            + (
+                "up until Ctrl-C)"
+                if keep_serving
+                else "up while the demo runs: add --keep-serving to browse it)"
+            )
+        )
+        if dash
+        else f"Dashboard: not served by this build; API docs at {stack.url}/docs",
         f"Plots: {summary['files']['plot']}",
         f"Export: {summary['files']['export']} (CSV: {summary['files']['robots_csv']}, {summary['files']['trials_csv']})",
         f"Database: {stack.db_url}  ·  logs: {stack.run_dir / 'logs'}",

@@ -49,10 +49,31 @@ def server_argv(host: str, port: int) -> list[str]:
     """``fabloop serve`` on ``host:port``, or uvicorn on the app factory if ``serve`` is absent."""
     if serve_command_available():
         # The stack migrated already (it needs the schema to create tokens).
-        return [fabloop_executable(), "serve", "--host", host, "--port", str(port), "--no-migrate",
-                "--log-level", "warning"]
-    return [sys.executable, "-m", "uvicorn", "--factory", "service.main:create_app", "--host", host,
-            "--port", str(port), "--log-level", "warning", "--no-access-log"]
+        return [
+            fabloop_executable(),
+            "serve",
+            "--host",
+            host,
+            "--port",
+            str(port),
+            "--no-migrate",
+            "--log-level",
+            "warning",
+        ]
+    return [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "service.main:create_app",
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+        "--no-access-log",
+    ]
 
 
 def create_tokens(db_url: str, names: dict[str, str]) -> dict[str, str]:
@@ -129,8 +150,9 @@ class LocalStack:
 
     def make_tokens(self) -> dict[str, str]:
         """Create the admin, staff and worker tokens and keep them in a 0600 file of the run directory."""
-        self.tokens = create_tokens(self.db_url, {"admin": "demo-admin", "staff": "demo-staff",
-                                                  "worker": "demo-worker"})
+        self.tokens = create_tokens(
+            self.db_url, {"admin": "demo-admin", "staff": "demo-staff", "worker": "demo-worker"}
+        )
         path = self.run_dir / "tokens.json"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as fh:
@@ -139,38 +161,67 @@ class LocalStack:
 
     def start_server(self, timeout_s: float = 60.0) -> Child:
         """Start the server and wait until ``/health`` answers 200."""
-        env = {"FABLOOP_DATABASE_URL": self.db_url,
-               "FABLOOP_REAPER_ENABLED": "true" if self.reaper_enabled else "false",
-               "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s)}
-        self.server = self.children.start(Child("server", server_argv(self.host, self.port),
-                                                self.run_dir / "logs" / "server.log", env=env))
+        env = {
+            "FABLOOP_DATABASE_URL": self.db_url,
+            "FABLOOP_REAPER_ENABLED": "true" if self.reaper_enabled else "false",
+            "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
+        }
+        self.server = self.children.start(
+            Child("server", server_argv(self.host, self.port), self.run_dir / "logs" / "server.log", env=env)
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if not self.server.alive():
-                raise RuntimeError(f"the server exited with status {self.server.returncode()}:\n"
-                                   f"{self.server.log_tail()}")
+                raise RuntimeError(
+                    f"the server exited with status {self.server.returncode()}:\n{self.server.log_tail()}"
+                )
             try:
                 if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
-                    self._http = httpx.Client(base_url=self.url, timeout=30.0,
-                                              headers={"Authorization": f"Bearer {self.tokens['staff']}"})
+                    self._http = httpx.Client(
+                        base_url=self.url,
+                        timeout=30.0,
+                        headers={"Authorization": f"Bearer {self.tokens['staff']}"},
+                    )
                     return self.server
             except httpx.HTTPError:
                 pass
             time.sleep(0.2)
-        raise RuntimeError(f"the server did not answer /health within {timeout_s:g} s:\n{self.server.log_tail()}")
+        raise RuntimeError(
+            f"the server did not answer /health within {timeout_s:g} s:\n{self.server.log_tail()}"
+        )
 
-    def start_worker(self, name: str, *, campaign_id: int | None = None, sim_steps: int | None = None,
-                     concurrency: int = 1, idle_s: float = 1.0) -> Child:
+    def start_worker(
+        self,
+        name: str,
+        *,
+        campaign_id: int | None = None,
+        sim_steps: int | None = None,
+        concurrency: int = 1,
+        idle_s: float = 1.0,
+    ) -> Child:
         """Start a sim worker (JSON logs in ``logs/<name>.log``); its token travels in the environment."""
-        argv = [fabloop_executable(), "worker", "--server", self.url, "--name", name, "--log-json",
-                "--no-progress", "--concurrency", str(concurrency), "--idle", str(idle_s)]
+        argv = [
+            fabloop_executable(),
+            "worker",
+            "--server",
+            self.url,
+            "--name",
+            name,
+            "--log-json",
+            "--no-progress",
+            "--concurrency",
+            str(concurrency),
+            "--idle",
+            str(idle_s),
+        ]
         if campaign_id is not None:
             argv += ["--campaign", str(campaign_id)]
         if sim_steps is not None:
             argv += ["--sim-steps", str(sim_steps)]
         env = {"FABLOOP_WORKER_TOKEN": self.tokens["worker"], "FABLOOP_WORKER_BACKOFF_MAX_S": "5"}
-        worker = self.children.start(Child(name, argv, self.run_dir / "logs" / f"{name}.log", env=env,
-                                           stop_timeout_s=20.0))
+        worker = self.children.start(
+            Child(name, argv, self.run_dir / "logs" / f"{name}.log", env=env, stop_timeout_s=20.0)
+        )
         self.workers.append(worker)
         return worker
 
@@ -181,16 +232,21 @@ class LocalStack:
         assert self._http is not None, "start the server first"
         r = self._http.request(method, "/api/v1" + path, **kw)
         if r.is_error:
-            raise httpx.HTTPStatusError(f"{method} {path} -> {r.status_code}: {r.text[:500]}",
-                                        request=r.request, response=r)
+            raise httpx.HTTPStatusError(
+                f"{method} {path} -> {r.status_code}: {r.text[:500]}", request=r.request, response=r
+            )
         return r.json() if r.content and "json" in r.headers.get("content-type", "") else r.text
 
     def dashboard_url(self) -> str | None:
         """The dashboard's URL if this server serves one (``/dashboard`` or an HTML ``/``)."""
         for path in ("/dashboard", "/"):
             try:
-                r = httpx.get(self.url + path, timeout=3.0, follow_redirects=True,
-                              headers={"Authorization": f"Bearer {self.tokens.get('staff', '')}"})
+                r = httpx.get(
+                    self.url + path,
+                    timeout=3.0,
+                    follow_redirects=True,
+                    headers={"Authorization": f"Bearer {self.tokens.get('staff', '')}"},
+                )
             except httpx.HTTPError:
                 continue
             if r.status_code < 400 and "html" in r.headers.get("content-type", ""):

@@ -32,8 +32,15 @@ class Cluster(Deployment):
         server_env: Extra ``FABLOOP_*`` settings of every replica.
     """
 
-    def __init__(self, workdir: Path, *, replicas: int = 2, backend: str = "postgresql",
-                 reaper_interval_s: float = 0.5, server_env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        *,
+        replicas: int = 2,
+        backend: str = "postgresql",
+        reaper_interval_s: float = 0.5,
+        server_env: dict[str, str] | None = None,
+    ) -> None:
         super().__init__(workdir, backend=backend, reaper_interval_s=reaper_interval_s, server_env=server_env)
         self.n_replicas = replicas
         self.servers: list[ServerProc] = []
@@ -54,16 +61,43 @@ class Cluster(Deployment):
 
     # -- processes -----------------------------------------------------------------------------------
 
-    def start_worker_on(self, replica: int, name: str, *args: str, sim_steps: int = 20, idle_s: float = 0.3,
-                        env: dict[str, str] | None = None) -> WorkerProc:
+    def start_worker_on(
+        self,
+        replica: int,
+        name: str,
+        *args: str,
+        sim_steps: int = 20,
+        idle_s: float = 0.3,
+        env: dict[str, str] | None = None,
+    ) -> WorkerProc:
         """Start ``fabloop worker`` against replica ``replica`` (JSON logs to ``<name>.log``)."""
         server = self.servers[replica]
-        argv = [FABLOOP, "worker", "--server", server.url, "--name", name, "--log-json", "--no-progress",
-                "--sim-steps", str(sim_steps), "--idle", str(idle_s), *args]
-        worker = WorkerProc(argv, self.workdir / f"{name}.log", stdin=subprocess.DEVNULL,
-                            stdout_path=self.workdir / f"{name}.out",
-                            env={"FABLOOP_WORKER_TOKEN": self.tokens["worker"],
-                                 "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0", **(env or {})})
+        argv = [
+            FABLOOP,
+            "worker",
+            "--server",
+            server.url,
+            "--name",
+            name,
+            "--log-json",
+            "--no-progress",
+            "--sim-steps",
+            str(sim_steps),
+            "--idle",
+            str(idle_s),
+            *args,
+        ]
+        worker = WorkerProc(
+            argv,
+            self.workdir / f"{name}.log",
+            stdin=subprocess.DEVNULL,
+            stdout_path=self.workdir / f"{name}.out",
+            env={
+                "FABLOOP_WORKER_TOKEN": self.tokens["worker"],
+                "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0",
+                **(env or {}),
+            },
+        )
         worker.start()
         self.workers.append(worker)
         self.procs.append(worker)
@@ -85,8 +119,13 @@ class Cluster(Deployment):
         for _ in range(3):
             for server in self.servers:
                 try:
-                    r = httpx.request(method, server.url + "/api/v1" + path, timeout=10.0,
-                                      headers={"Authorization": f"Bearer {self.tokens['staff']}"}, **kw)
+                    r = httpx.request(
+                        method,
+                        server.url + "/api/v1" + path,
+                        timeout=10.0,
+                        headers={"Authorization": f"Bearer {self.tokens['staff']}"},
+                        **kw,
+                    )
                 except httpx.HTTPError as exc:
                     last = exc
                     continue
@@ -105,9 +144,12 @@ class Cluster(Deployment):
         connection the server is closing at that instant fails with "Server disconnected" (a claim is not
         safe to resend blindly, so the tests avoid the race rather than retry).
         """
-        return httpx.Client(base_url=self.servers[replica].url + "/api/v1", timeout=30.0,
-                            limits=httpx.Limits(max_keepalive_connections=0),
-                            headers={"Authorization": f"Bearer {self.tokens['worker']}"})
+        return httpx.Client(
+            base_url=self.servers[replica].url + "/api/v1",
+            timeout=30.0,
+            limits=httpx.Limits(max_keepalive_connections=0),
+            headers={"Authorization": f"Bearer {self.tokens['worker']}"},
+        )
 
     # -- the database, read directly --------------------------------------------------------------------
 
@@ -131,8 +173,12 @@ class Cluster(Deployment):
     def events(self, kind: str, campaign_id: int | None = None) -> list[dict[str, Any]]:
         """Audit-log rows of one kind, with ``data`` parsed."""
         where = "" if campaign_id is None else " AND campaign_id = :c"
-        rows = self.sql(f"SELECT id, campaign_id, at, wafer_id, robot_id, actor, data FROM event "
-                        f"WHERE kind = :k{where} ORDER BY id", k=kind, c=campaign_id)
+        rows = self.sql(
+            f"SELECT id, campaign_id, at, wafer_id, robot_id, actor, data FROM event "
+            f"WHERE kind = :k{where} ORDER BY id",
+            k=kind,
+            c=campaign_id,
+        )
         for r in rows:
             if isinstance(r["data"], str):
                 r["data"] = json.loads(r["data"])
@@ -154,7 +200,9 @@ class LeaseInterval:
 
 def lease_intervals(cluster: Cluster) -> list[LeaseInterval]:
     """Every claim's active-lease interval, from the DB (an expired claim ends at its lease expiry)."""
-    rows = cluster.sql("SELECT id, robot_id, claimed_at, ended_at, lease_expires_at, status FROM claim ORDER BY id")
+    rows = cluster.sql(
+        "SELECT id, robot_id, claimed_at, ended_at, lease_expires_at, status FROM claim ORDER BY id"
+    )
     out = []
     now = time.time()
     for r in rows:
@@ -209,6 +257,14 @@ def percentile(values: list[float], q: float) -> float:
 def trial_body(grant: dict[str, Any], index: int, reward: float) -> dict[str, Any]:
     """A valid trial report for a claim grant (controller at the middle of its space)."""
     controller = [(p["low"] + p["high"]) / 2 for p in grant["campaign"]["controller_space"]]
-    return {"epoch": grant["epoch"], "trial_id": str(uuid.uuid4()), "index": index, "controller": controller,
-            "reward": reward, "phase": "bo", "provenance": {"kind": "sim", "config_hash": "replica-test"},
-            "metrics": {}, "wall_s": 0.0}
+    return {
+        "epoch": grant["epoch"],
+        "trial_id": str(uuid.uuid4()),
+        "index": index,
+        "controller": controller,
+        "reward": reward,
+        "phase": "bo",
+        "provenance": {"kind": "sim", "config_hash": "replica-test"},
+        "metrics": {},
+        "wall_s": 0.0,
+    }

@@ -50,8 +50,12 @@ def _pg_restart() -> tuple[float, float]:
     versions = sorted(os.listdir("/etc/postgresql"))
     assert versions, "no PostgreSQL cluster under /etc/postgresql"
     started = time.time()
-    subprocess.run(["pg_ctlcluster", "--skip-systemctl-redirect", versions[-1], "main", "restart", "-m", "fast"],
-                   check=True, timeout=60, capture_output=True)
+    subprocess.run(
+        ["pg_ctlcluster", "--skip-systemctl-redirect", versions[-1], "main", "restart", "-m", "fast"],
+        check=True,
+        timeout=60,
+        capture_output=True,
+    )
     return started, time.time()
 
 
@@ -82,7 +86,9 @@ class Chaos:
         return [int(r["id"]) for r in rows]
 
     def kill_worker(self) -> None:
-        holders = [i for i, w in enumerate(self.slots) if self.active_claims_of(w.argv[w.argv.index("--name") + 1])]
+        holders = [
+            i for i, w in enumerate(self.slots) if self.active_claims_of(w.argv[w.argv.index("--name") + 1])
+        ]
         i = self.rng.choice(holders or list(range(len(self.slots))))
         w = self.slots[i]
         name = w.argv[w.argv.index("--name") + 1]
@@ -102,12 +108,16 @@ class Chaos:
 
     def restart_database(self) -> None:
         # Let every orphan so far be reclaimed first, so the outage does not stall a measured reclaim.
-        wait_for(lambda: not self.pending_orphans(), timeout_s=30, interval_s=0.2, what="pending orphans reaped")
+        wait_for(
+            lambda: not self.pending_orphans(), timeout_s=30, interval_s=0.2, what="pending orphans reaped"
+        )
         self.pg_restart = _pg_restart()
         end = self.pg_restart[1]
 
         def both_healthy() -> bool:
-            return all(httpx.get(s.url + "/health", timeout=2.0).status_code == 200 for s in self.cluster.servers)
+            return all(
+                httpx.get(s.url + "/health", timeout=2.0).status_code == 200 for s in self.cluster.servers
+            )
 
         wait_for(both_healthy, timeout_s=30, interval_s=0.1, what="replicas healthy after the DB restart")
         self.pg_first_ok_s = time.time() - end
@@ -124,8 +134,15 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
     t0 = time.monotonic()
     with Cluster(tmp_path, replicas=2, backend="postgresql", reaper_interval_s=REAPER_S) as cluster:
         campaign = cluster.create_campaign(
-            name="chaos", strategy="hpc-bbo-contextual", wafer_capacity=K, wafer_budget=WAFERS,
-            trials_per_robot=TRIALS, n_init_controllers=3, lease_s=LEASE_S, max_attempts=50, seed=SEED % 1000,
+            name="chaos",
+            strategy="hpc-bbo-contextual",
+            wafer_capacity=K,
+            wafer_budget=WAFERS,
+            trials_per_robot=TRIALS,
+            n_init_controllers=3,
+            lease_s=LEASE_S,
+            max_attempts=50,
+            seed=SEED % 1000,
         )
         cid = campaign["id"]
         chaos = Chaos(cluster, random.Random(SEED), slots=[None] * N_WORKERS, generation=[0] * N_WORKERS)  # type: ignore[list-item]
@@ -145,11 +162,19 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
         faults_started = time.monotonic()
         for j, action in enumerate(plan):
             threshold = int(FAULT_SPAN * total * j / len(plan))
-            wait_for(lambda t=threshold: (c := cluster.campaign(cid))["status"] != "active"
-                     or c["counts"]["trials"] >= t, timeout_s=120, what=f"{threshold} trials")
-            assert cluster.campaign(cid)["status"] == "active", \
+            wait_for(
+                lambda t=threshold: (
+                    (c := cluster.campaign(cid))["status"] != "active" or c["counts"]["trials"] >= t
+                ),
+                timeout_s=120,
+                what=f"{threshold} trials",
+            )
+            assert cluster.campaign(cid)["status"] == "active", (
                 f"the campaign finished before the faults did ({len(plan) - j} pending)"
-            {"worker": chaos.kill_worker, "server": chaos.kill_server, "database": chaos.restart_database}[action]()
+            )
+            {"worker": chaos.kill_worker, "server": chaos.kill_server, "database": chaos.restart_database}[
+                action
+            ]()
         faults_s = time.monotonic() - faults_started
         trials_after_faults = cluster.campaign(cid)["counts"]["trials"]
 
@@ -177,18 +202,28 @@ def test_campaign_survives_worker_server_and_database_kills(tmp_path: Path) -> N
         expired_total = sum(r["status"] == "expired" for r in claims.values())
         robots = [r for w in cluster.wafers(cid) for r in w["robots"]]
 
-        print(f"\nchaos: {WAFERS} wafers x {K} robots x {TRIALS} trials ({SIM_STEPS}-step episodes), "
-              f"{N_WORKERS} workers on 2 replicas, L={LEASE_S:g} s, S={REAPER_S:g} s, seed {SEED}")
-        print(f"chaos: faults {chaos.worker_kills} worker kill -9, {chaos.server_kills} replica kill -9 "
-              f"(down {', '.join(f'{d:.1f}' for d in chaos.server_downtime_s)} s), 1 PostgreSQL restart -m fast "
-              f"({chaos.pg_restart[1] - chaos.pg_restart[0]:.1f} s; both replicas healthy {chaos.pg_first_ok_s:.1f} s "
-              f"after)" if chaos.pg_restart else "chaos: no PostgreSQL restart")
+        print(
+            f"\nchaos: {WAFERS} wafers x {K} robots x {TRIALS} trials ({SIM_STEPS}-step episodes), "
+            f"{N_WORKERS} workers on 2 replicas, L={LEASE_S:g} s, S={REAPER_S:g} s, seed {SEED}"
+        )
+        print(
+            f"chaos: faults {chaos.worker_kills} worker kill -9, {chaos.server_kills} replica kill -9 "
+            f"(down {', '.join(f'{d:.1f}' for d in chaos.server_downtime_s)} s), 1 PostgreSQL restart -m fast "
+            f"({chaos.pg_restart[1] - chaos.pg_restart[0]:.1f} s; both replicas healthy {chaos.pg_first_ok_s:.1f} s "
+            f"after)"
+            if chaos.pg_restart
+            else "chaos: no PostgreSQL restart"
+        )
         print(f"chaos: ledger {report.summary()}; lease overlaps {len(overlaps)}")
-        print(f"chaos: orphaned leases {len(chaos.orphans)}, reclaimed {len(latencies)}, reclaim after kill "
-              f"p50 {percentile(latencies, 0.5):.2f} s, max {max(latencies, default=float('nan')):.2f} s "
-              f"(bound L+S+1 = {BOUND_S:g} s); claims {len(claims)}, expired {expired_total}")
-        print(f"chaos: campaign {final['status']} with {final['counts']['trials']} trials; faults over "
-              f"{faults_s:.0f} s (done at trial {trials_after_faults} of {total}); whole test {run_s:.0f} s")
+        print(
+            f"chaos: orphaned leases {len(chaos.orphans)}, reclaimed {len(latencies)}, reclaim after kill "
+            f"p50 {percentile(latencies, 0.5):.2f} s, max {max(latencies, default=float('nan')):.2f} s "
+            f"(bound L+S+1 = {BOUND_S:g} s); claims {len(claims)}, expired {expired_total}"
+        )
+        print(
+            f"chaos: campaign {final['status']} with {final['counts']['trials']} trials; faults over "
+            f"{faults_s:.0f} s (done at trial {trials_after_faults} of {total}); whole test {run_s:.0f} s"
+        )
 
         assert chaos.worker_kills >= 10 and chaos.server_kills >= 2 and chaos.pg_restart is not None
         assert report.ok, report

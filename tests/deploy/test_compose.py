@@ -84,7 +84,9 @@ def test_two_api_replicas_on_one_database_and_scalable_workers() -> None:
     services = _compose()["services"]
     api, worker = services["api"], services["worker"]
     assert int(api["deploy"]["replicas"]) >= 2
-    assert environment(api)["FABLOOP_DATABASE_URL"] == environment(services["migrate"])["FABLOOP_DATABASE_URL"]
+    assert (
+        environment(api)["FABLOOP_DATABASE_URL"] == environment(services["migrate"])["FABLOOP_DATABASE_URL"]
+    )
     assert "postgresql" in environment(api)["FABLOOP_DATABASE_URL"]
     # `--scale worker=N` needs no fixed container name and no fixed host port.
     for svc in (api, worker):
@@ -122,8 +124,9 @@ def _documented_runs() -> list[tuple[str, list[str]]]:
 
 def test_documented_bootstrap_commands_exist() -> None:
     runs = _documented_runs()
-    assert any(svc == "api" and args[:2] == ["token", "create"] and "--role" in args for svc, args in runs), \
+    assert any(svc == "api" and args[:2] == ["token", "create"] and "--role" in args for svc, args in runs), (
         "document how to bootstrap tokens: docker compose run --rm api token create --role worker"
+    )
     for service, args in runs:
         assert service in FABLOOP_SERVICES, f"`docker compose run {service}` is not one of our services"
         path, options = command_path(args)
@@ -146,7 +149,9 @@ def test_every_fabloop_variable_is_a_real_setting() -> None:
             seen += 1
             if name == "worker":
                 assert key.startswith("FABLOOP_WORKER_"), f"worker: {key} is not a worker setting"
-                assert key.removeprefix("FABLOOP_WORKER_").lower() in worker_fields, f"worker: no setting {key}"
+                assert key.removeprefix("FABLOOP_WORKER_").lower() in worker_fields, (
+                    f"worker: no setting {key}"
+                )
             else:
                 assert key.removeprefix("FABLOOP_").lower() in server_fields, f"{name}: no setting {key}"
     assert seen >= 5
@@ -158,7 +163,9 @@ def test_required_secrets_fail_fast() -> None:
     for secret in SECRETS:
         ops = [op for name, op, _ in refs if name == secret]
         assert ops, f"{secret} is not used"
-        assert all(op == ":?" for op in ops), f"every use of {secret} must be ${{{secret}:?message}}, got {ops}"
+        assert all(op == ":?" for op in ops), (
+            f"every use of {secret} must be ${{{secret}:?message}}, got {ops}"
+        )
     for secret in SECRETS:
         env = {k: v for k, v in SECRETS.items() if k != secret}
         with pytest.raises(MissingVariable, match=secret):
@@ -170,13 +177,19 @@ def test_required_secrets_fail_fast() -> None:
 def test_interpolated_values_are_valid_settings() -> None:
     services = _compose()["services"]
     for name in ("migrate", "api"):
-        fabloop_env = {k.removeprefix("FABLOOP_").lower(): v for k, v in environment(services[name]).items()
-                       if k.startswith("FABLOOP_")}
+        fabloop_env = {
+            k.removeprefix("FABLOOP_").lower(): v
+            for k, v in environment(services[name]).items()
+            if k.startswith("FABLOOP_")
+        }
         settings = Settings(**fabloop_env)
         assert settings.url == "postgresql+psycopg://fabloop:s3cret-pw@db:5432/fabloop"
         assert settings.reaper_enabled
-    worker_env = {k.removeprefix("FABLOOP_WORKER_").lower(): v for k, v in environment(services["worker"]).items()
-                  if k.startswith("FABLOOP_WORKER_")}
+    worker_env = {
+        k.removeprefix("FABLOOP_WORKER_").lower(): v
+        for k, v in environment(services["worker"]).items()
+        if k.startswith("FABLOOP_WORKER_")
+    }
     settings = WorkerSettings(**worker_env)
     assert settings.token.get_secret_value() == SECRETS["FABLOOP_WORKER_TOKEN"]
     assert settings.server_url == "http://api:8000"

@@ -17,8 +17,13 @@ from harness import wait_for
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 FABLOOP = str(Path(sys.executable).parent / "fabloop")
-ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-       "PYTHONUNBUFFERED": "1"}
+ENV = {
+    **os.environ,
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "PYTHONUNBUFFERED": "1",
+}
 
 
 def _children_of(pid: int) -> set[int]:
@@ -52,8 +57,9 @@ def _alive(pid: int) -> bool:
 
 def _start_demo(run_dir: Path, *args: str) -> subprocess.Popen[str]:
     argv = [FABLOOP, "demo", "--run-dir", str(run_dir), "--no-live", *args]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
-                            start_new_session=True)
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV, start_new_session=True
+    )
 
 
 def _wait_for_workers(proc: subprocess.Popen[str], run_dir: Path) -> set[int]:
@@ -86,8 +92,9 @@ def _kill_group(proc: subprocess.Popen[str]) -> None:
 
 def test_tiny_demo_completes_prints_the_best_robot_and_leaves_no_process(tmp_path: Path) -> None:
     run_dir = tmp_path / "demo"
-    proc = _start_demo(run_dir, "--wafers", "2", "--robots", "2", "--trials", "3", "--n-init", "2",
-                       "--sim-steps", "20")
+    proc = _start_demo(
+        run_dir, "--wafers", "2", "--robots", "2", "--trials", "3", "--n-init", "2", "--sim-steps", "20"
+    )
     seen: set[int] = set()
     try:
         while proc.poll() is None:
@@ -138,8 +145,12 @@ def test_kill_9_of_the_demo_takes_its_children_down(tmp_path: Path) -> None:
         kids = _wait_for_workers(proc, run_dir)
         os.kill(proc.pid, signal.SIGKILL)  # no handler, no atexit: only PR_SET_PDEATHSIG is left
         proc.wait(10)
-        wait_for(lambda: not [p for p in kids if _alive(p)], timeout_s=10, interval_s=0.1,
-                 what="the demo's children to die with it")
+        wait_for(
+            lambda: not [p for p in kids if _alive(p)],
+            timeout_s=10,
+            interval_s=0.1,
+            what="the demo's children to die with it",
+        )
     finally:
         _kill_group(proc)
         for p in kids:
@@ -151,8 +162,20 @@ def test_keep_serving_leaves_the_server_up_until_ctrl_c(tmp_path: Path) -> None:
     import httpx
 
     run_dir = tmp_path / "demo"
-    proc = _start_demo(run_dir, "--wafers", "1", "--robots", "2", "--trials", "2", "--n-init", "1",
-                       "--sim-steps", "20", "--keep-serving")
+    proc = _start_demo(
+        run_dir,
+        "--wafers",
+        "1",
+        "--robots",
+        "2",
+        "--trials",
+        "2",
+        "--n-init",
+        "1",
+        "--sim-steps",
+        "20",
+        "--keep-serving",
+    )
     lines: list[str] = []
     try:
         assert proc.stdout is not None

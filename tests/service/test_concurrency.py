@@ -224,7 +224,9 @@ def test_racing_retries_of_one_trial_store_it_once(db_url: str) -> None:
         robot_id = g["robot"]["id"]
 
         def stored(s: Any) -> tuple[int, int, float]:
-            n = s.scalar(select(func.count()).select_from(ControllerTrial).where(ControllerTrial.robot_id == robot_id))
+            n = s.scalar(
+                select(func.count()).select_from(ControllerTrial).where(ControllerTrial.robot_id == robot_id)
+            )
             robot = s.get(Robot, robot_id)
             return n, robot.n_trials, robot.best_reward_any
 

@@ -29,7 +29,10 @@ def test_params_json_lists_names_bounds_units():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--morphology", "1.0,1.0,1.5", "--controller", GAIT], "leg_scale_rear=1.5 is out of bounds (leg_scale_rear in [0.7, 1.4]"),
+        (
+            ["--morphology", "1.0,1.0,1.5", "--controller", GAIT],
+            "leg_scale_rear=1.5 is out of bounds (leg_scale_rear in [0.7, 1.4]",
+        ),
         (["--morphology", "1,1", "--controller", GAIT], "morphology needs 3 values"),
         (["--controller", "30,nan,0.05,0.05,0.05,0.05,1,1"], "phase_offset must be finite"),
         (["--controller", "30,0,0.05,0.05,0.05,0.05,1"], "controller needs 8 values"),
@@ -63,8 +66,15 @@ def test_evaluate_json_in_a_subprocess_prints_one_object():
 
 @pytest.mark.slow
 def test_evaluate_paper_code_mode_and_text_output():
-    res = run("sim", "evaluate", "--controller", "12,-1.1,0.38,0.22,0,0,1,1", "--reward-mode", "paper_code",
-              "--json")
+    res = run(
+        "sim",
+        "evaluate",
+        "--controller",
+        "12,-1.1,0.38,0.22,0,0,1,1",
+        "--reward-mode",
+        "paper_code",
+        "--json",
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
     assert data["reward_mode"] == "paper_code" and data["dx"] < 0 < data["reward"]
@@ -74,8 +84,17 @@ def test_evaluate_paper_code_mode_and_text_output():
 
 @pytest.mark.slow
 def test_render_png_and_gif(tmp_path):
-    res = run("sim", "render", "--controller", GAIT, "--out", str(tmp_path / "s.png"), "--duration-s", "0.5",
-              "--json")
+    res = run(
+        "sim",
+        "render",
+        "--controller",
+        GAIT,
+        "--out",
+        str(tmp_path / "s.png"),
+        "--duration-s",
+        "0.5",
+        "--json",
+    )
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["format"] == "png" and (tmp_path / "s.png").stat().st_size > 1000
     res = run("sim", "render", "--controller", GAIT, "--out", str(tmp_path / "g.gif"), "--duration-s", "0.5")
@@ -88,5 +107,7 @@ def test_bench_sim_json():
     res = run("bench", "sim", "--episodes", "2", "--json")
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
-    assert {"episode_wall_s_p50", "episode_wall_s_p90", "real_time_factor", "n", "episode_cpu_s_p50"} <= set(data)
+    assert {"episode_wall_s_p50", "episode_wall_s_p90", "real_time_factor", "n", "episode_cpu_s_p50"} <= set(
+        data
+    )
     assert data["n"] == 2 and data["real_time_factor"] > 1.0

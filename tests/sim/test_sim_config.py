@@ -27,12 +27,27 @@ def test_hash_is_stable_short_hex_and_sensitive_to_every_field():
     h = base.config_hash()
     assert h == SimConfig().config_hash() and len(h) == 12 and int(h, 16) >= 0
     changed = {
-        "time_step_s": 1 / 480, "control_period_s": 0.1, "n_control_steps": 400, "settle_s": 0.4,
-        "reward_mode": "paper_code", "lateral_penalty": 0.2, "gravity_m_s2": 9.8, "ground_friction": 0.7,
-        "foot_friction": 0.7, "body_friction": 0.7, "stroke_m": 0.12, "stroke_polarity": "literal",
-        "lift_max_rad": 0.6, "swing_max_rad": 0.3, "motor_torque_factor": 3.0, "position_gain": 0.2,
-        "velocity_gain": 0.9, "solver_iterations": 21, "deterministic_overlapping_pairs": False,
-        "fall_tilt_rad": 0.9, "geometry": HexapodGeometry(leg_length_m=0.36),
+        "time_step_s": 1 / 480,
+        "control_period_s": 0.1,
+        "n_control_steps": 400,
+        "settle_s": 0.4,
+        "reward_mode": "paper_code",
+        "lateral_penalty": 0.2,
+        "gravity_m_s2": 9.8,
+        "ground_friction": 0.7,
+        "foot_friction": 0.7,
+        "body_friction": 0.7,
+        "stroke_m": 0.12,
+        "stroke_polarity": "literal",
+        "lift_max_rad": 0.6,
+        "swing_max_rad": 0.3,
+        "motor_torque_factor": 3.0,
+        "position_gain": 0.2,
+        "velocity_gain": 0.9,
+        "solver_iterations": 21,
+        "deterministic_overlapping_pairs": False,
+        "fall_tilt_rad": 0.9,
+        "geometry": HexapodGeometry(leg_length_m=0.36),
     }
     assert set(changed) == {f.name for f in dataclasses.fields(SimConfig)}, "a new field needs a case here"
     hashes = {base.replace(**{k: v}).config_hash() for k, v in changed.items()}
@@ -59,13 +74,16 @@ def test_bad_config_raises(changes, match):
 
 def test_morphology_params_and_validation():
     assert [(p.name, p.low, p.high, p.unit) for p in MORPHOLOGY_PARAMS] == [
-        ("leg_scale_front", 0.7, 1.4, "ratio"), ("leg_scale_mid", 0.7, 1.4, "ratio"),
+        ("leg_scale_front", 0.7, 1.4, "ratio"),
+        ("leg_scale_mid", 0.7, 1.4, "ratio"),
         ("leg_scale_rear", 0.7, 1.4, "ratio"),
     ]
     m = Morphology.from_sequence([0.7, 1.0, 1.4])
     assert m.as_tuple() == (0.7, 1.0, 1.4)
     assert m.leg_scales() == (0.7, 1.0, 1.4, 1.4, 1.0, 0.7)  # FL ML RL RR MR FR
-    with pytest.raises(ValueError, match=r"leg_scale_mid=1.5 is out of bounds \(leg_scale_mid in \[0.7, 1.4\] ratio\)"):
+    with pytest.raises(
+        ValueError, match=r"leg_scale_mid=1.5 is out of bounds \(leg_scale_mid in \[0.7, 1.4\] ratio\)"
+    ):
         Morphology.from_sequence([1.0, 1.5, 1.0])
     with pytest.raises(ValueError, match="morphology needs 3 values"):
         Morphology.from_sequence([1.0, 1.0])
@@ -78,8 +96,14 @@ def test_morphology_params_and_validation():
 def test_leg_layout_scales_pairs_and_mirrors_sides():
     geo = HexapodGeometry()
     legs = leg_layout(Morphology(1.2, 0.8, 1.4), geo)
-    assert [leg.name for leg in legs] == ["front_left", "mid_left", "rear_left", "rear_right", "mid_right",
-                                          "front_right"]
+    assert [leg.name for leg in legs] == [
+        "front_left",
+        "mid_left",
+        "rear_left",
+        "rear_right",
+        "mid_right",
+        "front_right",
+    ]
     assert [leg.side for leg in legs] == [1, 1, 1, -1, -1, -1]
     lengths = [round(leg.length_m / geo.leg_length_m, 9) for leg in legs]
     assert lengths == [1.2, 0.8, 1.4, 1.4, 0.8, 1.2]

@@ -23,8 +23,16 @@ def wrap(a):
 
 
 def params(**kw) -> CpgParams:
-    base = dict(cpg_freq=30.0, phase_offset=1.0, amp_vert=0.05, amp_horiz=0.05, offset_vert=0.05,
-                offset_horiz=0.05, gain_left=1.0, gain_right=1.0)
+    base = dict(
+        cpg_freq=30.0,
+        phase_offset=1.0,
+        amp_vert=0.05,
+        amp_horiz=0.05,
+        offset_vert=0.05,
+        offset_horiz=0.05,
+        gain_left=1.0,
+        gain_right=1.0,
+    )
     base.update(kw)
     return CpgParams(**base)
 
@@ -39,8 +47,16 @@ def test_pure_numpy_no_simulator_import():
 
 def test_controller_params_order_and_bounds():
     names = [p.name for p in CONTROLLER_PARAMS]
-    assert names == ["cpg_freq", "phase_offset", "amp_vert", "amp_horiz", "offset_vert", "offset_horiz",
-                     "gain_left", "gain_right"]
+    assert names == [
+        "cpg_freq",
+        "phase_offset",
+        "amp_vert",
+        "amp_horiz",
+        "offset_vert",
+        "offset_horiz",
+        "gain_left",
+        "gain_right",
+    ]
     bounds = {p.name: (p.low, p.high) for p in CONTROLLER_PARAMS}
     assert bounds["cpg_freq"] == (1.0, 45.0)
     assert bounds["phase_offset"] == (-math.pi, math.pi)
@@ -175,8 +191,14 @@ def test_stroke_mapping_both_polarities_and_saturation():
         ([30.0, 0.0, 0.1, 0.1, 0.1, 0.1, 1.0, 1.0, 1.0], "needs 8 values"),
         ([46.0, 0.0, 0.1, 0.1, 0.1, 0.1, 1.0, 1.0], r"cpg_freq=46 is out of bounds \(cpg_freq in \[1, 45\]"),
         ([30.0, 3.2, 0.1, 0.1, 0.1, 0.1, 1.0, 1.0], "phase_offset=3.2 is out of bounds"),
-        ([30.0, 0.0, 0.1, -0.01, 0.1, 0.1, 1.0, 1.0], r"amp_horiz=-0.01 is out of bounds \(amp_horiz in \[0, 0.4\]"),
-        ([30.0, 0.0, 0.1, 0.1, 0.1, 0.1, 0.4, 1.0], r"gain_left=0.4 is out of bounds \(gain_left in \[0.5, 1\]"),
+        (
+            [30.0, 0.0, 0.1, -0.01, 0.1, 0.1, 1.0, 1.0],
+            r"amp_horiz=-0.01 is out of bounds \(amp_horiz in \[0, 0.4\]",
+        ),
+        (
+            [30.0, 0.0, 0.1, 0.1, 0.1, 0.1, 0.4, 1.0],
+            r"gain_left=0.4 is out of bounds \(gain_left in \[0.5, 1\]",
+        ),
         ([30.0, float("nan"), 0.1, 0.1, 0.1, 0.1, 1.0, 1.0], "phase_offset must be finite"),
         ([30.0, 0.0, 0.1, 0.1, float("inf"), 0.1, 1.0, 1.0], "offset_vert must be finite"),
         ([30.0, 0.0, "a", 0.1, 0.1, 0.1, 1.0, 1.0], "amp_vert must be a number"),
@@ -193,5 +215,13 @@ def test_boundary_values_within_tolerance_are_clipped():
     assert c.cpg_freq == 45.0 and c.phase_offset == math.pi
     assert c.as_tuple() == (45.0, math.pi, 0.0, 0.4, 0.0, 0.4, 0.5, 1.0)
     with pytest.raises(ValueError):
-        CpgParams(cpg_freq=0.5, phase_offset=0.0, amp_vert=0.1, amp_horiz=0.1, offset_vert=0.1,
-                  offset_horiz=0.1, gain_left=1.0, gain_right=1.0)
+        CpgParams(
+            cpg_freq=0.5,
+            phase_offset=0.0,
+            amp_vert=0.1,
+            amp_horiz=0.1,
+            offset_vert=0.1,
+            offset_horiz=0.1,
+            gain_left=1.0,
+            gain_right=1.0,
+        )

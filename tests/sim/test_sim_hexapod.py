@@ -20,8 +20,9 @@ def world():
 
 def foot_xyz(robot: Hexapod, leg: int, *, inset_m: float = 0.0) -> np.ndarray:
     """World position of the lower end of the leg capsule's axis, ``inset_m`` short of the tip."""
-    state = p.getLinkState(robot.body_id, robot.lift_joints[leg], computeForwardKinematics=1,
-                           physicsClientId=robot.client)
+    state = p.getLinkState(
+        robot.body_id, robot.lift_joints[leg], computeForwardKinematics=1, physicsClientId=robot.client
+    )
     com, orn = np.array(state[0]), state[1]
     axis = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]  # inertial z runs along the leg
     half = robot.legs[leg].length_m / 2 - inset_m
@@ -97,6 +98,10 @@ def test_position_motors_track_a_full_step_within_two_control_steps(world):
         for _ in range(CFG.substeps):
             p.stepSimulation(physicsClientId=world.client)
         lift, swing = robot.joint_angles()
-        errors.append(max(np.abs(lift - lift_t)[swing_tripod].max() / CFG.lift_max_rad,
-                          np.abs(swing - swing_t)[swing_tripod].max() / (2 * CFG.swing_max_rad)))
+        errors.append(
+            max(
+                np.abs(lift - lift_t)[swing_tripod].max() / CFG.lift_max_rad,
+                np.abs(swing - swing_t)[swing_tripod].max() / (2 * CFG.swing_max_rad),
+            )
+        )
     assert errors[0] < 0.05 and errors[1] < 0.005  # fraction of the full range

@@ -26,9 +26,15 @@ def test_spearman():
 
 def test_transplant_table_from_a_known_reward_matrix():
     rewards = np.array([[1.0, 4.0, 2.0], [3.0, 1.0, 2.0]])  # best: controller 1 on m0, controller 0 on m1
-    land = Landscape(morphologies=np.ones((2, 3)), controllers=np.zeros((3, 8)), rewards=rewards,
-                     saturation=np.zeros((2, 3)), fell_over=np.zeros((2, 3), bool), wall_s=np.ones((2, 3)),
-                     config_hash="x")
+    land = Landscape(
+        morphologies=np.ones((2, 3)),
+        controllers=np.zeros((3, 8)),
+        rewards=rewards,
+        saturation=np.zeros((2, 3)),
+        fell_over=np.zeros((2, 3), bool),
+        wall_s=np.ones((2, 3)),
+        config_hash="x",
+    )
     assert land.best_indices() == [1, 0]
     np.testing.assert_allclose(land.transplant(), [[4.0, 1.0], [1.0, 3.0]])
     np.testing.assert_allclose(land.transplant_loss_pct(), [[0.0, -100 * 2 / 3], [-75.0, 0.0]])

@@ -14,7 +14,9 @@ GAIT = (30.0, math.pi, 0.05, 0.05, 0.05, 0.05, 1.0, 1.0)
 
 
 def test_snapshot_png(tmp_path):
-    path = render_snapshot((1.0, 1.0, 1.0), GAIT, tmp_path / "deep" / "snap.png", at_s=0.5, width=160, height=120)
+    path = render_snapshot(
+        (1.0, 1.0, 1.0), GAIT, tmp_path / "deep" / "snap.png", at_s=0.5, width=160, height=120
+    )
     with Image.open(path) as im:
         assert im.format == "PNG" and im.size == (160, 120)
         pixels = np.asarray(im.convert("RGB"), dtype=np.float64)
@@ -41,8 +43,13 @@ def test_gif_is_animated_small_and_follows_the_robot(tmp_path):
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"fps": 0.0}, "fps"), ({"fps": 30.0}, "fps"), ({"duration_s": 0.0}, "duration_s"),
-     ({"duration_s": 25.0}, "duration_s"), ({"width": 4}, "image size")],
+    [
+        ({"fps": 0.0}, "fps"),
+        ({"fps": 30.0}, "fps"),
+        ({"duration_s": 0.0}, "duration_s"),
+        ({"duration_s": 25.0}, "duration_s"),
+        ({"width": 4}, "image size"),
+    ],
 )
 def test_bad_render_arguments(tmp_path, kwargs, match):
     with pytest.raises(ValueError, match=match):

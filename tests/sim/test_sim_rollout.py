@@ -43,8 +43,17 @@ def test_result_shape_and_provenance(ev):
     r = ev.evaluate(NOMINAL, FAST_TRIPOD)
     assert isinstance(ev, Evaluator) and isinstance(r, EvaluationResult)
     d = r.to_dict()
-    assert {"reward", "dx", "dy", "final_height_m", "fell_over", "saturation_fraction", "wall_s",
-            "config_hash", "n_steps"} <= set(d)
+    assert {
+        "reward",
+        "dx",
+        "dy",
+        "final_height_m",
+        "fell_over",
+        "saturation_fraction",
+        "wall_s",
+        "config_hash",
+        "n_steps",
+    } <= set(d)
     json.dumps(d)
     assert r.provenance == {"kind": "sim", "config_hash": SimConfig().config_hash()}
     assert r.n_steps == 401 and r.wall_s > 0.0
@@ -106,7 +115,9 @@ def test_identical_across_processes_and_stdout_stays_clean(ev):
         "ev.close()\n"
         "print(json.dumps(r.to_dict()))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
     lines = out.stdout.splitlines()
     assert len(lines) == 1, f"unexpected stdout: {out.stdout!r}"
     assert out.stderr == ""  # the pybullet banner is silenced too
@@ -180,7 +191,11 @@ def test_fast_enough(ev):
 @pytest.mark.parametrize(
     ("morph", "ctrl", "match"),
     [
-        ((1.0, 1.0, 1.5), FAST_TRIPOD, r"leg_scale_rear=1.5 is out of bounds \(leg_scale_rear in \[0.7, 1.4\]"),
+        (
+            (1.0, 1.0, 1.5),
+            FAST_TRIPOD,
+            r"leg_scale_rear=1.5 is out of bounds \(leg_scale_rear in \[0.7, 1.4\]",
+        ),
         ((1.0, 1.0), FAST_TRIPOD, "morphology needs 3 values"),
         (NOMINAL, FAST_TRIPOD[:7], "controller needs 8 values"),
         (NOMINAL, (30.0, math.nan, 0.05, 0.05, 0.05, 0.05, 1.0, 1.0), "phase_offset must be finite"),

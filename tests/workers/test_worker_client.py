@@ -23,9 +23,17 @@ from workers.retry import call_with_retry
 CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
 
 
-def _report(epoch: int, index: int = 0, reward: float = 0.5, trial_id: uuid.UUID | None = None) -> TrialReport:
-    return TrialReport(epoch=epoch, trial_id=trial_id or uuid.uuid4(), index=index, controller=CTRL, reward=reward,
-                       phase=TrialPhase.INIT)
+def _report(
+    epoch: int, index: int = 0, reward: float = 0.5, trial_id: uuid.UUID | None = None
+) -> TrialReport:
+    return TrialReport(
+        epoch=epoch,
+        trial_id=trial_id or uuid.uuid4(),
+        index=index,
+        controller=CTRL,
+        reward=reward,
+        phase=TrialPhase.INIT,
+    )
 
 
 def test_claim_grant_and_nothing_ready(service: FakeService, client: ServiceClient) -> None:
@@ -83,7 +91,9 @@ def test_post_is_idempotent_across_a_lost_answer(service: FakeService, client: S
     assert grant is not None
     report = _report(grant.epoch)
     service.lose_answers = 2  # stored, but the answer never arrives (twice)
-    stored = call_with_retry(lambda: client.post_trial(grant.claim_id, report), what="post", backoff_max_s=0.05)
+    stored = call_with_retry(
+        lambda: client.post_trial(grant.claim_id, report), what="post", backoff_max_s=0.05
+    )
     assert stored.trial_id == report.trial_id
     assert len(service.trials) == 1  # three attempts, one row
     assert service.count("POST", "/trials") == 3
@@ -99,7 +109,9 @@ def test_409_is_never_retried(service: FakeService, client: ServiceClient) -> No
     assert grant is not None
     service.steal(1)
     with pytest.raises(LeaseLost):
-        call_with_retry(lambda: client.post_trial(grant.claim_id, _report(grant.epoch)), what="post", backoff_max_s=0.05)
+        call_with_retry(
+            lambda: client.post_trial(grant.claim_id, _report(grant.epoch)), what="post", backoff_max_s=0.05
+        )
     assert service.count("POST", "/trials") == 1 and not service.trials
 
 

@@ -21,8 +21,10 @@ def test_python_m_workers_rejects_missing_settings() -> None:
 
 
 def test_fabloop_worker_rejects_a_command_evaluator_without_a_command() -> None:
-    out = _run([FABLOOP, "worker", "--server", "http://127.0.0.1:9", "--evaluator", "command"],
-               FABLOOP_WORKER_TOKEN="x")
+    out = _run(
+        [FABLOOP, "worker", "--server", "http://127.0.0.1:9", "--evaluator", "command"],
+        FABLOOP_WORKER_TOKEN="x",
+    )
     assert out.returncode == 2 and "--command" in out.stderr
 
 
@@ -47,8 +49,18 @@ def test_a_revoked_or_wrong_token_is_fatal_not_a_retry_loop() -> None:
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
-        out = _run([sys.executable, "-m", "workers", "--server", f"http://127.0.0.1:{server.server_port}",
-                    "--log-json", "--json"], FABLOOP_WORKER_TOKEN="fbl_wrong")
+        out = _run(
+            [
+                sys.executable,
+                "-m",
+                "workers",
+                "--server",
+                f"http://127.0.0.1:{server.server_port}",
+                "--log-json",
+                "--json",
+            ],
+            FABLOOP_WORKER_TOKEN="fbl_wrong",
+        )
     finally:
         server.shutdown()
     assert out.returncode == 2, out.stderr[-2000:]

@@ -18,8 +18,16 @@ from workers.evaluators.command import parse_reward_output
 from workers.evaluators.manual import LineReader
 
 CTRL = (20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8)
-TRIAL = TrialSpec(campaign_id=1, robot_id=7, index=3, n_trials=10, morphology=(1.0, 1.1, 0.9), controller=CTRL,
-                  morphology_space=PAPER_MORPHOLOGY_SPEC, controller_space=PAPER_CONTROLLER_SPEC)
+TRIAL = TrialSpec(
+    campaign_id=1,
+    robot_id=7,
+    index=3,
+    n_trials=10,
+    morphology=(1.0, 1.1, 0.9),
+    controller=CTRL,
+    morphology_space=PAPER_MORPHOLOGY_SPEC,
+    controller_space=PAPER_CONTROLLER_SPEC,
+)
 
 DRIVER = """
 import json, sys
@@ -54,20 +62,29 @@ def driver(tmp_path: Path) -> str:
 
 
 def test_command_reads_a_json_reward_with_metrics(driver: str) -> None:
-    out = CommandEvaluator(f"{driver} json", station="stand-2", operator="ana").evaluate(TRIAL, cancel=threading.Event())
+    out = CommandEvaluator(f"{driver} json", station="stand-2", operator="ana").evaluate(
+        TRIAL, cancel=threading.Event()
+    )
     assert out.reward == pytest.approx(0.2 + 1.1)
     assert out.metrics == {"dx": 0.5, "ok": 1.0}  # strings dropped, bools as numbers
-    assert out.provenance.kind == "real" and out.provenance.station == "stand-2" and out.provenance.operator == "ana"
+    assert (
+        out.provenance.kind == "real"
+        and out.provenance.station == "stand-2"
+        and out.provenance.operator == "ana"
+    )
 
 
 def test_command_reads_a_bare_number_and_gets_named_parameters(driver: str) -> None:
-    assert CommandEvaluator(f"{driver} bare").evaluate(TRIAL, cancel=threading.Event()).reward == pytest.approx(1.0)
+    assert CommandEvaluator(f"{driver} bare").evaluate(
+        TRIAL, cancel=threading.Event()
+    ).reward == pytest.approx(1.0)
     echo = CommandEvaluator(f"{driver} echo").evaluate(TRIAL, cancel=threading.Event())
     assert echo.metrics == {"n": 11.0, "index": 3.0}
 
 
-@pytest.mark.parametrize(("mode", "message"), [("garbage", "not a number"), ("nan", "finite"),
-                                               ("exit", "status 3.*ttyUSB0")])
+@pytest.mark.parametrize(
+    ("mode", "message"), [("garbage", "not a number"), ("nan", "finite"), ("exit", "status 3.*ttyUSB0")]
+)
 def test_command_failures_are_clean(driver: str, mode: str, message: str) -> None:
     with pytest.raises(EvaluationFailed, match=message):
         CommandEvaluator(f"{driver} {mode}").evaluate(TRIAL, cancel=threading.Event())
@@ -106,7 +123,11 @@ def _manual(lines: str) -> tuple[ManualEvaluator, io.StringIO, int]:
     read_fd, write_fd = os.pipe()
     os.write(write_fd, lines.encode())
     out = io.StringIO()
-    return ManualEvaluator(station="stand-1", operator="bo", stdin=os.fdopen(read_fd), stdout=out), out, write_fd
+    return (
+        ManualEvaluator(station="stand-1", operator="bo", stdin=os.fdopen(read_fd), stdout=out),
+        out,
+        write_fd,
+    )
 
 
 def test_manual_shows_the_parameters_and_validates_input() -> None:
@@ -115,7 +136,9 @@ def test_manual_shows_the_parameters_and_validates_input() -> None:
     result = evaluator.evaluate(TRIAL, cancel=threading.Event())
     text = out.getvalue()
     assert "trial 4 of 10" in text and "stand stand-1" in text
-    assert "cpg_freq" in text and "rad/s" in text and "leg_scale_mid" in text and "range -3.142 .. 3.142" in text
+    assert (
+        "cpg_freq" in text and "rad/s" in text and "leg_scale_mid" in text and "range -3.142 .. 3.142" in text
+    )
     assert text.count("not a number") == 1 and text.count("out of range") == 2  # abc; 1e9 and nan
     assert result.reward == pytest.approx(0.42 - 0.1 * 0.1)
     assert result.metrics == {"dx": 0.42, "dy": -0.1}

@@ -16,15 +16,29 @@ from workers.progress import SlotProgress
 CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
 
 
-def _run_one(service: FakeService, client: ServiceClient, evaluator: FakeEvaluator, *,
-             stop: StopSignal | None = None, **settings: object) -> tuple[RobotOutcome, SlotStats]:
+def _run_one(
+    service: FakeService,
+    client: ServiceClient,
+    evaluator: FakeEvaluator,
+    *,
+    stop: StopSignal | None = None,
+    **settings: object,
+) -> tuple[RobotOutcome, SlotStats]:
     grant = client.claim(worker_name="w")
     assert grant is not None
     stats = SlotStats()
     stop = stop or StopSignal(2.0)
-    run = RobotRun(client=client, claim=grant, evaluator=evaluator, settings=make_settings(**settings),
-                   stop=stop, worker_name="w", progress=SlotProgress(1, enabled=False),
-                   slot=0, stats=stats)
+    run = RobotRun(
+        client=client,
+        claim=grant,
+        evaluator=evaluator,
+        settings=make_settings(**settings),
+        stop=stop,
+        worker_name="w",
+        progress=SlotProgress(1, enabled=False),
+        slot=0,
+        stats=stats,
+    )
     try:
         return run.run(), stats
     finally:
@@ -36,7 +50,9 @@ def test_a_robot_is_tuned_to_its_budget_and_completed(service: FakeService, clie
     assert outcome is RobotOutcome.COMPLETED
     trials = service.robot_trials(1)
     assert [t["index"] for t in trials] == list(range(service.trials_per_robot))
-    assert [t["phase"] for t in trials] == ["init"] * service.n_init + ["bo"] * (service.trials_per_robot - service.n_init)
+    assert [t["phase"] for t in trials] == ["init"] * service.n_init + ["bo"] * (
+        service.trials_per_robot - service.n_init
+    )
     assert all(t["provenance"]["config_hash"] == "fake" for t in trials)
     assert service.robots[1].status == "done" and stats.trials_posted == service.trials_per_robot
     assert service.count("POST", "/complete", 200) == 1
@@ -63,7 +79,9 @@ def test_a_robot_already_at_its_budget_is_just_completed(service: FakeService, c
     assert outcome is RobotOutcome.COMPLETED and not evaluator.calls
 
 
-def test_lease_stolen_mid_robot_stops_without_further_posts(service: FakeService, client: ServiceClient) -> None:
+def test_lease_stolen_mid_robot_stops_without_further_posts(
+    service: FakeService, client: ServiceClient
+) -> None:
     def before(trial: TrialSpec) -> None:
         if trial.index == 1:
             service.steal(1)  # another worker holds the robot now
@@ -110,7 +128,9 @@ def test_a_server_outage_is_ridden_out(service: FakeService, client: ServiceClie
     assert any(status == 0 for _, path, status in service.requests if path.endswith("/trials"))
 
 
-def test_an_outage_longer_than_the_lease_loses_the_robot_cleanly(service: FakeService, client: ServiceClient) -> None:
+def test_an_outage_longer_than_the_lease_loses_the_robot_cleanly(
+    service: FakeService, client: ServiceClient
+) -> None:
     service.lease_s = 0.6
 
     def before(trial: TrialSpec) -> None:
@@ -142,9 +162,17 @@ def test_contextual_robot_takes_in_sibling_trials(service: FakeService, client: 
             service.add_trial(2, 4, CTRL, 0.9)  # the sibling posts while robot 1 is tuned
 
     run_ref: dict[str, RobotRun] = {}
-    run = RobotRun(client=client, claim=grant, evaluator=FakeEvaluator(before=before), settings=make_settings(sync_every=2),
-                   stop=StopSignal(2.0), worker_name="w", progress=SlotProgress(1, enabled=False), slot=0,
-                   stats=SlotStats())
+    run = RobotRun(
+        client=client,
+        claim=grant,
+        evaluator=FakeEvaluator(before=before),
+        settings=make_settings(sync_every=2),
+        stop=StopSignal(2.0),
+        worker_name="w",
+        progress=SlotProgress(1, enabled=False),
+        slot=0,
+        stats=SlotStats(),
+    )
     run_ref["run"] = run
     assert run.run() is RobotOutcome.COMPLETED
     trials = service.robot_trials(1)
@@ -153,7 +181,9 @@ def test_contextual_robot_takes_in_sibling_trials(service: FakeService, client: 
     assert seen[0] == 4 and max(seen) > 4  # the cursor moved past the sibling's later trial
 
 
-def test_graceful_stop_posts_the_current_trial_then_releases(service: FakeService, client: ServiceClient) -> None:
+def test_graceful_stop_posts_the_current_trial_then_releases(
+    service: FakeService, client: ServiceClient
+) -> None:
     stop = StopSignal(5.0)
 
     def before(trial: TrialSpec) -> None:
@@ -213,7 +243,9 @@ def test_worker_slots_share_the_robots(service: FakeService) -> None:
 
 
 def test_once_exits_when_nothing_is_ready(service: FakeService) -> None:
-    worker = Worker(ServiceClient(service.client(), token=service.token), make_settings(once=True), FakeEvaluator)
+    worker = Worker(
+        ServiceClient(service.client(), token=service.token), make_settings(once=True), FakeEvaluator
+    )
     assert worker.run() == 0
     assert worker.run() == 0  # the only robot is done: nothing to claim, exits at once
     assert worker.summary()["claims"] == 1

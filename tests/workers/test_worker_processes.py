@@ -37,7 +37,9 @@ def _assert_robots_fully_tuned(d: Deployment, campaign_id: int, trials_per_robot
     for r in rows:
         by_robot.setdefault(int(r["robot_id"]), []).append(int(r["index"]))
     for robot_id, indices in by_robot.items():
-        assert sorted(indices) == list(range(trials_per_robot)), f"robot {robot_id}: indices {sorted(indices)}"
+        assert sorted(indices) == list(range(trials_per_robot)), (
+            f"robot {robot_id}: indices {sorted(indices)}"
+        )
     for wafer in d.wafers(campaign_id):
         for robot in wafer["robots"]:
             assert robot["status"] == "done", robot
@@ -64,8 +66,10 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
         done = d.wait_campaign_complete(campaign["id"], timeout_s=120)
         duration = time.monotonic() - started
         codes = _stop_all(workers)
-        print(f"\n[{backend}] small campaign 2 wafers x 3 robots x 5 trials, 2 workers: {duration:.1f} s "
-              f"(including worker start-up)")
+        print(
+            f"\n[{backend}] small campaign 2 wafers x 3 robots x 5 trials, 2 workers: {duration:.1f} s "
+            f"(including worker start-up)"
+        )
 
         assert codes == [0, 0]
         assert done["counts"]["trials"] == 30 and done["best"] is not None
@@ -77,28 +81,36 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
 
         trials = d.trials(campaign["id"])
         expected_hash = SimConfig(n_control_steps=SIM_STEPS).config_hash()
-        assert all(t["provenance"]["kind"] == "sim" and t["provenance"]["config_hash"] == expected_hash
-                   for t in trials)
+        assert all(
+            t["provenance"]["kind"] == "sim" and t["provenance"]["config_hash"] == expected_hash
+            for t in trials
+        )
 
         # Wafer 1 came from the batch BO: it is exactly what propose_wafer gives on wafer 0's results
         # (morphology, best reward), and not the data-free initial design.
         wafers = d.wafers(campaign["id"])
         assert [w["index"] for w in wafers] == [0, 1]
-        space = Space.from_dicts([{k: p[k] for k in ("name", "low", "high", "unit")}
-                                  for p in campaign["morphology_space"]])
+        space = Space.from_dicts(
+            [{k: p[k] for k in ("name", "low", "high", "unit")} for p in campaign["morphology_space"]]
+        )
         robots0 = sorted(wafers[0]["robots"], key=lambda r: r["id"])
         X_done = np.array([r["morphology"] for r in robots0])
         y_done = np.array([r["best_reward"] for r in robots0])
-        common = dict(space=space, K=3, init_design=campaign["init_design"],
-                      ucb=UcbSettings.from_dict(campaign["ucb"]))
+        common = dict(
+            space=space, K=3, init_design=campaign["init_design"], ucb=UcbSettings.from_dict(campaign["ucb"])
+        )
         bo = propose_wafer(X_done=X_done, y_done=y_done, rng=wafer_rng(campaign["seed"], 1), **common)
         blind = propose_wafer(X_done=None, y_done=None, rng=wafer_rng(campaign["seed"], 1), **common)
         got = np.array([r["morphology"] for r in sorted(wafers[1]["robots"], key=lambda r: r["slot"])])
         np.testing.assert_allclose(got, bo, atol=1e-6)
         assert not np.allclose(got, blind, atol=1e-3)
-        events = d.sql("SELECT kind, wafer_id FROM event WHERE campaign_id = :c ORDER BY id", c=campaign["id"])
+        events = d.sql(
+            "SELECT kind, wafer_id FROM event WHERE campaign_id = :c ORDER BY id", c=campaign["id"]
+        )
         kinds = [(e["kind"], e["wafer_id"]) for e in events]
-        assert kinds.index(("wafer_completed", wafers[0]["id"])) < kinds.index(("wafer_proposed", wafers[1]["id"]))
+        assert kinds.index(("wafer_completed", wafers[0]["id"])) < kinds.index(
+            ("wafer_proposed", wafers[1]["id"])
+        )
 
 
 # ------------------------------------------------------------------------------------------------ kill -9
@@ -108,16 +120,25 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
 def test_kill9_worker_mid_robot_is_reclaimed_with_nothing_lost(tmp_path: Path, backend: str) -> None:
     budget = 20
     with Deployment(tmp_path, backend=backend, reaper_interval_s=REAPER_S) as d:
-        campaign = d.create_campaign(wafer_capacity=2, wafer_budget=1, trials_per_robot=budget, lease_s=LEASE_S)
+        campaign = d.create_campaign(
+            wafer_capacity=2, wafer_budget=1, trials_per_robot=budget, lease_s=LEASE_S
+        )
         victim = d.start_worker("victim", "--concurrency", "2")
-        wait_for(lambda: len(victim.events("claimed")) == 2, timeout_s=40, what="the victim to claim both robots")
+        wait_for(
+            lambda: len(victim.events("claimed")) == 2, timeout_s=40, what="the victim to claim both robots"
+        )
         rescuer = d.start_worker("rescuer", "--concurrency", "2")
         wait_for(lambda: rescuer.events("worker_started"), timeout_s=40, what="the rescuer to start")
-        wait_for(lambda: len(_posted_by_robot(victim)) == 2 and min(_posted_by_robot(victim).values()) >= 2,
-                 timeout_s=40, what="the victim to post 2 trials on each robot")
+        wait_for(
+            lambda: len(_posted_by_robot(victim)) == 2 and min(_posted_by_robot(victim).values()) >= 2,
+            timeout_s=40,
+            what="the victim to post 2 trials on each robot",
+        )
         killed_at = victim.kill()
         victim_posted = _posted_by_robot(victim)
-        assert max(victim_posted.values()) < budget, "the victim finished before it was killed; raise the budget"
+        assert max(victim_posted.values()) < budget, (
+            "the victim finished before it was killed; raise the budget"
+        )
 
         d.wait_campaign_complete(campaign["id"], timeout_s=90)
         assert _stop_all([rescuer]) == [0]
@@ -129,8 +150,10 @@ def test_kill9_worker_mid_robot_is_reclaimed_with_nothing_lost(tmp_path: Path, b
             assert claims[0]["worker"].startswith("victim") and claims[0]["status"] == "expired"
             assert claims[1]["worker"].startswith("rescuer") and claims[1]["epoch"] > claims[0]["epoch"]
             reclaims.append(as_epoch_s(claims[1]["claimed_at"]) - killed_at)
-        print(f"\n[{backend}] kill -9 mid-robot: victim had posted {sorted(victim_posted.values())} trials; "
-              f"reclaimed after {', '.join(f'{r:.2f}' for r in reclaims)} s (bound L+S+1 = {RECLAIM_BOUND_S} s)")
+        print(
+            f"\n[{backend}] kill -9 mid-robot: victim had posted {sorted(victim_posted.values())} trials; "
+            f"reclaimed after {', '.join(f'{r:.2f}' for r in reclaims)} s (bound L+S+1 = {RECLAIM_BOUND_S} s)"
+        )
         assert all(0 < r <= RECLAIM_BOUND_S for r in reclaims), reclaims
 
         report = d.ledger(campaign["id"])
@@ -142,7 +165,9 @@ def test_kill9_worker_mid_robot_is_reclaimed_with_nothing_lost(tmp_path: Path, b
         # read from the database: a post in flight at the kill can be stored without its acknowledgement
         # reaching the victim's log (the ledger allows it as in-flight).
         victim_acked = {(e["robot_id"], e["index"]) for e in victim.posted()}
-        victim_stored = {(r["robot_id"], r["index"]) for r in d.trial_rows() if r["worker"].startswith("victim")}
+        victim_stored = {
+            (r["robot_id"], r["index"]) for r in d.trial_rows() if r["worker"].startswith("victim")
+        }
         rescuer_slots = {(e["robot_id"], e["index"]) for e in rescuer.posted()}
         assert victim_acked <= victim_stored and len(victim_stored) - len(victim_acked) <= 2
         assert not victim_stored & rescuer_slots
@@ -167,7 +192,9 @@ def test_sigstopped_zombie_gets_409_changes_nothing_and_recovers(tmp_path: Path)
         resumed_at = zombie.signal(signal.SIGCONT)
         assert len(d.claim_rows()) >= 2, "the robot was not re-claimed during the pause"
 
-        wait_for(lambda: zombie.events("lease_lost"), timeout_s=10, what="the zombie to see its lease is lost")
+        wait_for(
+            lambda: zombie.events("lease_lost"), timeout_s=10, what="the zombie to see its lease is lost"
+        )
         d.wait_campaign_complete(campaign["id"], timeout_s=90)
         time.sleep(0.5)
         assert zombie.alive(), "the zombie crashed after SIGCONT:\n" + zombie.log_text()[-2000:]
@@ -179,8 +206,10 @@ def test_sigstopped_zombie_gets_409_changes_nothing_and_recovers(tmp_path: Path)
         rows_after = {r["trial_id"] for r in d.trial_rows() if r["claim_id"] == old_claim}
         assert rows_after == rows_before  # its late writes changed nothing
         rejected = zombie.events("trial_rejected")
-        print(f"\nSIGSTOP {resumed_at - stopped_at:.1f} s: zombie's late posts rejected: {len(rejected)}, "
-              f"lease loss seen {lost['ts'] - resumed_at:.2f} s after SIGCONT ({lost['reason'][:60]})")
+        print(
+            f"\nSIGSTOP {resumed_at - stopped_at:.1f} s: zombie's late posts rejected: {len(rejected)}, "
+            f"lease loss seen {lost['ts'] - resumed_at:.2f} s after SIGCONT ({lost['reason'][:60]})"
+        )
         assert all(e.data["status"] == 409 for e in rejected)
 
         report = d.ledger(campaign["id"])
@@ -205,16 +234,22 @@ def test_server_restart_mid_run_workers_reconnect(tmp_path: Path) -> None:
         d.wait_campaign_complete(campaign["id"], timeout_s=90)
         codes = _stop_all(workers)
 
-        outages = [e for w in workers for e in w.events() if e.event in ("server_unavailable", "heartbeat_failed")]
+        outages = [
+            e for w in workers for e in w.events() if e.event in ("server_unavailable", "heartbeat_failed")
+        ]
         first_after = min(e["ts"] for w in workers for e in w.posted() if e["ts"] > back_at)
-        print(f"\nserver kill -9 + restart: down {downtime:.1f} s; workers hit {len(outages)} failed requests; "
-              f"first trial acknowledged {first_after - back_at:.2f} s after the server was back")
+        print(
+            f"\nserver kill -9 + restart: down {downtime:.1f} s; workers hit {len(outages)} failed requests; "
+            f"first trial acknowledged {first_after - back_at:.2f} s after the server was back"
+        )
         assert codes == [0, 0]
         assert outages, "the workers never noticed the outage"
         assert first_after - back_at <= 30
         assert downtime < lease_s
         claims = d.claim_rows()
-        assert not [c for c in claims if c["status"] == "expired"], "a lease was reaped although the outage < L"
+        assert not [c for c in claims if c["status"] == "expired"], (
+            "a lease was reaped although the outage < L"
+        )
         assert not [e for w in workers for e in w.events("lease_lost")]
         report = d.ledger(campaign["id"])
         assert report.ok and report.acked == 30, report
@@ -260,16 +295,41 @@ def test_command_evaluator_process(tmp_path: Path) -> None:
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
     with Deployment(tmp_path, reaper_interval_s=REAPER_S) as d:
-        campaign = d.create_campaign(wafer_capacity=1, wafer_budget=1, trials_per_robot=3, n_init_controllers=1,
-                                     lease_s=LEASE_S)
+        campaign = d.create_campaign(
+            wafer_capacity=1, wafer_budget=1, trials_per_robot=3, n_init_controllers=1, lease_s=LEASE_S
+        )
         broken = d.create_campaign(wafer_capacity=1, wafer_budget=1, trials_per_robot=3, lease_s=LEASE_S)
-        bad = d.start_worker("bad", "--evaluator", "command", "--command", f"{sys.executable} {driver} fail",
-                             "--once", "--campaign", str(broken["id"]))
-        good = d.start_worker("good", "--evaluator", "command", "--command", f"{sys.executable} {driver} ok",
-                              "--station", "stand-9", "--operator", "ana", "--once", "--campaign", str(campaign["id"]))
+        bad = d.start_worker(
+            "bad",
+            "--evaluator",
+            "command",
+            "--command",
+            f"{sys.executable} {driver} fail",
+            "--once",
+            "--campaign",
+            str(broken["id"]),
+        )
+        good = d.start_worker(
+            "good",
+            "--evaluator",
+            "command",
+            "--command",
+            f"{sys.executable} {driver} ok",
+            "--station",
+            "stand-9",
+            "--operator",
+            "ana",
+            "--once",
+            "--campaign",
+            str(campaign["id"]),
+        )
         assert bad.wait(timeout_s=60) == 0
         failure = bad.events("evaluation_failed")
-        assert failure and "status 4" in failure[0].data["error"] and "motor driver not found" in failure[0].data["error"]
+        assert (
+            failure
+            and "status 4" in failure[0].data["error"]
+            and "motor driver not found" in failure[0].data["error"]
+        )
         assert not d.trial_rows(broken["id"])
         broken_claims = [c for c in d.claim_rows() if c["worker"] == "bad"]
         assert len(broken_claims) == 1 and broken_claims[0]["status"] == "released"
@@ -279,7 +339,9 @@ def test_command_evaluator_process(tmp_path: Path) -> None:
         trials = d.trials(campaign["id"])
         assert len(trials) == 3
         for t in trials:
-            controller = dict(zip([p["name"] for p in campaign["controller_space"]], t["controller"], strict=True))
+            controller = dict(
+                zip([p["name"] for p in campaign["controller_space"]], t["controller"], strict=True)
+            )
             assert t["reward"] == pytest.approx(controller["amp_vert"] + controller["gain_left"], abs=1e-5)
             assert t["metrics"]["dx"] == pytest.approx(controller["amp_vert"])
             assert t["provenance"]["kind"] == "real" and t["provenance"]["station"] == "stand-9"
@@ -289,10 +351,20 @@ def test_command_evaluator_process(tmp_path: Path) -> None:
 
 def test_manual_evaluator_driven_through_stdin(tmp_path: Path) -> None:
     with Deployment(tmp_path, reaper_interval_s=REAPER_S) as d:
-        campaign = d.create_campaign(wafer_capacity=1, wafer_budget=1, trials_per_robot=2, n_init_controllers=1,
-                                     lease_s=LEASE_S)
-        worker = d.start_worker("stand", "--evaluator", "manual", "--station", "stand-1", "--operator", "bo",
-                                "--once", stdin=subprocess.PIPE)
+        campaign = d.create_campaign(
+            wafer_capacity=1, wafer_budget=1, trials_per_robot=2, n_init_controllers=1, lease_s=LEASE_S
+        )
+        worker = d.start_worker(
+            "stand",
+            "--evaluator",
+            "manual",
+            "--station",
+            "stand-1",
+            "--operator",
+            "bo",
+            "--once",
+            stdin=subprocess.PIPE,
+        )
         assert worker.popen is not None and worker.popen.stdin is not None
         # trial 1: a typo, then 0.5 m forward and 0.1 m drift; trial 2: 0.7 m, no drift typed.
         worker.popen.stdin.write(b"half a metre\n0.5\n0.1\n0.7\n\n")

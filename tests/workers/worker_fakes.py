@@ -76,7 +76,9 @@ class FakeService:
 
     # ------------------------------------------------------------------------------------------ setup
 
-    def add_robot(self, robot_id: int, morphology: list[float] | None = None, *, campaign_id: int = 1) -> FakeRobot:
+    def add_robot(
+        self, robot_id: int, morphology: list[float] | None = None, *, campaign_id: int = 1
+    ) -> FakeRobot:
         robot = FakeRobot(robot_id, campaign_id, morphology or [1.0, 1.0, 1.0])
         self.robots[robot_id] = robot
         return robot
@@ -106,24 +108,52 @@ class FakeService:
             self.robots[robot_id].attempts += 1
             cid = self._next_claim
             self._next_claim += 1
-            self.claims[cid] = FakeClaim(cid, robot_id, epoch=99, worker="thief", expires=time.monotonic() + 3600)
+            self.claims[cid] = FakeClaim(
+                cid, robot_id, epoch=99, worker="thief", expires=time.monotonic() + 3600
+            )
 
     def robot_trials(self, robot_id: int) -> list[dict[str, Any]]:
-        return sorted((t for t in self.trials.values() if t["robot_id"] == robot_id), key=lambda t: t["index"])
+        return sorted(
+            (t for t in self.trials.values() if t["robot_id"] == robot_id), key=lambda t: t["index"]
+        )
 
     def count(self, method: str, suffix: str, status: int | None = None) -> int:
-        return sum(1 for m, p, s in self.requests if m == method and p.endswith(suffix) and (status is None or s == status))
+        return sum(
+            1
+            for m, p, s in self.requests
+            if m == method and p.endswith(suffix) and (status is None or s == status)
+        )
 
     # ------------------------------------------------------------------------------------------ helpers
 
-    def _row(self, robot_id: int, trial_id: str, index: int, controller: list[float], reward: float, phase: str,
-             worker: str, provenance: dict[str, Any] | None = None, metrics: dict[str, float] | None = None) -> dict[str, Any]:
+    def _row(
+        self,
+        robot_id: int,
+        trial_id: str,
+        index: int,
+        controller: list[float],
+        reward: float,
+        phase: str,
+        worker: str,
+        provenance: dict[str, Any] | None = None,
+        metrics: dict[str, float] | None = None,
+    ) -> dict[str, Any]:
         robot = self.robots[robot_id]
         row = {
-            "id": self._next_trial_row, "trial_id": trial_id, "robot_id": robot_id, "campaign_id": robot.campaign_id,
-            "index": index, "controller": controller, "morphology": robot.morphology, "reward": reward,
-            "phase": phase, "provenance": provenance or {"kind": "sim"}, "metrics": metrics or {}, "wall_s": 0.0,
-            "worker": worker, "created_at": _now().isoformat(),
+            "id": self._next_trial_row,
+            "trial_id": trial_id,
+            "robot_id": robot_id,
+            "campaign_id": robot.campaign_id,
+            "index": index,
+            "controller": controller,
+            "morphology": robot.morphology,
+            "reward": reward,
+            "phase": phase,
+            "provenance": provenance or {"kind": "sim"},
+            "metrics": metrics or {},
+            "wall_s": 0.0,
+            "worker": worker,
+            "created_at": _now().isoformat(),
         }
         self._next_trial_row += 1
         self.trials[trial_id] = row
@@ -131,17 +161,33 @@ class FakeService:
 
     def _settings(self) -> dict[str, Any]:
         return {
-            "id": 1, "strategy": self.strategy,
+            "id": 1,
+            "strategy": self.strategy,
             "morphology_space": [p.model_dump() for p in PAPER_MORPHOLOGY_SPEC],
             "controller_space": [p.model_dump() for p in PAPER_CONTROLLER_SPEC],
-            "trials_per_robot": self.trials_per_robot, "n_init_controllers": self.n_init,
-            "ucb": {"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False},
-            "seed": 7, "contextual": self.contextual,
+            "trials_per_robot": self.trials_per_robot,
+            "n_init_controllers": self.n_init,
+            "ucb": {
+                "beta_schedule": "brochu",
+                "nu": 0.1,
+                "delta": 0.1,
+                "sqrt_beta": 2.0,
+                "paper_compat": False,
+            },
+            "seed": 7,
+            "contextual": self.contextual,
         }
 
     def _robot_public(self, robot: FakeRobot) -> dict[str, Any]:
-        return {"id": robot.id, "wafer_id": 1, "campaign_id": robot.campaign_id, "slot": robot.id % 5,
-                "morphology": robot.morphology, "status": robot.status, "attempts": robot.attempts}
+        return {
+            "id": robot.id,
+            "wafer_id": 1,
+            "campaign_id": robot.campaign_id,
+            "slot": robot.id % 5,
+            "morphology": robot.morphology,
+            "status": robot.status,
+            "attempts": robot.attempts,
+        }
 
     def _reap(self) -> None:
         now = time.monotonic()
@@ -208,13 +254,17 @@ class FakeService:
                 cid = self._next_claim
                 self._next_claim += 1
                 epoch = robot.attempts
-                self.claims[cid] = FakeClaim(cid, robot.id, epoch, body.get("worker_name", "?"),
-                                             time.monotonic() + self.lease_s)
+                self.claims[cid] = FakeClaim(
+                    cid, robot.id, epoch, body.get("worker_name", "?"), time.monotonic() + self.lease_s
+                )
                 grant = {
-                    "claim_id": cid, "epoch": epoch,
+                    "claim_id": cid,
+                    "epoch": epoch,
                     "lease_expires_at": (_now() + timedelta(seconds=self.lease_s)).isoformat(),
-                    "lease_s": self.lease_s, "heartbeat_s": self.lease_s / 3,
-                    "robot": self._robot_public(robot), "campaign": self._settings(),
+                    "lease_s": self.lease_s,
+                    "heartbeat_s": self.lease_s / 3,
+                    "robot": self._robot_public(robot),
+                    "campaign": self._settings(),
                     "trials": self.robot_trials(robot.id),
                 }
                 return httpx.Response(201, json=grant)
@@ -222,8 +272,14 @@ class FakeService:
 
     def _heartbeat(self, claim: FakeClaim, body: dict[str, Any]) -> httpx.Response:
         claim.expires = time.monotonic() + self.lease_s
-        return httpx.Response(200, json={"claim_id": claim.id, "epoch": claim.epoch,
-                                         "lease_expires_at": (_now() + timedelta(seconds=self.lease_s)).isoformat()})
+        return httpx.Response(
+            200,
+            json={
+                "claim_id": claim.id,
+                "epoch": claim.epoch,
+                "lease_expires_at": (_now() + timedelta(seconds=self.lease_s)).isoformat(),
+            },
+        )
 
     def _trials(self, claim: FakeClaim, body: dict[str, Any]) -> httpx.Response:
         report = TrialReport.model_validate(body)
@@ -238,8 +294,17 @@ class FakeService:
             return httpx.Response(200, json=stored)
         if any(t["index"] == report.index for t in self.robot_trials(claim.robot_id)):
             return _error(409, "duplicate_index", f"trial index {report.index} exists")
-        row = self._row(claim.robot_id, key, report.index, report.controller, report.reward, report.phase.value,
-                        claim.worker, report.provenance.model_dump(), report.metrics)
+        row = self._row(
+            claim.robot_id,
+            key,
+            report.index,
+            report.controller,
+            report.reward,
+            report.phase.value,
+            claim.worker,
+            report.provenance.model_dump(),
+            report.metrics,
+        )
         if self.lose_answers > 0:
             self.lose_answers -= 1
             return _error(503, "unavailable", "answer lost")
@@ -263,8 +328,13 @@ def _error(status: int, code: str, message: str) -> httpx.Response:
 class FakeEvaluator:
     """A smooth synthetic reward, fast; optional per-trial delay and a hook called before each trial."""
 
-    def __init__(self, *, delay_s: float = 0.0, before: Callable[[TrialSpec], None] | None = None,
-                 slow_index: int | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        delay_s: float = 0.0,
+        before: Callable[[TrialSpec], None] | None = None,
+        slow_index: int | None = None,
+    ) -> None:
         self.delay_s = delay_s
         self.slow_index = slow_index
         self.before = before
@@ -280,17 +350,31 @@ class FakeEvaluator:
         while time.monotonic() < deadline:
             if cancel.wait(0.01):
                 raise TrialAborted("cancelled")
-        u = [(v - p.low) / (p.high - p.low) for v, p in zip(trial.controller, trial.controller_space, strict=True)]
+        u = [
+            (v - p.low) / (p.high - p.low)
+            for v, p in zip(trial.controller, trial.controller_space, strict=True)
+        ]
         reward = 1.0 - sum((x - 0.3) ** 2 for x in u)
-        return TrialOutcome(reward=reward, provenance=Provenance(kind="sim", config_hash="fake"),
-                            metrics={"dx": reward}, wall_s=self.delay_s)
+        return TrialOutcome(
+            reward=reward,
+            provenance=Provenance(kind="sim", config_hash="fake"),
+            metrics={"dx": reward},
+            wall_s=self.delay_s,
+        )
 
     def close(self) -> None:
         self.closed = True
 
 
 def make_settings(**overrides: object) -> WorkerSettings:
-    base: dict[str, object] = dict(server_url="http://fake", token="secret-token", name="test-worker",
-                                   idle_s=0.05, backoff_max_s=0.2, shutdown_grace_s=2.0, progress=False)
+    base: dict[str, object] = dict(
+        server_url="http://fake",
+        token="secret-token",
+        name="test-worker",
+        idle_s=0.05,
+        backoff_max_s=0.2,
+        shutdown_grace_s=2.0,
+        progress=False,
+    )
     base.update(overrides)
     return WorkerSettings(**base)  # type: ignore[arg-type]

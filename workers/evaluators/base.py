@@ -76,7 +76,11 @@ class TrialOutcome:
     wall_s: float = 0.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.reward, bool) or not isinstance(self.reward, int | float) or not math.isfinite(self.reward):
+        if (
+            isinstance(self.reward, bool)
+            or not isinstance(self.reward, int | float)
+            or not math.isfinite(self.reward)
+        ):
             raise EvaluationFailed(f"reward must be a finite number, got {self.reward!r}")
 
 

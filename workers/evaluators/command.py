@@ -47,7 +47,7 @@ def parse_reward_output(stdout: str) -> tuple[float, dict[str, Any]]:
     """
     text = stdout.strip()
     if not text:
-        raise EvaluationFailed("the command printed nothing; expected a number or {\"reward\": x}")
+        raise EvaluationFailed('the command printed nothing; expected a number or {"reward": x}')
     candidates = [text]
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if len(lines) > 1:
@@ -77,8 +77,14 @@ class CommandEvaluator:
         operator: Person recorded in the provenance.
     """
 
-    def __init__(self, command: str, *, timeout_s: float = 600.0, station: str | None = None,
-                 operator: str | None = None) -> None:
+    def __init__(
+        self,
+        command: str,
+        *,
+        timeout_s: float = 600.0,
+        station: str | None = None,
+        operator: str | None = None,
+    ) -> None:
         self.argv = shlex.split(command)
         if not self.argv:
             raise ValueError("the command evaluator needs a program to run")
@@ -87,12 +93,18 @@ class CommandEvaluator:
         self.operator = operator
 
     def _payload(self, trial: TrialSpec) -> str:
-        return json.dumps({
-            "morphology": trial.named_morphology(),
-            "controller": trial.named_controller(),
-            "trial": {"campaign_id": trial.campaign_id, "robot_id": trial.robot_id, "index": trial.index,
-                      "n_trials": trial.n_trials},
-        })
+        return json.dumps(
+            {
+                "morphology": trial.named_morphology(),
+                "controller": trial.named_controller(),
+                "trial": {
+                    "campaign_id": trial.campaign_id,
+                    "robot_id": trial.robot_id,
+                    "index": trial.index,
+                    "n_trials": trial.n_trials,
+                },
+            }
+        )
 
     def evaluate(self, trial: TrialSpec, *, cancel: threading.Event) -> TrialOutcome:
         """Run the program on ``trial``.
@@ -106,8 +118,12 @@ class CommandEvaluator:
         started = time.monotonic()
         try:
             proc = subprocess.Popen(
-                self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                text=True, start_new_session=True,
+                self.argv,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
             )
         except OSError as exc:
             raise EvaluationFailed(f"cannot start {self.argv[0]!r}: {exc}") from exc
@@ -124,7 +140,9 @@ class CommandEvaluator:
                         raise TrialAborted("cancelled while the command ran; it was killed") from None
                     if time.monotonic() - started > self.timeout_s:
                         _kill_group(proc)
-                        raise EvaluationFailed(f"the command ran longer than {self.timeout_s:g} s; killed") from None
+                        raise EvaluationFailed(
+                            f"the command ran longer than {self.timeout_s:g} s; killed"
+                        ) from None
         except BaseException:
             _kill_group(proc)
             raise
@@ -140,7 +158,9 @@ class CommandEvaluator:
                 provenance = Provenance.model_validate(extra["provenance"])
             except ValidationError as exc:
                 raise EvaluationFailed(f"the command's provenance is invalid: {exc}") from exc
-        return TrialOutcome(reward=reward, provenance=provenance, metrics=finite_metrics(extra), wall_s=wall_s)
+        return TrialOutcome(
+            reward=reward, provenance=provenance, metrics=finite_metrics(extra), wall_s=wall_s
+        )
 
     def close(self) -> None:
         """Nothing to free (each trial's process is gone when it returns)."""

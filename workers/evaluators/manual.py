@@ -82,7 +82,9 @@ def _describe(params: tuple[ParamSpec, ...], values: tuple[float, ...]) -> list[
     lines = []
     for p, v in zip(params, values, strict=True):
         unit = f" {p.unit}" if p.unit else ""
-        lines.append(f"    {p.name:<{width}}  {_fmt(v):>10}{unit:<7}  (range {_fmt(p.low)} .. {_fmt(p.high)})")
+        lines.append(
+            f"    {p.name:<{width}}  {_fmt(v):>10}{unit:<7}  (range {_fmt(p.low)} .. {_fmt(p.high)})"
+        )
     return lines
 
 
@@ -96,8 +98,14 @@ class ManualEvaluator:
         stdout: Where the prompts go (default ``sys.stdout``).
     """
 
-    def __init__(self, *, station: str | None = None, operator: str | None = None,
-                 stdin: IO[str] | None = None, stdout: IO[str] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        station: str | None = None,
+        operator: str | None = None,
+        stdin: IO[str] | None = None,
+        stdout: IO[str] | None = None,
+    ) -> None:
         import sys
 
         self.station = station or ""
@@ -127,7 +135,9 @@ class ManualEvaluator:
                 self._say(f"  '{text}' is not a number; type a distance in metres (e.g. 0.42), or q to abort")
                 continue
             if not math.isfinite(value) or abs(value) > MAX_DISTANCE_M:
-                self._say(f"  {text} is out of range: a distance must be finite and within ±{MAX_DISTANCE_M:g} m")
+                self._say(
+                    f"  {text} is out of range: a distance must be finite and within ±{MAX_DISTANCE_M:g} m"
+                )
                 continue
             return value
 
@@ -140,21 +150,27 @@ class ManualEvaluator:
         started = time.monotonic()
         station = f" on stand {self.station}" if self.station else ""
         self._say("")
-        self._say(f"=== campaign {trial.campaign_id}, robot {trial.robot_id}: trial {trial.index + 1} of "
-                  f"{trial.n_trials}{station} ===")
+        self._say(
+            f"=== campaign {trial.campaign_id}, robot {trial.robot_id}: trial {trial.index + 1} of "
+            f"{trial.n_trials}{station} ==="
+        )
         self._say("  Mount the robot with morphology:")
         for line in _describe(trial.morphology_space, trial.morphology):
             self._say(line)
         self._say("  Run the gait with controller:")
         for line in _describe(trial.controller_space, trial.controller):
             self._say(line)
-        dx = self._ask_number("  Measured distance along the heading, m (q to abort): ", cancel, optional=False)
+        dx = self._ask_number(
+            "  Measured distance along the heading, m (q to abort): ", cancel, optional=False
+        )
         dy = self._ask_number("  Lateral drift, m (Enter for 0): ", cancel, optional=True)
         reward = dx - LATERAL_PENALTY * abs(dy)
         self._say(f"  recorded: reward {reward:.4g} m")
         return TrialOutcome(
             reward=reward,
-            provenance=Provenance(kind="real", station=self.station or None, operator=self.operator[:200] or None),
+            provenance=Provenance(
+                kind="real", station=self.station or None, operator=self.operator[:200] or None
+            ),
             metrics={"dx": dx, "dy": dy},
             wall_s=time.monotonic() - started,
         )

@@ -54,7 +54,9 @@ class SimTrialEvaluator:
         provenance = dict(result.provenance)
         return TrialOutcome(
             reward=float(result.reward),
-            provenance=Provenance(kind="sim", config_hash=str(provenance.get("config_hash", ""))[:200] or None),
+            provenance=Provenance(
+                kind="sim", config_hash=str(provenance.get("config_hash", ""))[:200] or None
+            ),
             metrics=finite_metrics(result.to_dict(), skip=("reward", "wall_s")),
             wall_s=float(getattr(result, "wall_s", time.perf_counter() - started)),
         )
