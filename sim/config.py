@@ -35,37 +35,51 @@ class SimConfig:
     stroke_m``, and mapped linearly onto the two revolute joints of the leg (lift range
     ``lift_max_rad``, swing range ``±swing_max_rad``). The direction of that map was not decoded from the
     scene. ``stroke_polarity = "power_stroke"`` (our choice) makes a larger stroke push the foot down and
-    back: the encoding's slow ramp of the command is then the stance (power) stroke and its instant drop
-    to ``min`` a spring-like release that lifts the foot and returns it forward, so the body stays at
-    standing height. On the nominal robot a 1e-6 change of the controller then moves the distance by
-    less than 1 cm; on strongly pitched robots (front and rear pairs at opposite ends of [0.7, 1.4],
-    the middle pair hanging free) fast saturated gaits bound on four legs and about a quarter of them
-    are chaotic (metres apart under a 1e-6 change; ``fabloop bench sim --landscape`` reports it).
-    ``"literal"`` is §8.3 as written (a larger stroke raises the foot and swings it forward): the drop
-    then slams the supporting tripod down and throws the body up every half cycle, and almost every
-    gait, the nominal robot's included, scatters by metres under a 1e-6 change.
+    back: the encoding's slow ramp of the command is then the stance (power) stroke and its quick drop
+    to ``min`` (a steep ramp, :meth:`sim.cpg.Cpg.encode`) a release that lifts the foot and returns it
+    forward, so the body stays at standing height. ``"literal"`` is §8.3 as written (a larger stroke
+    raises the foot and swings it forward): the drop then slams the supporting tripod down every half
+    cycle. How much a tiny change of the controller moves the distance is measured by ``fabloop bench
+    sim --landscape``, not stated here.
 
-    Motors. PyBullet ``POSITION_CONTROL`` (a velocity constraint whose target rate is
-    ``position_gain * error / time_step_s``) capped at ``motor_torque_nm`` (§8.3: 4 M g L0 / 3). A full
-    step (0.5 rad lift, 0.7 rad swing) is within 2 % after one control step and 0.1 % after two, so even
-    the 7 Hz gaits at ``cpg_freq = 45`` are followed rather than filtered away.
+    Actuators. Each joint is a servo of the class a 2 kg robot with 0.37 m legs would carry (a
+    standard hobby/robot servo: about 60 rpm no-load, 25 kg·cm stall). Three settings, none of which
+    depends on the physics time step:
+
+    - ``joint_speed_limit_rad_s = 6``: the no-load speed of such a servo (0.17 s per 60°). A full
+      0.7 rad swing then takes about 0.12 s, more than two control steps, so the encoding's drops
+      become ramps. Without a limit PyBullet's motor moved the legs at ``gain * error / time_step``,
+      about 50 rad/s here, and the best gaits found were skimming hops on that speed (1.5 kW peak on a
+      2 kg robot, airborne three quarters of the time); 12 rad/s still allowed them.
+    - ``joint_torque_limit_nm = 2.5``: the static torque that holds the nominal robot on one tripod,
+      ``M g L0 / 3`` (2.07 kg, 0.37 m), and about the stall torque of that servo class.
+    - ``actuator_time_constant_s = 0.03``: below the speed limit the joint approaches its target as a
+      first-order servo, rate ``error / time_constant`` (a position loop of about 5 Hz bandwidth). The
+      PyBullet gain is derived from it (:attr:`position_gain`), so halving the time step refines the
+      integration without making the actuator faster.
 
     Contact. Foot, body and ground friction are all 0.8 (Bullet multiplies the two coefficients of a
-    contact, giving 0.64); restitution 0. Feet are the leg capsules' end caps. Self-collision is off
-    (the legs of the real robot cannot touch each other; in the simulation it only costs time).
+    contact, giving 0.64); restitution 0. Feet are the leg capsules' end caps, with Bullet's friction
+    anchors (``foot_friction_anchor``): a foot in static contact stays where it touched down, where
+    Bullet's velocity-level friction alone let a standing robot creep by up to 36 cm in an episode.
+    The settle (``settle_s = 1.5``) is long enough for a robot balanced on one long leg pair to tip onto
+    its others before the start pose is taken: a robot commanded to stand then moves less than 1 cm
+    in an episode on every corner of the morphology box (``tests/sim/test_sim_rollout.py``).
+    Self-collision is off (the legs of the real robot cannot touch each other).
 
-    Solver. ``solver_iterations = 20`` (PyBullet's default is 50). Against a 100-iteration solve the
-    distances agree with rank correlation 0.997 (mean absolute difference 0.5 m on rewards of 0-13 m;
-    good gaits come out up to ~15 % longer) for less than half the cost. ``deterministic_overlapping_pairs``
-    keeps the broadphase order independent of memory layout, so episodes are bit-identical across
-    processes.
+    Solver. ``solver_iterations = 20`` (PyBullet's default is 50). How far results move under a finer
+    solve or step is measured, not assumed: ``fabloop sim audit`` re-simulates robots at twice the
+    iterations and half the time step and flags those that move by more than 25 %.
+    ``deterministic_overlapping_pairs`` keeps the broadphase order independent of memory layout, so
+    episodes are bit-identical across processes.
 
     Attributes:
         time_step_s: Physics step, s.
         control_period_s: CPG and motor-target period, s (the source's 50 ms V-REP step).
         n_control_steps: Control steps per episode (the source's ``max_steps = 401``).
         settle_s: Time the robot stands on its first commanded targets before the start pose is
-            recorded, s (lets the contacts settle so the drop does not count as walking).
+            recorded, s (lets the contacts settle, and a robot tip onto its feet, so that neither
+            counts as walking).
         reward_mode: ``"forward"``: ``dx - lateral_penalty * |dy|`` (walk towards +x, the initial
             heading). ``"paper_code"``: ``|(x_start - x_end) + lateral_penalty * |dy||``, exactly the
             authors' 2019 code (it rewards walking backwards as much as forwards).
@@ -73,16 +87,17 @@ class SimConfig:
         gravity_m_s2: Gravitational acceleration, m/s².
         ground_friction: Lateral friction coefficient of the ground plane.
         foot_friction: Lateral friction coefficient of the leg links (the feet).
+        foot_friction_anchor: Bullet friction anchors on the feet (static contacts do not drift).
         body_friction: Lateral friction coefficient of the body box (belly drag when it touches down).
         stroke_m: Actuator stroke, m: raw targets are clipped to [0, stroke_m].
         stroke_polarity: ``"power_stroke"`` (default) or ``"literal"``, see above and
             :func:`sim.cpg.stroke_to_angles`.
         lift_max_rad: Lift range, rad (0 = foot at its lowest).
         swing_max_rad: Swing half-range, rad: the swing angle spans [-swing_max_rad, +swing_max_rad].
-        motor_torque_factor: Joint torque limit as a multiple of the nominal robot's static torque per
-            tripod leg, ``M g L0 / 3``.
-        position_gain: PyBullet ``positionGain`` (Kp) of every joint motor.
-        velocity_gain: PyBullet ``velocityGain`` (Kd) of every joint motor.
+        joint_speed_limit_rad_s: Largest joint speed the motors reach, rad/s.
+        joint_torque_limit_nm: Largest joint torque, N·m.
+        actuator_time_constant_s: Time constant of the servo's approach to its target below the speed
+            limit, s (at least one time step).
         solver_iterations: Constraint-solver iterations per physics step.
         deterministic_overlapping_pairs: Sort broadphase pairs (PyBullet
             ``deterministicOverlappingPairs``).
@@ -94,20 +109,21 @@ class SimConfig:
     time_step_s: float = 1.0 / 240.0
     control_period_s: float = 0.05
     n_control_steps: int = 401
-    settle_s: float = 0.5
+    settle_s: float = 1.5
     reward_mode: RewardMode = "forward"
     lateral_penalty: float = 0.1
     gravity_m_s2: float = 9.81
     ground_friction: float = 0.8
     foot_friction: float = 0.8
     body_friction: float = 0.8
+    foot_friction_anchor: bool = True
     stroke_m: float = 0.1
     stroke_polarity: StrokePolarity = "power_stroke"
     lift_max_rad: float = 0.5
     swing_max_rad: float = 0.35
-    motor_torque_factor: float = 4.0
-    position_gain: float = 0.3
-    velocity_gain: float = 1.0
+    joint_speed_limit_rad_s: float = 6.0
+    joint_torque_limit_nm: float = 2.5
+    actuator_time_constant_s: float = 0.03
     solver_iterations: int = 20
     deterministic_overlapping_pairs: bool = True
     fall_tilt_rad: float = 1.0
@@ -125,8 +141,9 @@ class SimConfig:
             "stroke_m",
             "lift_max_rad",
             "swing_max_rad",
-            "motor_torque_factor",
-            "position_gain",
+            "joint_speed_limit_rad_s",
+            "joint_torque_limit_nm",
+            "actuator_time_constant_s",
             "fall_tilt_rad",
         )
         for name in positive:
@@ -138,7 +155,6 @@ class SimConfig:
             "ground_friction",
             "foot_friction",
             "body_friction",
-            "velocity_gain",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0.0:
@@ -154,6 +170,11 @@ class SimConfig:
         if not isinstance(self.solver_iterations, int) or self.solver_iterations < 1:
             raise ValueError(
                 f"SimConfig.solver_iterations must be an int >= 1, got {self.solver_iterations!r}"
+            )
+        if self.actuator_time_constant_s < self.time_step_s:
+            raise ValueError(
+                f"SimConfig.actuator_time_constant_s ({self.actuator_time_constant_s}) must be at least "
+                f"one time_step_s ({self.time_step_s})"
             )
         ratio = self.control_period_s / self.time_step_s
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -178,10 +199,14 @@ class SimConfig:
         return self.n_control_steps * self.control_period_s
 
     @property
-    def motor_torque_nm(self) -> float:
-        """Joint torque limit, N·m: ``motor_torque_factor * M_nominal * g * L0 / 3`` (≈ 10 N·m)."""
-        g = self.geometry
-        return self.motor_torque_factor * g.nominal_mass_kg() * self.gravity_m_s2 * g.leg_length_m / 3.0
+    def position_gain(self) -> float:
+        """PyBullet ``positionGain`` that makes the motor a first-order servo of time constant
+        ``actuator_time_constant_s``, whatever the time step: ``time_step_s / actuator_time_constant_s``.
+
+        PyBullet's position motor asks for the joint rate ``position_gain * error / time_step_s`` (with
+        ``velocityGain = 1`` the velocity terms cancel), so this gain gives ``error / time_constant``.
+        """
+        return self.time_step_s / self.actuator_time_constant_s
 
     def to_dict(self) -> dict[str, Any]:
         """All fields as a JSON-ready dict (the geometry nested)."""

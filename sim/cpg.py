@@ -59,6 +59,9 @@ FILTER_GAIN = 20.0
 COUPLING_WEIGHT = 20.0
 #: Warm-up updates before the first command (50 s of CPG time; the phases lock).
 N_WARMUP_UPDATES = 1000
+#: Half-width, in ``sin(phi)``, of the window over which :meth:`Cpg.encode` blends a falling command into
+#: a rising one (0.2: about 0.4 rad of phase on each side of ``phi = 0`` and ``phi = pi``).
+RISE_BLEND = 0.2
 #: Alternating-tripod phase grouping g for legs [FL, ML, RL, RR, MR, FR]; tripods {FL, RL, MR} and
 #: {ML, RR, FR}.
 TRIPOD_GROUPS: tuple[float, ...] = (0.0, math.pi, 0.0, math.pi, 0.0, math.pi)
@@ -191,11 +194,25 @@ class Cpg:
         return self.x + self.r * np.cos(self.phi)
 
     def increasing(self) -> BoolArray:
-        """``(12,)`` True where the output is rising: ``sign(-r sin(phi)) == +1``."""
-        return -self.r * np.sin(self.phi) > 0.0
+        """``(12,)`` True where the output is rising, ``sin(phi) < 0``.
+
+        The source tests ``sign(-r sin(phi))``, which is never positive at ``r = 0``: an amplitude of
+        exactly 0 then switched the whole gait (no lift phase, all legs in step) while 1e-7 did not. The
+        ``r -> 0+`` limit used here has no such switch.
+        """
+        return np.sin(self.phi) < 0.0
+
+    def rising_weight(self) -> FloatArray:
+        """``(12,)`` how far each oscillator is in its rising half, in [0, 1] (1 = rising).
+
+        ``clip(1/2 - sin(phi) / (2 RISE_BLEND), 0, 1)``: 1 where ``sin(phi) < -RISE_BLEND``, 0 where
+        ``sin(phi) > RISE_BLEND``, linear in between. It replaces the source's hard test so that the
+        commands are continuous in the phase, hence in every controller parameter.
+        """
+        return np.clip(0.5 - np.sin(self.phi) / (2.0 * RISE_BLEND), 0.0, 1.0)
 
     def encode(self) -> tuple[FloatArray, FloatArray]:
-        """Per-leg motor commands with the source's four-case encoding (``CpgController.encode``).
+        """Per-leg motor commands: the source's four-case encoding (``CpgController.encode``), made continuous.
 
         ===========  ===========  ============  ==============
         v rising     h rising     vertical cmd  horizontal cmd
@@ -206,19 +223,27 @@ class Cpg:
         yes          no           o_v           min_h
         ===========  ===========  ============  ==============
 
-        with ``max = max(x + r, x - r)`` and ``min = min(x + r, x - r)``.
+        with ``max = max(x + r, x - r)`` and ``min = min(x + r, x - r)``. The source switches between the
+        cases at ``sin(phi) = 0``, where the output drops from ``max`` to ``min`` at once; here the cases
+        are blended by :meth:`rising_weight` ``w`` (``cmd_v = w_v o_v + (1 - w_v) max_v``, and the same
+        for the horizontal command, whose "not rising" value is itself a blend of ``min_h`` and ``max_h``
+        by ``w_v``). Away from the blend window (``|sin(phi)| < RISE_BLEND``, about 13 % of a cycle) the
+        commands are the source's exactly; inside it the drop becomes a steep ramp. So no parameter value
+        switches the gait family, and an infinitesimal change of a parameter changes every command
+        infinitesimally (``tests/sim/test_sim_cpg.py`` checks it along every parameter).
 
         Returns:
             ``(cmd_vert, cmd_horiz)``, each ``(6,)`` in leg order, stroke m, before the side gains.
         """
         o = self.outputs()
-        rising = self.increasing()
+        w = self.rising_weight()
         hi = np.maximum(self.x + self.r, self.x - self.r)
         lo = np.minimum(self.x + self.r, self.x - self.r)
         v, h = slice(0, N_LEGS), slice(N_LEGS, N_OSCILLATORS)
-        v_up, h_up = rising[v], rising[h]
-        cmd_v = np.where(v_up, o[v], hi[v])
-        cmd_h = np.where(h_up, o[h], np.where(v_up, lo[h], hi[h]))
+        w_v, w_h = w[v], w[h]
+        cmd_v = w_v * o[v] + (1.0 - w_v) * hi[v]
+        falling_h = w_v * lo[h] + (1.0 - w_v) * hi[h]
+        cmd_h = w_h * o[h] + (1.0 - w_h) * falling_h
         return cmd_v, cmd_h
 
     def motor_targets(self) -> tuple[FloatArray, FloatArray]:

@@ -49,10 +49,9 @@ class Hexapod:
         self.swing_joints = [2 * k for k in range(6)]
         self.lift_joints = [2 * k + 1 for k in range(6)]
         self.joint_indices = self.swing_joints + self.lift_joints
-        n = len(self.joint_indices)
-        self._forces = [config.motor_torque_nm] * n
-        self._kp = [config.position_gain] * n
-        self._kd = [config.velocity_gain] * n
+        self._torque_nm = config.joint_torque_limit_nm
+        self._speed_rad_s = config.joint_speed_limit_rad_s
+        self._kp = config.position_gain
 
     def _build(self, visual: bool) -> int:
         cfg, geo, cid = self.config, self.config.geometry, self.client
@@ -149,6 +148,7 @@ class Hexapod:
                 lateralFriction=cfg.foot_friction,
                 restitution=0.0,
                 localInertiaDiagonal=self._leg_inertia[k],
+                frictionAnchor=int(cfg.foot_friction_anchor),
                 physicsClientId=cid,
             )
         return body
@@ -179,16 +179,19 @@ class Hexapod:
     def command(self, lift_rad: FloatArray, swing_rad: FloatArray) -> None:
         """Set the 12 position targets (swing then lift, motor order), held until the next command."""
         targets = [float(v) for v in swing_rad] + [float(v) for v in lift_rad]
-        p.setJointMotorControlArray(
-            self.body_id,
-            self.joint_indices,
-            p.POSITION_CONTROL,
-            targetPositions=targets,
-            forces=self._forces,
-            positionGains=self._kp,
-            velocityGains=self._kd,
-            physicsClientId=self.client,
-        )
+        # One call per joint: pybullet 3.2.7's array form has no per-joint maxVelocity.
+        for joint, target in zip(self.joint_indices, targets, strict=True):
+            p.setJointMotorControl2(
+                self.body_id,
+                joint,
+                p.POSITION_CONTROL,
+                targetPosition=target,
+                force=self._torque_nm,
+                positionGain=self._kp,
+                velocityGain=1.0,
+                maxVelocity=self._speed_rad_s,
+                physicsClientId=self.client,
+            )
 
     def pose(self) -> tuple[FloatArray, float]:
         """Body position and tilt.

@@ -14,11 +14,14 @@ def test_defaults_follow_the_spec():
     assert cfg.time_step_s == 1 / 240 and cfg.control_period_s == 0.05
     assert cfg.substeps == 12 and cfg.n_control_steps == 401
     assert cfg.episode_s == pytest.approx(20.05)
-    assert cfg.settle_steps == 120
+    assert cfg.settle_steps == 360
     assert cfg.reward_mode == "forward"
-    # tau_max = 4 * M g L0 / 3 for the nominal robot
+    # a servo-class actuator: 6 rad/s, the static tripod torque M g L0 / 3 of the nominal robot, 30 ms
     geo = cfg.geometry
-    assert cfg.motor_torque_nm == pytest.approx(4 * geo.nominal_mass_kg() * 9.81 * 0.37 / 3)
+    assert cfg.joint_speed_limit_rad_s == 6.0 and cfg.actuator_time_constant_s == 0.03
+    assert cfg.joint_torque_limit_nm == pytest.approx(geo.nominal_mass_kg() * 9.81 * 0.37 / 3, rel=0.02)
+    assert cfg.position_gain == pytest.approx(cfg.time_step_s / 0.03)
+    assert cfg.foot_friction_anchor is True
     assert geo.body_mass_kg / geo.nominal_mass_kg() == pytest.approx(0.885, abs=0.02)  # ~90 % body
 
 
@@ -41,9 +44,10 @@ def test_hash_is_stable_short_hex_and_sensitive_to_every_field():
         "stroke_polarity": "literal",
         "lift_max_rad": 0.6,
         "swing_max_rad": 0.3,
-        "motor_torque_factor": 3.0,
-        "position_gain": 0.2,
-        "velocity_gain": 0.9,
+        "joint_speed_limit_rad_s": 8.0,
+        "joint_torque_limit_nm": 2.0,
+        "actuator_time_constant_s": 0.05,
+        "foot_friction_anchor": False,
         "solver_iterations": 21,
         "deterministic_overlapping_pairs": False,
         "fall_tilt_rad": 0.9,
@@ -65,6 +69,9 @@ def test_hash_is_stable_short_hex_and_sensitive_to_every_field():
         ({"foot_friction": -0.1}, "foot_friction must be >= 0"),
         ({"gravity_m_s2": math.nan}, "gravity_m_s2 must be finite"),
         ({"solver_iterations": 0}, "solver_iterations"),
+        ({"joint_speed_limit_rad_s": 0.0}, "joint_speed_limit_rad_s must be > 0"),
+        ({"joint_torque_limit_nm": -1.0}, "joint_torque_limit_nm must be > 0"),
+        ({"actuator_time_constant_s": 0.001}, "at least one time_step_s"),
     ],
 )
 def test_bad_config_raises(changes, match):

@@ -154,8 +154,8 @@ def test_encoding_zero_amplitude_holds_offsets():
     cpg = Cpg(params(amp_vert=0.0, amp_horiz=0.0, offset_vert=0.07, offset_horiz=0.02))
     for _ in range(5):
         cmd_v, cmd_h = cpg.encode()
-        np.testing.assert_array_equal(cmd_v, 0.07)
-        np.testing.assert_array_equal(cmd_h, 0.02)
+        np.testing.assert_allclose(cmd_v, 0.07, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(cmd_h, 0.02, rtol=0, atol=1e-15)
         cpg.update()
 
 
@@ -225,3 +225,45 @@ def test_boundary_values_within_tolerance_are_clipped():
             gain_left=1.0,
             gain_right=1.0,
         )
+
+
+def _joint_commands(values, n_steps=60):
+    """``(n_steps, 12)`` lift and swing targets sent to the motors, rad, after the warm-up."""
+    cpg = Cpg(CpgParams.from_sequence(values))
+    out = []
+    for _ in range(n_steps):
+        lift, swing, _ = stroke_to_angles(
+            *cpg.motor_targets(), stroke_m=0.1, lift_max_rad=0.5, swing_max_rad=0.35
+        )
+        out.append(np.concatenate([lift, swing]))
+        cpg.update()
+    return np.array(out)
+
+
+#: Controllers to probe around: the corner the optimizer found (amp_vert = 0, cpg_freq at its bound,
+#: gains at their lower bound), a mid-box tripod, and the opposite corner.
+PROBES = (
+    (45.0, -1.938, 0.0, 0.254, 0.132, 0.0, 0.5, 0.5),
+    (20.0, 1.0, 0.2, 0.2, 0.05, 0.05, 0.75, 0.75),
+    (1.0, -math.pi, 0.4, 0.0, 0.4, 0.0, 1.0, 0.5),
+)
+
+
+@pytest.mark.parametrize("base", PROBES)
+@pytest.mark.parametrize("index", range(len(CONTROLLER_PARAMS)))
+def test_joint_commands_are_continuous_along_every_parameter(base, index):
+    """A change of one parameter by d moves every joint command by O(d): shrinking d 100-fold shrinks the
+    largest change about 100-fold. A switch (the source's ``amp_vert = 0`` case) would not shrink."""
+    param = CONTROLLER_PARAMS[index]
+    span = param.high - param.low
+    ref = _joint_commands(base)
+    changes = []
+    for rel in (1e-6, 1e-8):
+        moved = list(base)
+        step = rel * span
+        moved[index] = base[index] + step if base[index] + step <= param.high else base[index] - step
+        changes.append(np.abs(_joint_commands(moved) - ref).max())
+    assert changes[1] < 1e-3, (
+        f"{param.name}: a {1e-8 * span:.1e} change moved a command by {changes[1]:.3g} rad"
+    )
+    assert changes[1] <= changes[0] / 20 + 1e-12, f"{param.name}: {changes}"

@@ -82,26 +82,48 @@ def test_no_self_collision(world):
     assert own == ()
 
 
-def test_position_motors_track_a_full_step_within_two_control_steps(world):
-    robot = Hexapod(world.client, Morphology(1.4, 1.4, 1.4), CFG)  # the heaviest legs
-    down, back = np.zeros(6), np.full(6, -CFG.swing_max_rad)
-    robot.place(down, back)
-    robot.command(down, back)
-    for _ in range(240):
-        p.stepSimulation(physicsClientId=world.client)
-    swing_tripod = np.array([1, 0, 1, 0, 1, 0], dtype=bool)
-    lift_t = np.where(swing_tripod, CFG.lift_max_rad, 0.0)
-    swing_t = np.where(swing_tripod, CFG.swing_max_rad, -CFG.swing_max_rad)
-    robot.command(lift_t, swing_t)
-    errors = []
-    for _ in range(2):
-        for _ in range(CFG.substeps):
-            p.stepSimulation(physicsClientId=world.client)
-        lift, swing = robot.joint_angles()
-        errors.append(
-            max(
-                np.abs(lift - lift_t)[swing_tripod].max() / CFG.lift_max_rad,
-                np.abs(swing - swing_t)[swing_tripod].max() / (2 * CFG.swing_max_rad),
-            )
-        )
-    assert errors[0] < 0.05 and errors[1] < 0.005  # fraction of the full range
+def _step_response(cfg: SimConfig, n_control_steps: int = 8):
+    """Joint angles and peak |speed| / |torque| after a full step command of the swing tripod, per control step."""
+    with World(cfg) as w:
+        w.reset()
+        robot = Hexapod(w.client, Morphology(1.4, 1.4, 1.4), cfg)  # the heaviest legs
+        down, back = np.zeros(6), np.full(6, -cfg.swing_max_rad)
+        robot.place(down, back)
+        robot.command(down, back)
+        for _ in range(round(1.0 / cfg.time_step_s)):
+            p.stepSimulation(physicsClientId=w.client)
+        swing_tripod = np.array([1, 0, 1, 0, 1, 0], dtype=bool)
+        lift_t = np.where(swing_tripod, cfg.lift_max_rad, 0.0)
+        swing_t = np.where(swing_tripod, cfg.swing_max_rad, -cfg.swing_max_rad)
+        robot.command(lift_t, swing_t)
+        angles, peak_speed, peak_torque = [], 0.0, 0.0
+        for _ in range(n_control_steps):
+            for _ in range(cfg.substeps):
+                p.stepSimulation(physicsClientId=w.client)
+                states = p.getJointStates(robot.body_id, robot.joint_indices, physicsClientId=w.client)
+                peak_speed = max(peak_speed, max(abs(s[1]) for s in states))
+                peak_torque = max(peak_torque, max(abs(s[3]) for s in states))
+            lift, swing = robot.joint_angles()
+            angles.append(np.concatenate([lift[swing_tripod], swing[swing_tripod]]))
+        target = np.concatenate([lift_t[swing_tripod], swing_t[swing_tripod]])
+    return np.array(angles), target, peak_speed, peak_torque
+
+
+def test_actuators_respect_the_speed_and_torque_limits_and_reach_the_target():
+    angles, target, peak_speed, peak_torque = _step_response(CFG)
+    assert peak_speed <= CFG.joint_speed_limit_rad_s * 1.02
+    assert peak_torque <= CFG.joint_torque_limit_nm * 1.0001
+    # the 0.7 rad swing cannot be covered in one 50 ms control step at 6 rad/s (0.3 rad at most) ...
+    swing_start = -CFG.swing_max_rad
+    assert np.all(angles[0][3:] - swing_start <= CFG.joint_speed_limit_rad_s * CFG.control_period_s * 1.02)
+    # ... but it is reached within 8 control steps (0.4 s)
+    assert np.abs(angles[-1] - target).max() < 0.01
+
+
+def test_actuator_response_does_not_depend_on_the_time_step():
+    coarse, *_ = _step_response(CFG)
+    fine, *_ = _step_response(CFG.replace(time_step_s=CFG.time_step_s / 2))
+    # the same servo, integrated more finely: the trajectories agree to a few hundredths of a radian,
+    # where a gain fixed per physics step would have doubled the actuator's speed
+    assert np.abs(coarse - fine).max() < 0.03
+    assert CFG.replace(time_step_s=CFG.time_step_s / 2).position_gain == pytest.approx(CFG.position_gain / 2)

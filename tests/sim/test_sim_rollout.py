@@ -61,11 +61,24 @@ def test_result_shape_and_provenance(ev):
     assert 0.0 <= r.saturation_fraction <= 1.0
 
 
-@pytest.mark.parametrize("ctrl", [STILL, (40.0, 2.0, 0.0, 0.0, 0.3, 0.0, 0.5, 1.0)])
-def test_zero_amplitude_stands_still(ev, ctrl):
-    r = ev.evaluate(NOMINAL, ctrl)
-    assert math.hypot(r.dx, r.dy) < 0.01
-    assert not r.fell_over
+#: Every corner of the morphology box, and the nominal robot.
+CORNERS = [(f, m, r) for f in (0.7, 1.4) for m in (0.7, 1.4) for r in (0.7, 1.4)] + [NOMINAL]
+#: Standing commands: zero amplitudes, offsets across the stroke (0 and 0.1 are its ends; above 0.1 the
+#: command saturates), any frequency, phase offset and side gains.
+STANDING = [
+    (10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0),
+    (10.0, 0.0, 0.0, 0.0, 0.05, 0.05, 1.0, 1.0),
+    (40.0, 2.0, 0.0, 0.0, 0.3, 0.0, 0.5, 1.0),
+    (1.0, -1.0, 0.0, 0.0, 0.0, 0.4, 0.7, 0.6),
+]
+
+
+@pytest.mark.parametrize("morph", CORNERS)
+def test_a_robot_commanded_to_stand_moves_less_than_a_centimetre(ev, morph):
+    for ctrl in STANDING:
+        r = ev.evaluate(morph, ctrl)
+        assert math.hypot(r.dx, r.dy) < 0.01, (morph, ctrl, r.dx, r.dy)
+        assert not r.fell_over
 
 
 def test_tripod_gait_walks_forward_and_mirrored_offset_walks_backward(ev):
