@@ -24,6 +24,7 @@ import numpy as np
 
 from sim.config import SimConfig
 from sim.cpg import Cpg, CpgParams, stroke_to_angles
+from sim.credibility import CredibilityCollector, CredibilityFigures
 from sim.hexapod import Hexapod
 from sim.morphology import Morphology
 from sim.world import World, p
@@ -44,6 +45,20 @@ class RolloutResult:
         config_hash: :meth:`SimConfig.config_hash` of the settings used.
         n_steps: Control steps simulated.
         reward_mode: The reward definition used.
+        airborne_fraction: Share of the physics steps with no robot-ground contact.
+        power_peak_w: Peak positive mechanical power of the 12 joints in one physics step, W.
+        power_mean_w: Mean positive mechanical power of the 12 joints, W.
+        stance_slip_m_s: Mean horizontal contact-point speed of the feet in contact, m/s.
+        body_speed_m_s: Mean horizontal body speed, m/s.
+        slip_ratio: ``stance_slip_m_s`` over the body speed (floored at 1 mm/s).
+        noslip_bound_m: Distance the executed joint motion allows if no foot slips, m.
+        noslip_ratio: ``|dx|`` over ``noslip_bound_m`` (floored at 1 mm).
+        pitch_peak_deg: Largest absolute body pitch, degrees.
+        roll_peak_deg: Largest absolute body roll, degrees.
+        contact_force_peak_bw: Largest total ground normal force, in body weights.
+
+    The last eleven are the episode's credibility figures (:mod:`sim.credibility` defines them), sampled
+    on every physics step of the recorded episode.
     """
 
     reward: float
@@ -56,6 +71,17 @@ class RolloutResult:
     config_hash: str
     n_steps: int
     reward_mode: str
+    airborne_fraction: float
+    power_peak_w: float
+    power_mean_w: float
+    stance_slip_m_s: float
+    body_speed_m_s: float
+    slip_ratio: float
+    noslip_bound_m: float
+    noslip_ratio: float
+    pitch_peak_deg: float
+    roll_peak_deg: float
+    contact_force_peak_bw: float
 
     @property
     def provenance(self) -> dict[str, Any]:
@@ -140,6 +166,7 @@ class SimEvaluator:
             config_hash=self._hash,
             n_steps=cfg.n_control_steps,
             reward_mode=cfg.reward_mode,
+            **trace.credibility.figures_dict(),
         )
 
     def run_episode(
@@ -195,6 +222,9 @@ class SimEvaluator:
         start_xyz, min_up_z = robot.pose()
         steps = cfg.n_control_steps if n_steps is None else n_steps
         n_saturated = 0
+        collector = CredibilityCollector.for_robot(robot, world.ground_id, cfg)
+        collector.begin()
+        sample = collector.sample
         for k in range(steps):
             if frame_every and k % frame_every == 0 and on_frame is not None:
                 on_frame(robot, k)
@@ -203,18 +233,21 @@ class SimEvaluator:
             robot.command(lift, swing)
             for _ in range(cfg.substeps):
                 step(physicsClientId=cid)
+                sample()
             cpg.update()
             _, up_z = robot.pose()
             min_up_z = min(min_up_z, up_z)
         if frame_every and on_frame is not None:
             on_frame(robot, steps)
         end_xyz, _ = robot.pose()
+        dx = float(end_xyz[0] - start_xyz[0])
         return EpisodeTrace(
-            dx=float(end_xyz[0] - start_xyz[0]),
+            dx=dx,
             dy=float(end_xyz[1] - start_xyz[1]),
             final_height_m=float(end_xyz[2]),
             min_up_z=float(min_up_z),
             saturation_fraction=n_saturated / (12.0 * max(steps, 1)),
+            credibility=collector.figures(dx),
         )
 
     def close(self) -> None:
@@ -245,6 +278,7 @@ class EpisodeTrace:
     final_height_m: float
     min_up_z: float
     saturation_fraction: float
+    credibility: CredibilityFigures
 
 
 def evaluate(
