@@ -9,10 +9,11 @@ UPDATE and a heartbeat therefore never both win.
 
 from __future__ import annotations
 
+import functools
 import math
 import uuid
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import update
 from sqlalchemy.orm import Session
@@ -32,6 +33,7 @@ from service.errors import (
     TrialIndexTaken,
 )
 from service.models import Claim, ControllerTrial, Wafer
+from service.repository import ClaimFence
 from service.schemas import (
     ClaimComplete,
     ClaimGranted,
@@ -56,6 +58,9 @@ BOUNDS_RTOL = 1e-9
 
 # ----------------------------------------------------------------------------- helpers
 
+#: A claim as a fenced write sees it: the ORM row, or the fencing fields a trial post reads.
+_C = TypeVar("_C", Claim, ClaimFence)
+
 
 def _fenced(session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime) -> Claim:
     """Lock the claim and check ownership, state, epoch and lease, in that order."""
@@ -64,7 +69,7 @@ def _fenced(session: Session, principal: Principal, claim_id: int, epoch: int, n
     return _check_live(claim, epoch, now)
 
 
-def _check_live(claim: Claim, epoch: int, now: datetime) -> Claim:
+def _check_live(claim: _C, epoch: int, now: datetime) -> _C:
     """Check that a (locked, owned) claim is active, at ``epoch`` and within its lease."""
     claim_id = claim.id
     if claim.status != ClaimStatus.ACTIVE.value:
@@ -82,7 +87,7 @@ def _check_live(claim: Claim, epoch: int, now: datetime) -> Claim:
     return claim
 
 
-def _check_owner(claim: Claim, principal: Principal) -> None:
+def _check_owner(claim: Claim | ClaimFence, principal: Principal) -> None:
     if principal.role == Role.WORKER and claim.token_id != principal.token_id:
         raise NotClaimOwner(f"claim {claim.id} belongs to another worker")
 
@@ -387,7 +392,7 @@ def release_claim(
 # ----------------------------------------------------------------------------- the reaper
 
 
-def _reap_one(ctx: ServiceContext, session: Session, claim_id: int) -> tuple[bool, int | None]:
+def _reap_one(ctx: ServiceContext, session: Session, *, claim_id: int) -> tuple[bool, int | None]:
     now = ctx.clock.now()
     if not repository.expire_claim_if_lapsed(session, claim_id=claim_id, now=now):
         return False, None
@@ -428,7 +433,7 @@ def reap_expired(ctx: ServiceContext, *, limit: int = 500) -> int:
     ids = ctx.db.read(lambda s: repository.expired_claim_ids(s, now=now, limit=limit))
     reaped = 0
     for claim_id in ids:
-        done, plan = ctx.db.write(lambda s, cid=claim_id: _reap_one(ctx, s, cid))
+        done, plan = ctx.db.write(functools.partial(_reap_one, ctx, claim_id=claim_id))
         reaped += int(done)
         campaigns.plan_quietly(ctx, plan)
     return reaped

@@ -13,14 +13,15 @@ class FabloopError(Exception):
     """Base of every error the service turns into a 4xx answer."""
 
     status: ClassVar[int] = 400
-    code: ClassVar[str] = "bad_request"
+    #: The class's code; an instance may carry a more specific one (``code=``).
+    code: str = "bad_request"
 
     def __init__(self, message: str, *, detail: Any | None = None, code: str | None = None) -> None:
         super().__init__(message)
         self.message = message
         self.detail = detail
         if code is not None:
-            self.code = code  # type: ignore[misc]
+            self.code = code
 
 
 # ----------------------------------------------------------------------------- 401 / 403

@@ -19,7 +19,7 @@ import io
 import json
 import uuid
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import select
@@ -41,8 +41,8 @@ from service.schemas import (
     WaferStatus,
 )
 
-EXPORT_FORMAT = "fabloop-campaign"
-EXPORT_VERSION = 1
+EXPORT_FORMAT: Final = "fabloop-campaign"
+EXPORT_VERSION: Final = 1
 
 _Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
 #: Every integer of a document fits the database's INTEGER (SQLite would store more, PostgreSQL not), so
@@ -548,7 +548,7 @@ def _write_import(session: Session, doc: CampaignExport) -> int:
                 actor=e.actor,
                 data=e.data,
                 wafer_id=wafer_ids.get(e.wafer_index) if e.wafer_index is not None else None,
-                robot_id=robot_ids.get(tuple(e.robot_at)) if e.robot_at is not None else None,
+                robot_id=robot_ids.get((e.robot_at[0], e.robot_at[1])) if e.robot_at is not None else None,
             )
         )
     session.flush()

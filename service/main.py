@@ -200,13 +200,13 @@ class BodyGuard:
 
 
 def _validation_detail(exc: RequestValidationError) -> tuple[str, str, list[dict[str, Any]]]:
-    items = []
+    items: list[dict[str, Any]] = []
     for err in exc.errors():
         loc = [str(p) for p in err.get("loc", ())]
         items.append({"loc": loc, "msg": str(err.get("msg", ""))[:500], "type": str(err.get("type", ""))})
     types = {i["type"] for i in items}
     code = types.pop() if len(types) == 1 else "validation_error"
-    first = items[0] if items else {"loc": [], "msg": "invalid request"}
+    first: dict[str, Any] = items[0] if items else {"loc": [], "msg": "invalid request"}
     message = f"{'.'.join(first['loc'])}: {first['msg']}" if first["loc"] else first["msg"]
     if len(items) > 1:
         message += f" (and {len(items) - 1} more)"

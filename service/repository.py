@@ -12,9 +12,9 @@ from __future__ import annotations
 import uuid
 from collections.abc import Sequence
 from datetime import datetime
-from typing import Any
+from typing import Any, NamedTuple
 
-from sqlalchemy import Row, bindparam, case, func, select, update
+from sqlalchemy import CursorResult, bindparam, case, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -236,7 +236,7 @@ _FENCE_CLAIM = (
     .where(Claim.id == bindparam("claim_id"))
     .with_for_update(key_share=True)
 )
-_ROBOT = Robot.__table__
+_ROBOT = Robot.metadata.tables[Robot.__tablename__]
 _COUNT_TRIAL = (
     update(_ROBOT)
     .where(_ROBOT.c.id == bindparam("robot_id"))
@@ -250,14 +250,27 @@ _COUNT_TRIAL = (
     )
     .returning(_ROBOT.c.morphology)
 )
-_TRIAL = ControllerTrial.__table__
+_TRIAL = ControllerTrial.metadata.tables[ControllerTrial.__tablename__]
 _INSERT_TRIAL_IF_NEW = {
     "postgresql": postgresql.insert(_TRIAL).on_conflict_do_nothing().returning(_TRIAL.c.id),
     "sqlite": sqlite.insert(_TRIAL).on_conflict_do_nothing().returning(_TRIAL.c.id),
 }
 
 
-def fence_claim(session: Session, claim_id: int) -> Row[Any]:
+class ClaimFence(NamedTuple):
+    """The fields of a claim that a fenced write checks (read by :func:`fence_claim`)."""
+
+    id: int
+    robot_id: int
+    campaign_id: int
+    token_id: int | None
+    worker: str
+    status: str
+    epoch: int
+    lease_expires_at: datetime
+
+
+def fence_claim(session: Session, claim_id: int) -> ClaimFence:
     """The fencing fields of a claim, its row locked: what a trial post checks (one Core statement).
 
     Raises:
@@ -266,7 +279,7 @@ def fence_claim(session: Session, claim_id: int) -> Row[Any]:
     row = session.execute(_FENCE_CLAIM, {"claim_id": claim_id}).first()
     if row is None:
         raise ClaimNotFound(f"claim {claim_id} does not exist")
-    return row
+    return ClaimFence._make(row)
 
 
 def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]:
@@ -423,6 +436,12 @@ def expired_claim_ids(session: Session, *, now: datetime, limit: int = 100) -> l
     return list(session.scalars(stmt).all())
 
 
+def _rowcount(result: Any) -> int:
+    """Rows an UPDATE matched (``Session.execute`` is typed as returning a plain ``Result``)."""
+    assert isinstance(result, CursorResult)
+    return result.rowcount
+
+
 def expire_claim_if_lapsed(session: Session, *, claim_id: int, now: datetime) -> bool:
     """One conditional UPDATE: mark the claim expired if it is still active and its lease has lapsed.
 
@@ -435,7 +454,7 @@ def expire_claim_if_lapsed(session: Session, *, claim_id: int, now: datetime) ->
         .values(status=ClaimStatus.EXPIRED.value, ended_at=now, end_reason="lease expired")
         .execution_options(synchronize_session=False)
     )
-    return session.execute(stmt).rowcount == 1  # type: ignore[attr-defined]
+    return _rowcount(session.execute(stmt)) == 1
 
 
 def best_of_trials(trials: Sequence[ControllerTrial]) -> tuple[float | None, uuid.UUID | None, float | None]:
@@ -457,7 +476,7 @@ def best_of_trials(trials: Sequence[ControllerTrial]) -> tuple[float | None, uui
 def touch_worker(session: Session, *, name: str, token_id: int | None, now: datetime) -> None:
     """Record that worker ``name`` was seen now (insert it the first time)."""
     stmt = update(Worker).where(Worker.name == name).values(last_seen_at=now, token_id=token_id)
-    if session.execute(stmt.execution_options(synchronize_session=False)).rowcount:  # type: ignore[attr-defined]
+    if _rowcount(session.execute(stmt.execution_options(synchronize_session=False))):
         return
     try:
         with session.begin_nested():

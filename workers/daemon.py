@@ -64,7 +64,7 @@ def run_daemon(settings: WorkerSettings, *, install_signals: bool = True) -> tup
     progress = SlotProgress(
         settings.concurrency, enabled=settings.progress and settings.evaluator != "manual"
     )
-    configure_logging(json_lines=settings.log_json, level=settings.log_level, stream=_Stderr())  # type: ignore[arg-type]
+    configure_logging(json_lines=settings.log_json, level=settings.log_level, stream=_Stderr())
     from workers.client import ServiceClient
 
     client = ServiceClient.connect(

@@ -13,9 +13,19 @@ import json
 import logging
 import sys
 import time
-from typing import IO, Any
+from typing import Any, Protocol
 
 LOGGER_NAME = "fabloop.worker"
+
+
+class TextSink(Protocol):
+    """Where log lines go: a text stream, or anything with ``write`` and ``flush``."""
+
+    def write(self, text: str, /) -> object: ...
+
+    def flush(self) -> object: ...
+
+
 log = logging.getLogger(LOGGER_NAME)
 
 
@@ -60,7 +70,7 @@ class TextFormatter(logging.Formatter):
 
 
 def configure_logging(
-    *, json_lines: bool, level: str = "INFO", stream: IO[str] | None = None
+    *, json_lines: bool, level: str = "INFO", stream: TextSink | None = None
 ) -> logging.Handler:
     """Send the worker's events to ``stream`` (stderr by default), replacing earlier handlers.
 

@@ -28,8 +28,9 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TypeVar
 
-from service.schemas import ClaimGranted, TrialReport
+from service.schemas import ClaimGranted, TrialPublic, TrialReport
 from workers.client import (
     ClientError,
     Forbidden,
@@ -48,6 +49,8 @@ from workers.lease import Heartbeater, Lease
 from workers.logs import emit
 from workers.progress import SlotProgress
 from workers.retry import call_with_retry
+
+T = TypeVar("T")
 
 EvaluatorFactory = Callable[[], TrialEvaluator]
 
@@ -202,7 +205,7 @@ class RobotRun:
             "campaign_id": c.campaign.id,
         }
 
-    def _retry(self, fn: Callable[[], object], what: str, *, deadline_s: float | None = None) -> object:
+    def _retry(self, fn: Callable[[], T], what: str, *, deadline_s: float | None = None) -> T:
         return call_with_retry(
             fn,
             what=what,
@@ -231,16 +234,15 @@ class RobotRun:
             return 0
         campaign_id = self.claim.campaign.id
 
-        def fetch() -> list[object]:
+        def fetch() -> list[TrialPublic]:
             return list(
                 self.client.iter_campaign_trials(campaign_id, after=self._cursor, timeout_s=self.timeout_s)
             )
 
         items = self._retry(fetch, "campaign_trials")
-        assert isinstance(items, list)
         if items:
-            self._cursor = max(t.id for t in items)  # type: ignore[attr-defined]
-        new = tuner.tell_shared(items)  # type: ignore[arg-type]
+            self._cursor = max(t.id for t in items)
+        new = tuner.tell_shared(items)
         if new:
             emit(logging.INFO, "shared_trials", **self._fields(), new=new, cursor=self._cursor)
         return new
@@ -416,7 +418,7 @@ class RobotRun:
             emit(logging.WARNING, "trial_rejected", **fields, status=exc.status, error=str(exc)[:300])
             raise
         self.stats.trials_posted += 1
-        tuner.tell_own([stored])  # type: ignore[list-item]
+        tuner.tell_own([stored])
         self._show(tuner, f"robot {claim.robot.id} ")
         emit(
             logging.INFO,
@@ -484,7 +486,7 @@ class Worker:
         self.stop.graceful.wait(random.uniform(0.5, 1.5) * base_s)
 
     def _claim(self, slot: int) -> ClaimGranted | None:
-        return call_with_retry(  # type: ignore[return-value]
+        return call_with_retry(
             lambda: self.client.claim(
                 worker_name=self.slot_name(slot),
                 campaign_id=self.settings.campaign_id,

@@ -158,7 +158,7 @@ def build_campaign(
                 session.add(robot)
                 session.flush()
                 robot_ids.append(robot.id)
-                if status == "done":
+                if robot.best_reward is not None:
                     best = max(best, (robot.best_reward, robot.id))
                 event_rows.append(
                     {

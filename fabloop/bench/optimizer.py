@@ -134,7 +134,9 @@ def _suggest_timing(n: int, rng: Any, n_asks: int) -> dict[str, Any]:
     t0, c0 = time.perf_counter(), time.process_time()
     search.refit()
     refit_s, refit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    ask_s, periodic, cpu_s = [], [], []
+    ask_s: list[float] = []
+    periodic: list[float] = []
+    cpu_s: list[float] = []
     for _ in range(n_asks):
         due = search.refit_due
         t0, c0 = time.perf_counter(), time.process_time()

@@ -356,11 +356,10 @@ class Load:
 
         def body(i: int, deadline: float, w: Window) -> None:
             client = self.clients[i]
-            if self.grants[i] is None:
-                self.grants[i] = self._claim(i)
-                self.next_index[i] = len(self.grants[i]["trials"])
             grant = self.grants[i]
-            assert grant is not None
+            if grant is None:
+                grant = self.grants[i] = self._claim(i)
+                self.next_index[i] = len(grant["trials"])
             path = f"/api/v1/claims/{grant['claim_id']}/trials"
             while time.perf_counter() < deadline:
                 index = self.next_index[i]
@@ -501,7 +500,7 @@ def grow(url: str, campaign_id: int, robot_ids: list[int], start: dict[int, int]
         if engine.dialect.name == "postgresql":
             _copy_rows(engine, rows)
         else:
-            table = ControllerTrial.__table__
+            table = ControllerTrial.metadata.tables[ControllerTrial.__tablename__]
             with engine.begin() as conn:
                 batch: list[dict] = []
                 for row in rows:

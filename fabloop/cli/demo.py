@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -70,7 +70,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}", err=True)
             raise typer.Exit(2)
         config = DemoConfig(**PRESETS[preset])
-        overrides = {
+        overrides: dict[str, Any] = {
             "wafers": wafers,
             "robots": robots,
             "trials": trials,

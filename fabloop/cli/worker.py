@@ -73,7 +73,7 @@ def register(app: typer.Typer) -> None:
             "progress": False if no_progress else None,
         }
         try:
-            settings = WorkerSettings(**{k: v for k, v in flags.items() if v is not None})
+            settings = WorkerSettings.model_validate({k: v for k, v in flags.items() if v is not None})
         except ValidationError as exc:
             typer.echo(f"invalid worker settings:\n{exc}", err=True)
             raise typer.Exit(2) from None

@@ -82,6 +82,8 @@ def create_tokens(db_url: str, names: dict[str, str]) -> dict[str, str]:
     Returns:
         The plaintext tokens by role (shown once; only their hashes are stored).
     """
+    from sqlalchemy.orm import Session
+
     from service import auth
     from service.clock import utc_now
     from service.config import Settings
@@ -92,10 +94,11 @@ def create_tokens(db_url: str, names: dict[str, str]) -> dict[str, str]:
     try:
         out: dict[str, str] = {}
         for role_name, token_name in names.items():
-            role = Role(role_name)
-            out[role_name] = db.write(
-                lambda s, r=role, n=token_name: auth.create_token(s, role=r, name=n, now=utc_now())[1]
-            )
+
+            def create(session: Session, role: Role = Role(role_name), name: str = token_name) -> str:
+                return auth.create_token(session, role=role, name=name, now=utc_now())[1]
+
+            out[role_name] = db.write(create)
         return out
     finally:
         db.dispose()

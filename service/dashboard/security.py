@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections.abc import MutableMapping
 
+from starlette.datastructures import MutableHeaders
+
 #: The dashboard's Content-Security-Policy.
 CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
@@ -30,7 +32,7 @@ HEADERS = {
 IMAGE_CSP = "default-src 'none'; sandbox"
 
 
-def secure(headers: MutableMapping[str, str]) -> None:
+def secure(headers: MutableMapping[str, str] | MutableHeaders) -> None:
     """Add :data:`HEADERS` to a response's headers (keeping a stricter CSP already set)."""
     for name, value in HEADERS.items():
         if name == "Content-Security-Policy" and name in headers:

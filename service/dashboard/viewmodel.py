@@ -13,7 +13,7 @@ import threading
 from collections import OrderedDict, defaultdict
 from collections.abc import Sequence
 from datetime import datetime
-from typing import Any
+from typing import Any, overload
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -45,6 +45,10 @@ def _iso(value: datetime | None) -> str | None:
     return value.isoformat() if value is not None else None
 
 
+@overload
+def _f(value: float, digits: int = 6) -> float: ...
+@overload
+def _f(value: float | None, digits: int = 6) -> float | None: ...
 def _f(value: float | None, digits: int = 6) -> float | None:
     return None if value is None else float(f"{value:.{digits}g}")
 
@@ -94,7 +98,7 @@ def campaign_rows(session: Session, *, before: int | None, limit: int) -> list[d
     campaigns = repository.list_campaigns(session, before=before, limit=limit)
     ids = [c.id for c in campaigns]
     complete: dict[int, int] = {}
-    best: dict[int, float] = {}
+    best: dict[int, float | None] = {}
     done: dict[int, int] = {}
     if ids:
         complete = dict(
@@ -181,13 +185,13 @@ def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
 def _running_best(values: Sequence[tuple[int, float]]) -> list[list[float]]:
     """The points ``[x, best so far]`` where the best changes, plus the last point."""
     out: list[list[float]] = []
-    best = None
+    best: float | None = None
     for x, v in values:
         if best is None or v > best:
             best = v
-            out.append([x, _f(best)])
+            out.append([x, _f(v)])
     if values and out and out[-1][0] != values[-1][0]:
-        out.append([values[-1][0], _f(best)])
+        out.append([values[-1][0], out[-1][1]])  # the best so far is the last change's
     return out
 
 
@@ -307,7 +311,9 @@ def campaign_data(
         if best is not None and (tuned or w.status == _COMPLETE):
             cycles.append([cycle, _f(best)])
     by_done = sorted(done, key=lambda r: (r.done_at is None, r.done_at or datetime.min, r.id))
-    morphologies = _running_best([(k + 1, r.best_reward) for k, r in enumerate(by_done)])
+    morphologies = _running_best(
+        [(k + 1, r.best_reward) for k, r in enumerate(by_done) if r.best_reward is not None]
+    )
     experiments = _running_best([(k + 1, t[2]) for k, t in enumerate(trials)])
 
     # Per-robot controller learning curves (best so far against the trial index).
@@ -350,7 +356,7 @@ def campaign_data(
         }
 
     latest = wafer_cards[-1] if wafer_cards else None
-    counts = defaultdict(int)
+    counts: defaultdict[str, int] = defaultdict(int)
     for r in robots:
         counts[r.status] += 1
     return {

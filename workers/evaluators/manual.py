@@ -65,12 +65,12 @@ class LineReader:
                 else:
                     self._eof = True
         if b"\n" in self._buffer:
-            line, self._buffer = self._buffer.split(b"\n", 1)
+            raw, self._buffer = self._buffer.split(b"\n", 1)
         elif self._buffer:
-            line, self._buffer = self._buffer, b""
+            raw, self._buffer = self._buffer, b""
         else:
             return None
-        return line.decode("utf-8", errors="replace").rstrip("\r")
+        return raw.decode("utf-8", errors="replace").rstrip("\r")
 
 
 def _fmt(value: float) -> str:
