@@ -32,7 +32,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -42,6 +42,21 @@ from fabloop.bench.compare_presets import BASELINE_METHODS, HPC_METHODS, Preset
 EvaluateFn = Callable[[np.ndarray, np.ndarray], dict[str, Any]]
 #: Receives each evaluation row (a JSON-ready dict) as soon as it is made.
 RecordFn = Callable[[dict[str, Any]], None]
+
+
+class HpcBudget(Protocol):
+    """The budget fields an HPC-BBO campaign reads (a :class:`Preset` has them; so does the suite's)."""
+
+    @property
+    def n_wafers(self) -> int: ...
+    @property
+    def wafer_size(self) -> int: ...
+    @property
+    def n_ctrl_iters(self) -> int: ...
+    @property
+    def n_ctrl_init(self) -> int: ...
+    @property
+    def share_every(self) -> int: ...
 
 
 @dataclass
@@ -144,16 +159,62 @@ def run_method(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, rec
         raise ValueError(f"unknown method {method!r}")
 
 
+def run_hpc_campaign(
+    method: str,
+    seed: int,
+    budget: HpcBudget,
+    evaluate: EvaluateFn,
+    record: RecordFn,
+    *,
+    controller_space: Any,
+    morphology_space: Any,
+) -> None:
+    """One HPC-BBO campaign (any of :data:`HPC_METHODS`) on arbitrary spaces, the schedule of ``compare``.
+
+    The same loop as :func:`run_method` runs on the hexapod, with the given spaces instead of the
+    paper's; the benchmark suite (:mod:`fabloop.bench.suite_run`) drives it on its test functions.
+
+    Args:
+        method: ``hpc-bbo-contextual``, ``hpc-bbo`` or ``hpc-bbo-contextual-parallel``.
+        seed: Seed of the run (the streams are those of :func:`run_method`).
+        budget: Wafers, robots per wafer, controller iterations and random initial controllers.
+        evaluate: ``(theta_m, theta_c) -> result`` (the keys of :data:`EvaluateFn`).
+        record: Callback receiving each evaluation row.
+        controller_space: :class:`optimizer.Space` of the controller.
+        morphology_space: :class:`optimizer.Space` of the morphology.
+
+    Raises:
+        ValueError: on a method that is not an HPC-BBO variant.
+    """
+    if method not in HPC_METHODS:
+        raise ValueError(f"{method!r} is not an HPC-BBO method ({', '.join(sorted(HPC_METHODS))})")
+    spaces = (controller_space, morphology_space)
+    _run_hpc(method, seed, budget, evaluate, RunLog(method, seed, record), spaces=spaces)
+
+
+def _paper_spaces() -> tuple[Any, Any]:
+    from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE
+
+    return PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE
+
+
 # -- HPC-BBO -------------------------------------------------------------------------------------------------
 def _controller_search(
-    preset: Preset, seed: int, robot: int, theta_m: np.ndarray, contextual: bool, warm_start: Any = None
+    preset: HpcBudget,
+    seed: int,
+    robot: int,
+    theta_m: np.ndarray,
+    contextual: bool,
+    warm_start: Any = None,
+    *,
+    spaces: tuple[Any, Any],
 ) -> Any:
     """A robot's :class:`optimizer.ControllerSearch` (contextual: warm-started from the previous robot's fit)."""
-    from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, ControllerSearch, UcbSettings
+    from optimizer import ControllerSearch, UcbSettings
 
     return ControllerSearch(
-        controller_space=PAPER_CONTROLLER_SPACE,
-        morphology_space=PAPER_MORPHOLOGY_SPACE,
+        controller_space=spaces[0],
+        morphology_space=spaces[1],
         morphology=theta_m,
         contextual=contextual,
         n_init=preset.n_ctrl_init,
@@ -196,12 +257,22 @@ def _step(
     return theta_c, float(result["reward"]), is_bo
 
 
-def _run_hpc(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, log: RunLog) -> None:
-    from optimizer import PAPER_MORPHOLOGY_SPACE, UcbSettings, propose_wafer
+def _run_hpc(
+    method: str,
+    seed: int,
+    preset: HpcBudget,
+    evaluate: EvaluateFn,
+    log: RunLog,
+    *,
+    spaces: tuple[Any, Any] | None = None,
+) -> None:
+    from optimizer import UcbSettings, propose_wafer
 
+    spaces = spaces if spaces is not None else _paper_spaces()
+    morphology_space = spaces[1]
     contextual = method != "hpc-bbo"
     rng_morph = np.random.default_rng([seed, 0])
-    d_m = PAPER_MORPHOLOGY_SPACE.dim
+    d_m = morphology_space.dim
     X_done = np.zeros((0, d_m))
     y_done = np.zeros(0)
     campaign: list[_Trial] = []  # every trial so far (the shared contextual data)
@@ -210,7 +281,7 @@ def _run_hpc(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, log: 
     for w in range(preset.n_wafers):
         wafer = np.asarray(
             propose_wafer(
-                space=PAPER_MORPHOLOGY_SPACE,
+                space=morphology_space,
                 X_done=X_done,
                 y_done=y_done,
                 K=preset.wafer_size,
@@ -223,12 +294,12 @@ def _run_hpc(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, log: 
         robots = list(range(robot, robot + len(wafer)))
         if method == "hpc-bbo-contextual-parallel":
             scores, trials, hyper = _tune_wafer_parallel(
-                preset, seed, w + 1, robots, wafer, campaign, hyper, evaluate, log
+                preset, seed, w + 1, robots, wafer, campaign, hyper, evaluate, log, spaces=spaces
             )
         else:
             scores, trials = [], []
             for slot, (r, theta_m) in enumerate(zip(robots, wafer)):
-                search = _controller_search(preset, seed, r, theta_m, contextual, hyper)
+                search = _controller_search(preset, seed, r, theta_m, contextual, hyper, spaces=spaces)
                 if contextual:
                     _tell_shared(search, campaign + trials)
                 best, own = _tune_robot(
@@ -255,7 +326,7 @@ def _tell_shared(search: Any, trials: list[_Trial]) -> None:
 
 
 def _tune_robot(
-    preset: Preset,
+    preset: HpcBudget,
     search: Any,
     theta_m: np.ndarray,
     evaluate: EvaluateFn,
@@ -281,7 +352,7 @@ def _tune_robot(
 
 
 def _tune_wafer_parallel(
-    preset: Preset,
+    preset: HpcBudget,
     seed: int,
     cycle: int,
     robots: list[int],
@@ -290,6 +361,8 @@ def _tune_wafer_parallel(
     hyper: Any,
     evaluate: EvaluateFn,
     log: RunLog,
+    *,
+    spaces: tuple[Any, Any],
 ) -> tuple[list[float], list[_Trial], Any]:
     """Tune the robots of one wafer together, round-robin, sharing new trials every ``share_every`` rounds.
 
@@ -299,7 +372,7 @@ def _tune_wafer_parallel(
     K = len(robots)
     searches = []
     for r, theta_m in zip(robots, wafer):
-        search = _controller_search(preset, seed, r, theta_m, True, hyper)
+        search = _controller_search(preset, seed, r, theta_m, True, hyper, spaces=spaces)
         _tell_shared(search, campaign)
         searches.append(search)
     unshared: list[list[_Trial]] = [[] for _ in range(K)]  # siblings' trials robot k has not been told

@@ -2,7 +2,7 @@
 
 import typer
 
-from fabloop.bench import compare, dashboard, optimizer, service, sim
+from fabloop.bench import compare, dashboard, optimizer, service, sim, suite
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -11,3 +11,4 @@ sim.register(app)  # bench sim
 service.register(app)  # bench service
 compare.register(app)  # bench compare, bench report
 dashboard.register(app)  # bench dashboard
+suite.register(app)  # bench suite
