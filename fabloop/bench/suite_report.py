@@ -58,10 +58,10 @@ def bound_flags(U: np.ndarray, tol: float = BOUND_TOL) -> np.ndarray:
 def duplicate_flags(U: np.ndarray, robots: Sequence[int], radius: float = DUPLICATE_RADIUS) -> np.ndarray:
     """``(n,)`` booleans: row ``j`` lies within ``radius`` of an earlier row ``i < j`` of the same robot."""
     U = np.asarray(U, dtype=float)
-    robots = np.asarray(robots)
+    owner = np.asarray(robots)
     out = np.zeros(U.shape[0], dtype=bool)
     for j in range(1, U.shape[0]):
-        earlier = U[:j][robots[:j] == robots[j]]
+        earlier = U[:j][owner[:j] == owner[j]]
         if earlier.size:
             out[j] = bool(np.min(np.linalg.norm(earlier - U[j], axis=1)) <= radius)
     return out
