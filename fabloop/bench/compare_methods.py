@@ -42,6 +42,21 @@ from fabloop.bench.compare_presets import BASELINE_METHODS, HPC_METHODS, Preset
 EvaluateFn = Callable[[np.ndarray, np.ndarray], dict[str, Any]]
 #: Receives each evaluation row (a JSON-ready dict) as soon as it is made.
 RecordFn = Callable[[dict[str, Any]], None]
+#: The simulator's credibility figures (``sim.credibility.FIGURE_NAMES``), copied into a row when the
+#: evaluator's result has them, so a run directory can be audited without re-simulating it.
+ROW_FIGURES: tuple[str, ...] = (
+    "airborne_fraction",
+    "power_peak_w",
+    "power_mean_w",
+    "stance_slip_m_s",
+    "body_speed_m_s",
+    "slip_ratio",
+    "noslip_bound_m",
+    "noslip_ratio",
+    "pitch_peak_deg",
+    "roll_peak_deg",
+    "contact_force_peak_bw",
+)
 
 
 class HpcBudget(Protocol):
@@ -109,7 +124,7 @@ class RunLog:
             theta_c: ``(8,)`` controller, physical units.
             phase: ``init`` (random design), ``bo`` (GP-UCB), ``es`` (CMA-ES) or ``random``.
             scored: Whether the trial counts towards the robot's ``R*`` (HPC-BBO: BO phase only, §8.4).
-            result: The evaluator's outcome.
+            result: The evaluator's outcome (its :data:`ROW_FIGURES`, when present, go into the row).
             ask_s: Wall time the optimiser took to propose this trial, s.
         """
         row = {
@@ -133,6 +148,7 @@ class RunLog:
             "wall_s": float(result["wall_s"]),
             "ask_s": float(ask_s),
         }
+        row.update({k: float(result[k]) for k in ROW_FIGURES if k in result})
         self.n_experiments += 1
         self._record(row)
 

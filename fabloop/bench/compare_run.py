@@ -3,7 +3,8 @@
 Layout of a run directory ``runs/<name>/``::
 
     manifest.json                    preset, methods, seeds, SimConfig (+ hash), the command, git revision
-    rows/<method>__seed<k>.jsonl     a finished run: one §8.8 row per evaluation, in experiment order
+    rows/<method>__seed<k>.jsonl     a finished run: one §8.8 row per evaluation, in experiment order,
+                                     with the episode's credibility figures (``ROW_FIGURES``)
     rows/<method>__seed<k>.jsonl.part  a run in progress (or interrupted)
 
 Resume (``--resume``): finished runs are skipped. An interrupted run is re-executed from its seed, and
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fabloop.bench.compare_methods import ROW_FIGURES
 from fabloop.bench.compare_presets import BASELINE_METHODS, METHODS, Preset
 
 MANIFEST = "manifest.json"
@@ -249,6 +251,7 @@ class ReplayingEvaluator:
                     "saturation_fraction": row["saturation"],
                     "fell_over": row["fell_over"],
                     "wall_s": row["wall_s"],
+                    **{k: row[k] for k in ROW_FIGURES if k in row},
                 }
             self._logged = []  # diverged: everything from here on is simulated
         self.simulated += 1
@@ -285,6 +288,7 @@ def run_task(spec: TaskSpec) -> dict[str, Any]:
             "saturation_fraction": res.saturation_fraction,
             "fell_over": res.fell_over,
             "wall_s": res.wall_s,
+            **{k: getattr(res, k) for k in ROW_FIGURES},
         }
 
     replay = ReplayingEvaluator(simulate, logged)

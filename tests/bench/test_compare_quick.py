@@ -17,6 +17,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fabloop.bench.compare_analysis import cross_table, first_reaching, run_curves
+from fabloop.bench.compare_methods import ROW_FIGURES
 from fabloop.bench.compare_presets import BASELINE_METHODS, METHODS, PRESETS
 from fabloop.bench.compare_run import read_rows
 
@@ -25,7 +26,7 @@ pytestmark = pytest.mark.slow
 ROW_KEYS = {
     "run_id", "seed", "method", "cycle", "morphology_index", "slot", "trial", "experiment_index",
     "theta_c", "theta_m", "reward", "phase", "scored", "dx", "dy", "saturation", "fell_over",
-    "wall_s", "ask_s", "config_hash",
+    "wall_s", "ask_s", "config_hash", *ROW_FIGURES,
 }  # fmt: skip
 
 

@@ -185,6 +185,11 @@ def test_sim_evaluator_records_the_config_hash() -> None:
         evaluator.close()
     assert out.provenance.kind == "sim" and out.provenance.config_hash == evaluator.config.config_hash()
     assert {"dx", "dy", "saturation_fraction", "fell_over"} <= set(out.metrics)
+    # the episode's credibility figures are stored with the trial
+    from sim.credibility import FIGURE_NAMES
+
+    assert set(FIGURE_NAMES) <= set(out.metrics)
+    assert 0.0 <= out.metrics["airborne_fraction"] <= 1.0 and out.metrics["power_peak_w"] >= 0.0
     assert out.wall_s > 0
 
 

@@ -41,7 +41,13 @@ class SimTrialEvaluator:
         self._sim = SimEvaluator(config)
 
     def evaluate(self, trial: TrialSpec, *, cancel: threading.Event) -> TrialOutcome:
-        """Simulate one episode; the result carries the config hash as provenance."""
+        """Simulate one episode; the result carries the config hash as provenance.
+
+        The metrics are every number of the :class:`sim.rollout.RolloutResult` but the reward and the
+        wall time: displacement, final height, falls, saturation and the episode's credibility figures
+        (airborne fraction, joint power, slip, no-slip ratio, peak pitch and roll; see
+        :mod:`sim.credibility`), so a stored trial can be audited without re-simulating it.
+        """
         if cancel.is_set():
             raise TrialAborted("cancelled before the episode started")
         morphology = _in_sim_order(trial.named_morphology(), _SIM_MORPHOLOGY, "morphology")
