@@ -258,17 +258,11 @@ class CredibilityCollector:
             return CredibilityFigures(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
         angles = np.frombuffer(self._angles, dtype=np.float64).reshape(n + 1, 2 * n_legs)
         power = np.maximum(np.frombuffer(self._joint_power, dtype=np.float64).reshape(n, -1), 0.0).sum(axis=1)
-        swing, lift = angles[:, :n_legs], angles[:, n_legs:]
-        rho = self._reach * np.sin(self._splay + 0.5 * (lift[:-1] + lift[1:]))
-        travel = rho * (np.sin(swing[:-1]) - np.sin(swing[1:]))  # > 0: foot moves backwards
-        bound_back = float(np.maximum(travel.max(axis=1), 0.0).sum())
-        bound_fwd = float(np.maximum((-travel).max(axis=1), 0.0).sum())
+        bound_back, bound_fwd = noslip_bounds(
+            angles[:, :n_legs], angles[:, n_legs:], reach_m=self._reach, splay_rad=self._splay
+        )
         bound = bound_back if dx >= 0.0 else bound_fwd
-
-        quat = np.frombuffer(self._quats, dtype=np.float64).reshape(n, 4)
-        qx, qy, qz, qw = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-        roll = np.arctan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-        pitch = np.arcsin(np.clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
+        roll, pitch = roll_pitch_rad(np.frombuffer(self._quats, dtype=np.float64).reshape(n, 4))
         body_speed = float(np.mean(self._speeds))
         stance_slip = self._slip_sum / self._slip_count if self._slip_count else 0.0
         return CredibilityFigures(
@@ -285,6 +279,42 @@ class CredibilityCollector:
             contact_force_peak_bw=max(self._forces) / self._weight,
             n_samples=n,
         )
+
+
+def noslip_bounds(
+    swing_rad: np.ndarray, lift_rad: np.ndarray, *, reach_m: Sequence[float] | np.ndarray, splay_rad: float
+) -> tuple[float, float]:
+    """Distances the joint motion allows without foot slip, backwards and forwards, m.
+
+    Args:
+        swing_rad: ``(n + 1, legs)`` swing angles at the start and after each of ``n`` steps, rad.
+        lift_rad: ``(n + 1, legs)`` lift angles, rad.
+        reach_m: ``(legs,)`` pivot to end-cap centre, ``L_k - r``, m.
+        splay_rad: Leg splay at zero lift, rad.
+
+    Returns:
+        ``(backward, forward)``: the sum over steps of the largest backward (forward) foot travel
+        ``rho_k * |sin swing_k(t) - sin swing_k(t + 1)|`` among the legs moving that way, with
+        ``rho_k = reach_k * sin(splay + lift_k)`` at the step's mean lift.
+    """
+    swing = np.asarray(swing_rad, dtype=np.float64)
+    lift = np.asarray(lift_rad, dtype=np.float64)
+    if len(swing) < 2:
+        return 0.0, 0.0
+    rho = np.asarray(reach_m, dtype=np.float64) * np.sin(splay_rad + 0.5 * (lift[:-1] + lift[1:]))
+    travel = rho * (np.sin(swing[:-1]) - np.sin(swing[1:]))  # > 0: the foot moves backwards
+    backward = float(np.maximum(travel.max(axis=1), 0.0).sum())
+    forward = float(np.maximum((-travel).max(axis=1), 0.0).sum())
+    return backward, forward
+
+
+def roll_pitch_rad(quat_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll (about x) and pitch (about y) of ``(n, 4)`` quaternions ``(x, y, z, w)``, z-y-x Euler, rad."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    qx, qy, qz, qw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    pitch = np.arcsin(np.clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
+    return roll, pitch
 
 
 def refined_configs(config: SimConfig) -> dict[str, SimConfig]:
