@@ -323,10 +323,9 @@ def refined_configs(config: SimConfig) -> dict[str, SimConfig]:
     - ``"default"``: ``config`` itself;
     - ``"solver_x2"``: twice the constraint-solver iterations;
     - ``"dt_half"``: half the physics time step with the actuator's response held fixed. The control
-      period stays 50 ms (twice the substeps). If the config defines its actuator by a time constant
-      (an ``actuator_time_constant_s`` field), halving the step leaves the response alone by itself.
-      Otherwise the motor is PyBullet's position control, whose target rate
-      ``position_gain * error / time_step_s`` doubles when the step halves, so the gain is halved too.
+      period stays 50 ms (twice the substeps) and the settle keeps its duration. The actuator is defined
+      by its time constant and its speed and torque limits, none of which depends on the step (the
+      PyBullet gain is derived from the step and the time constant), so only the step changes.
 
     Args:
         config: The reference settings.
@@ -334,14 +333,10 @@ def refined_configs(config: SimConfig) -> dict[str, SimConfig]:
     Returns:
         ``{"default", "solver_x2", "dt_half"}`` configs.
     """
-    names = {f.name for f in fields(config)}
-    half: dict[str, Any] = {"time_step_s": config.time_step_s / 2.0}
-    if "actuator_time_constant_s" not in names:
-        half["position_gain"] = config.position_gain / 2.0
     return {
         "default": config,
         "solver_x2": config.replace(solver_iterations=2 * config.solver_iterations),
-        "dt_half": config.replace(**half),
+        "dt_half": config.replace(time_step_s=config.time_step_s / 2.0),
     }
 
 

@@ -103,10 +103,8 @@ def test_refined_configs_double_the_iterations_and_halve_the_step_with_the_actua
     assert half.control_period_s == base.control_period_s and half.n_control_steps == 50
     # PyBullet's position motor asks for the rate position_gain * error / time_step_s: held fixed
     assert half.position_gain / half.time_step_s == pytest.approx(base.position_gain / base.time_step_s)
-    names = {f.name for f in dataclasses.fields(SimConfig)}
-    for name in ("actuator_time_constant_s", "joint_speed_limit_rad_s", "joint_torque_limit_nm"):
-        if name in names:
-            assert getattr(half, name) == getattr(base, name)
+    for name in ("actuator_time_constant_s", "joint_speed_limit_rad_s", "joint_torque_limit_nm", "settle_s"):
+        assert getattr(half, name) == getattr(base, name)
     assert len({c.config_hash() for c in configs.values()}) == 3
 
 
@@ -208,9 +206,7 @@ def test_a_walking_gait_has_finite_figures_within_its_kinematics(ev) -> None:
     # |d sin(swing)/dt| <= the joint speed, and the reach is at most (L - r) sin(splay + lift_max)
     geo = cfg.geometry
     reach = (geo.leg_length_m - geo.leg_radius_m) * math.sin(geo.leg_splay_rad + cfg.lift_max_rad)
-    speed = getattr(cfg, "joint_speed_limit_rad_s", None)
-    if speed is not None:
-        assert r.noslip_bound_m <= 1.1 * cfg.episode_s * reach * speed
+    assert r.noslip_bound_m <= 1.1 * cfg.episode_s * reach * cfg.joint_speed_limit_rad_s
     assert r.contact_force_peak_bw >= 1.0  # walking loads the feet at least with the weight, sometimes
 
 
