@@ -175,7 +175,7 @@ def audit_cmd(
     source: Path = typer.Argument(
         ...,
         help="A bench-compare run directory (rows.jsonl, rows.jsonl.gz or rows/*.jsonl) or rows file, "
-        "a campaign export JSON, or a JSON list of [morphology, controller] pairs.",
+        "a campaign export JSON, or a JSON list of (morphology, controller) pairs.",
     ),
     top: int = typer.Option(10, "--top", "-n", min=1, help="Audit the N best distinct robots."),
     steps: int | None = typer.Option(
