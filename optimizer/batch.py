@@ -16,7 +16,9 @@ import numpy as np
 from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.gp import GaussianProcess
 from optimizer.maximize import ranked_maxima
-from optimizer.settings import UcbSettings
+from optimizer.settings import GpFitSettings, UcbSettings
+from optimizer.signal import NOISE_VARIANCE_MAX, sees_signal
+from optimizer.space import sobol_points
 from optimizer.types import FloatArray
 
 #: Two points closer than this (max-norm, unit cube) count as the same point.
@@ -37,8 +39,14 @@ def propose_batch(
     gp: GaussianProcess | None = None,
     n_candidates: int = 2048,
     n_polish: int = 10,
+    no_signal_fallback: bool = True,
 ) -> FloatArray:
     """``q`` distinct points chosen by GP-BUCB.
+
+    When the fitted model sees no signal (:func:`optimizer.signal.sees_signal`), and
+    ``no_signal_fallback`` is on, the batch is instead the first ``q`` points of a scrambled Sobol
+    sequence (skipping pending points' near-copies): a flat model's upper confidence bound would only
+    send the batch to the corners of the box.
 
     Args:
         X: ``(n, d)`` observed points, physical units, inside ``bounds`` (``n >= 1``).
@@ -53,6 +61,7 @@ def propose_batch(
             not modified. Default: a fresh :class:`GaussianProcess`.
         n_candidates: Sobol candidates of the acquisition maximiser.
         n_polish: L-BFGS-B polish starts of the acquisition maximiser.
+        no_signal_fallback: Space-filling points when the model sees no signal (see above).
 
     Returns:
         ``(q, d)`` points, physical units, inside ``bounds``, pairwise distinct and distinct from
@@ -83,10 +92,12 @@ def propose_batch(
         raise ValueError(f"y[{i}] is {y[i]}; rewards must be finite")
     U_pend = np.zeros((0, d)) if pending is None else _to_unit(pending, lo, span, "pending")
 
-    model = GaussianProcess(
-        gp.hyperparameters if gp is not None else None, settings=gp.settings if gp else None
-    )
+    fit_settings = gp.settings if gp else GpFitSettings(noise_variance_bounds=(1e-6, NOISE_VARIANCE_MAX))
+    model = GaussianProcess(gp.hyperparameters if gp is not None else None, settings=fit_settings)
     model.fit(U, y, rng=rng)
+    if no_signal_fallback and not sees_signal(model):
+        fill = [p for p in sobol_points(max(64, 4 * q), d, rng) if not _near_any(p, [*U_pend])]
+        return np.clip(lo + np.array(fill[:q]) * span, lo, lo + span)
     beta_t = beta(int(U.shape[0]), d, settings)
     seeds = U[np.argsort(-y, kind="stable")[:N_SEED_POINTS]]
 

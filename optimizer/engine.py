@@ -14,10 +14,12 @@ import numpy as np
 from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.batch import propose_batch
 from optimizer.gp import GaussianProcess, GpHyperparameters
-from optimizer.maximize import maximize_acquisition
+from optimizer.maximize import ranked_maxima
 from optimizer.settings import ControllerSearchSettings, GpFitSettings, UcbSettings
-from optimizer.space import Space, initial_design
+from optimizer.signal import sees_signal
+from optimizer.space import Space, initial_design, sobol_points
 from optimizer.training_set import select_training_set
+from optimizer.trust_region import TrustRegion
 from optimizer.types import FloatArray
 
 
@@ -169,6 +171,17 @@ class ControllerSearch:
         self._own_in_model = 0  # own trials already in the model (or deliberately left out)
         self._own_at_refit = 0
         self.n_refits = 0
+        self._fill: FloatArray | None = None  # the space-filling sequence of the no-signal fallback
+        self._fill_next = 0
+        s = self.settings
+        self._tr = TrustRegion(
+            length=s.tr_length_init,
+            length_init=s.tr_length_init,
+            length_min=s.tr_length_min,
+            length_max=s.tr_length_max,
+            success_tol=s.tr_success_tol,
+            failure_tol=s.tr_failure_tol or max(4, d_c),
+        )
 
     # -- data ---------------------------------------------------------------------------------------
     @property
@@ -218,6 +231,8 @@ class ControllerSearch:
         if morphology is None:
             self._own_X = np.vstack([self._own_X, U])
             self._own_y = np.concatenate([self._own_y, yv])
+            for value in yv:
+                self._tr.tell(float(value))
             return
         M = np.atleast_2d(self.morphology_space.validate(morphology))
         if M.shape[0] == 1 and X.shape[0] > 1:
@@ -257,20 +272,105 @@ class ControllerSearch:
         self._update_model()
         model = self._model
         assert model is not None
+        if self.settings.no_signal_fallback and not self.model_sees_signal():
+            return self.controller_space.from_unit(self._space_filling_point())
         acq = UcbAcquisition(model, beta(model.n_train, d_c, self.ucb), variance=self.ucb.paper_compat)
         fixed = {d_c + j: float(v) for j, v in enumerate(self._u_morph)} if self.contextual else None
         s = self.settings
-        u = maximize_acquisition(
+        d = model.X_train_.shape[1]
+        seeds = self._seeds(model)
+        points, _ = ranked_maxima(
             acq,
-            model.X_train_.shape[1],
+            d,
             self._rng,
             fixed=fixed,
             n_candidates=s.n_candidates,
             n_polish=s.n_polish,
-            x_seeds=self._seeds(model),
+            x_seeds=seeds,
             f_grad=acq.value_and_grad,
+            box=self._trust_box(model, seeds) if s.trust_region else None,
         )
+        u = self._not_a_duplicate(model, points)
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
+
+    def model_sees_signal(self) -> bool:
+        """Whether the current model can tell controllers apart (:func:`optimizer.signal.sees_signal`)."""
+        return self._model is not None and sees_signal(self._model)
+
+    def _space_filling_point(self) -> FloatArray:
+        """``(d_c,)`` the next unused point of this robot's scrambled Sobol sequence over the unit cube,
+        skipping points within ``duplicate_radius`` of its own trials."""
+        d_c = self.controller_space.dim
+        if self._fill is None or self._fill_next >= self._fill.shape[0]:
+            self._fill = sobol_points(256, d_c, self._rng)
+            self._fill_next = 0
+        r = self.settings.duplicate_radius
+        while self._fill_next < self._fill.shape[0]:
+            u = self._fill[self._fill_next]
+            self._fill_next += 1
+            if self.n_own == 0 or np.sqrt(((self._own_X - u) ** 2).sum(axis=1)).min() >= r:
+                return u
+        return self._rng.random(d_c)
+
+    @property
+    def trust_region(self) -> TrustRegion:
+        """This robot's trust region (its length moves with the robot's own trials)."""
+        return self._tr
+
+    def _incumbent(self, model: GaussianProcess, seeds: FloatArray | None) -> FloatArray:
+        """``(d,)`` model input of the incumbent: the best own trial, else the seed the model rates best."""
+        if self.n_own > 0:
+            best = self._own_X[int(np.argmax(self._own_y))]
+            return self._inputs(best[None, :], None)[0]
+        assert seeds is not None and seeds.shape[0] > 0
+        cands = seeds.copy()
+        if self.contextual:
+            cands[:, self.controller_space.dim :] = self._u_morph
+        return cands[int(np.argmax(model.predict_mean(cands)))]
+
+    def _trust_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+        """The acquisition's search box: the trust region on the controller dims, the cube elsewhere."""
+        d_c = self.controller_space.dim
+        d = model.X_train_.shape[1]
+        if seeds is None or seeds.shape[0] == 0:
+            seeds = model.X_train_[np.argsort(-model.y_train_, kind="stable")[:1]]
+        center = self._incumbent(model, seeds)
+        lengthscales = np.asarray(model.hyperparameters.lengthscales)[:d_c]
+        lo_c, hi_c = self._tr.box(center[:d_c], lengthscales)
+        lower, upper = np.zeros(d), np.ones(d)
+        lower[:d_c], upper[:d_c] = lo_c, hi_c
+        return lower, upper
+
+    def _not_a_duplicate(self, model: GaussianProcess, points: FloatArray) -> FloatArray:
+        """The best-ranked point that is not within ``duplicate_radius`` of an own trial.
+
+        A near-copy is kept only where the model expects it to beat the incumbent by more than the
+        fitted noise (re-measuring there is then exploitation, not a wasted trial). If every ranked
+        point is a near-copy, a uniform point of the trust region is returned.
+        """
+        r = self.settings.duplicate_radius
+        if r <= 0.0 or self.n_own == 0:
+            return points[0]
+        d_c = self.controller_space.dim
+        dist = np.sqrt(((points[:, None, :d_c] - self._own_X[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+        if dist[0] >= r:
+            return points[0]
+        incumbent = self._incumbent(model, None)
+        gain = model.predict_mean(points[:1])[0] - model.predict_mean(incumbent[None, :])[0]
+        noise_sd = float(np.sqrt(model.hyperparameters.noise_variance)) * float(model.y_std_)
+        if gain > noise_sd:
+            return points[0]
+        far = np.flatnonzero(dist >= r)
+        if far.size:
+            return points[int(far[0])]
+        lower, upper = (
+            self._trust_box(model, None) if self.settings.trust_region else (np.zeros(points.shape[1]),) * 2
+        )
+        if not self.settings.trust_region:
+            upper = np.ones(points.shape[1])
+        u = points[0].copy()
+        u[:d_c] = lower[:d_c] + (upper[:d_c] - lower[:d_c]) * self._rng.random(d_c)
+        return u
 
     def _seeds(self, model: GaussianProcess) -> FloatArray | None:
         """Best own trials, then the model's best points (their morphology is overwritten)."""
@@ -339,7 +439,10 @@ class ControllerSearch:
             X = np.vstack([X_own, self._inputs(sh_X[sel.shared], sh_M[sel.shared])])
             y = np.concatenate([y, sh_y[sel.shared]])
         restarts = s.n_restarts_start if self.n_refits == 0 else s.n_restarts_refit
-        gp = GaussianProcess(self._hyper, settings=GpFitSettings(n_restarts=restarts, maxiter=s.maxiter))
+        fit = GpFitSettings(
+            n_restarts=restarts, maxiter=s.maxiter, noise_variance_bounds=(1e-6, s.noise_variance_max)
+        )
+        gp = GaussianProcess(self._hyper, settings=fit)
         gp.fit(X, y, rng=self._rng, fit_subset=sel.fit_subset)
         self._model = gp
         self._hyper = gp.hyperparameters

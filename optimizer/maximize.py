@@ -33,6 +33,7 @@ def maximize_acquisition(
     x_seeds: FloatArray | None = None,
     maxiter: int = 100,
     f_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
+    box: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Maximise ``f`` over the unit cube with some coordinates held fixed.
 
@@ -49,6 +50,9 @@ def maximize_acquisition(
         maxiter: L-BFGS-B iteration cap.
         f_grad: Optional ``(m, d) -> ((m,), (m, d))`` values and gradients of ``f``; the polish then
             uses them instead of forward differences (about ``d`` times fewer kernel evaluations).
+        box: Optional ``(lower (d,), upper (d,))`` sub-box of the unit cube to search (a trust region);
+            the screening candidates, the seeds and the polish all stay inside it. Fixed coordinates
+            ignore it.
 
     Returns:
         ``(d,)`` the best point found, in the unit cube, with the fixed coordinates set.
@@ -66,6 +70,7 @@ def maximize_acquisition(
         x_seeds=x_seeds,
         maxiter=maxiter,
         f_grad=f_grad,
+        box=box,
     )
     return points[0]
 
@@ -81,6 +86,7 @@ def ranked_maxima(
     x_seeds: FloatArray | None = None,
     maxiter: int = 100,
     f_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
+    box: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Like :func:`maximize_acquisition`, but return every evaluated point ranked best first.
 
@@ -105,6 +111,8 @@ def ranked_maxima(
             )
     fixed_dims, fixed_vals = _check_fixed(fixed, d)
     free = np.setdiff1d(np.arange(d), fixed_dims)
+    lower, upper = _check_box(box, d)
+    lo, hi = lower[free], upper[free]
     base = np.zeros(d)
     base[fixed_dims] = fixed_vals
 
@@ -125,7 +133,7 @@ def ranked_maxima(
         P = base[None, :]
         return P, evaluate(P)
 
-    cands = sobol_points(int(n_candidates), int(free.size), rng)
+    cands = lo + (hi - lo) * sobol_points(int(n_candidates), int(free.size), rng)
     if x_seeds is not None:
         seeds = np.asarray(x_seeds, dtype=float)
         if seeds.ndim == 1:
@@ -133,7 +141,7 @@ def ranked_maxima(
         if seeds.ndim != 2 or seeds.shape[1] != d:
             raise ValueError(f"x_seeds must have shape (k, {d}), got {np.shape(x_seeds)}")
         seeds = seeds[np.all(np.isfinite(seeds), axis=1)]
-        cands = np.vstack([cands, np.clip(seeds[:, free], 0.0, 1.0)])
+        cands = np.vstack([cands, np.clip(seeds[:, free], lo, hi)])
     values = evaluate(full(cands))
     order = np.argsort(-values, kind="stable")
     n_start = min(n_polish, cands.shape[0])
@@ -152,7 +160,7 @@ def ranked_maxima(
             ok = np.isfinite(v) & np.all(np.isfinite(g), axis=1)
             return np.where(ok, v, _VERY_LOW), np.where(ok[:, None], g, 0.0)[:, free]
 
-    polished, polished_vals = _polish(evaluate, full, starts, maxiter, value_and_grad)
+    polished, polished_vals = _polish(evaluate, full, starts, maxiter, value_and_grad, lo, hi)
     better = polished_vals > start_vals  # the joint search may trade one start for another
     polished = np.where(better[:, None], polished, starts)
     polished_vals = np.where(better, polished_vals, start_vals)
@@ -168,17 +176,22 @@ def _polish(
     starts: FloatArray,
     maxiter: int,
     value_and_grad: Callable[[FloatArray], tuple[FloatArray, FloatArray]] | None = None,
+    lo: FloatArray | None = None,
+    hi: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Joint L-BFGS-B on ``-sum_j f(x_j)`` over ``p`` starts ``(p, k)``; returns points and values."""
+    """Joint L-BFGS-B on ``-sum_j f(x_j)`` over ``p`` starts ``(p, k)`` inside ``[lo, hi]`` (default the
+    unit cube); returns points and values."""
     p, k = starts.shape
     eye = np.eye(k)
+    lo = np.zeros(k) if lo is None else lo
+    hi = np.ones(k) if hi is None else hi
 
     def objective(v: FloatArray) -> tuple[float, FloatArray]:
-        X = np.clip(v.reshape(p, k), 0.0, 1.0)
+        X = np.clip(v.reshape(p, k), lo, hi)
         if value_and_grad is not None:
             f0, g = value_and_grad(full(X))
             return -float(f0.sum()), -g.ravel()
-        step = np.where(X + FD_STEP > 1.0, -FD_STEP, FD_STEP)  # stay inside at the upper bound
+        step = np.where(X + FD_STEP > hi, -FD_STEP, FD_STEP)  # stay inside at the upper bound
         pert = X[:, None, :] + step[:, None, :] * eye[None, :, :]  # (p, k, k)
         vals = evaluate(full(np.vstack([X, pert.reshape(p * k, k)])))
         f0, fk = vals[:p], vals[p:].reshape(p, k)
@@ -190,10 +203,10 @@ def _polish(
         starts.ravel(),
         jac=True,
         method="L-BFGS-B",
-        bounds=[(0.0, 1.0)] * (p * k),
+        bounds=[(float(a), float(b)) for a, b in zip(np.tile(lo, p), np.tile(hi, p), strict=True)],
         options={"maxiter": maxiter},
     )
-    X = np.clip(res.x.reshape(p, k), 0.0, 1.0)
+    X = np.clip(res.x.reshape(p, k), lo, hi)
     return X, evaluate(full(X))
 
 
@@ -212,3 +225,19 @@ def _check_fixed(fixed: Mapping[int, float] | None, d: int) -> tuple[np.ndarray,
         dims.append(int(key))
         vals.append(v)
     return np.array(dims, dtype=int), np.array(vals)
+
+
+def _check_box(box: tuple[FloatArray, FloatArray] | None, d: int) -> tuple[FloatArray, FloatArray]:
+    if box is None:
+        return np.zeros(d), np.ones(d)
+    try:
+        lower, upper = (np.asarray(b, dtype=float) for b in box)
+    except (TypeError, ValueError) as exc:
+        raise ValueError("box must be a (lower, upper) pair of arrays") from exc
+    if lower.shape != (d,) or upper.shape != (d,):
+        raise ValueError(f"box bounds must have shape ({d},), got {lower.shape} and {upper.shape}")
+    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+        raise ValueError("box bounds must be finite")
+    if np.any(lower < 0.0) or np.any(upper > 1.0) or np.any(lower > upper):
+        raise ValueError("box must satisfy 0 <= lower <= upper <= 1")
+    return lower, upper

@@ -162,6 +162,21 @@ class ControllerSearchSettings:
         n_candidates: Scrambled-Sobol candidates of the acquisition maximiser.
         n_polish: L-BFGS-B polish starts of the acquisition maximiser.
         n_seed_points: Best observed points at the current morphology added as candidates.
+        trust_region: Maximise the acquisition inside a trust region around the robot's incumbent
+            (:mod:`optimizer.trust_region`) instead of the whole box.
+        tr_length_init: Starting side length of the trust region, unit-cube units.
+        tr_length_min: Below this side length the region starts over at ``tr_length_init``.
+        tr_length_max: Cap on the side length.
+        tr_success_tol: Improvements in a row that double the region.
+        tr_failure_tol: Trials without improvement in a row that halve it (0: ``max(4, d_c)``).
+        duplicate_radius: A proposal closer than this (Euclidean, unit cube of the controller) to one
+            of the robot's own trials is replaced by the best candidate farther away, unless the model
+            predicts it beats the incumbent by more than the noise (0 disables the rule).
+        no_signal_fallback: When the model sees no signal (its fitted noise explains at least as much
+            as the kernel, and the best reward is no outlier), propose the next point of a
+            space-filling sequence over the whole box instead of maximising the acquisition.
+        noise_variance_max: Upper bound of the fitted noise variance, standardised units (1 = all of
+            the rewards' variance): above 1 a flat, noisy landscape can be fitted as noise.
     """
 
     max_points: int = 600
@@ -175,6 +190,15 @@ class ControllerSearchSettings:
     n_candidates: int = 2048
     n_polish: int = 10
     n_seed_points: int = 5
+    trust_region: bool = True
+    tr_length_init: float = 0.8
+    tr_length_min: float = 2.0**-7
+    tr_length_max: float = 1.6
+    tr_success_tol: int = 3
+    tr_failure_tol: int = 0
+    duplicate_radius: float = 0.05
+    no_signal_fallback: bool = True
+    noise_variance_max: float = 1.5  # optimizer.signal.NOISE_VARIANCE_MAX
 
     def __post_init__(self) -> None:
         _positive("max_points", self.max_points, integer=True)
@@ -198,6 +222,21 @@ class ControllerSearchSettings:
         _positive("n_candidates", self.n_candidates, integer=True)
         _positive("n_polish", self.n_polish, integer=True, allow_zero=True)
         _positive("n_seed_points", self.n_seed_points, integer=True, allow_zero=True)
+        if not isinstance(self.trust_region, bool):
+            raise ValueError(f"trust_region must be a bool, got {self.trust_region!r}")
+        for name in ("tr_length_init", "tr_length_min", "tr_length_max"):
+            _positive(name, getattr(self, name))
+        if not self.tr_length_min <= self.tr_length_init <= self.tr_length_max:
+            raise ValueError(
+                "trust-region lengths must satisfy tr_length_min <= tr_length_init <= tr_length_max, got "
+                f"{self.tr_length_min}, {self.tr_length_init}, {self.tr_length_max}"
+            )
+        _positive("tr_success_tol", self.tr_success_tol, integer=True)
+        _positive("tr_failure_tol", self.tr_failure_tol, integer=True, allow_zero=True)
+        _positive("duplicate_radius", self.duplicate_radius, allow_zero=True)
+        if not isinstance(self.no_signal_fallback, bool):
+            raise ValueError(f"no_signal_fallback must be a bool, got {self.no_signal_fallback!r}")
+        _positive("noise_variance_max", self.noise_variance_max)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready field mapping."""

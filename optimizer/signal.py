@@ -1,0 +1,47 @@
+"""Whether a fitted GP can tell points apart, or sees only noise (the robust search's fallback switch).
+
+With few observations of a flat or sparse objective, a GP fitted by MAP either explains the rewards
+as noise (fitted noise variance at least the kernel variance) or over-fits them; in both cases its
+posterior variance, largest at the corners of the box, is all an upper-confidence bound has to go
+on. :func:`sees_signal` says when the model is not worth maximising: then the callers propose
+space-filling points instead (``ControllerSearchSettings.no_signal_fallback``, ``propose_batch``).
+
+Signal means either of:
+
+- the fitted kernel variance exceeds the fitted noise variance;
+- the best observation is an outlier for iid Gaussian noise: its standardised value is above the
+  ``1 - NO_SIGNAL_TAIL / n`` normal quantile (so pure noise passes the test about one time in ten).
+  A single lucky hit on a narrow optimum is then followed up rather than explained away.
+
+The fit must be allowed to call everything noise: :data:`NOISE_VARIANCE_MAX` is the upper bound of the
+noise variance the robust fits use (standardised units, 1 = all of the rewards' variance).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from optimizer.gp import GaussianProcess
+
+#: Chance that pure noise counts as signal through its best observation.
+NO_SIGNAL_TAIL = 0.1
+#: Upper bound of the fitted noise variance in the robust fits, standardised output units.
+NOISE_VARIANCE_MAX = 1.5
+
+
+def sees_signal(model: GaussianProcess) -> bool:
+    """Whether the fitted ``model`` sees more than noise (see the module docstring)."""
+    h = model.hyperparameters
+    if h is None or model.y_train_ is None:
+        return False
+    if h.signal_variance > h.noise_variance:
+        return True
+    n = model.n_train
+    z_best = (float(np.max(model.y_train_)) - model.y_mean_) / model.y_std_
+    return bool(z_best > _normal_quantile(1.0 - NO_SIGNAL_TAIL / n))
+
+
+def _normal_quantile(p: float) -> float:
+    from scipy.special import ndtri
+
+    return float(ndtri(p))
