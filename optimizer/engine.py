@@ -274,11 +274,14 @@ class ControllerSearch:
         assert model is not None
         if self.settings.no_signal_fallback and not self.model_sees_signal():
             return self.controller_space.from_unit(self._space_filling_point())
-        acq = UcbAcquisition(model, beta(model.n_train, d_c, self.ucb), variance=self.ucb.paper_compat)
-        fixed = {d_c + j: float(v) for j, v in enumerate(self._u_morph)} if self.contextual else None
         s = self.settings
         d = model.X_train_.shape[1]
         seeds = self._seeds(model)
+        if s.acquisition == "thompson":
+            u = self._not_a_duplicate(model, self._thompson_ranked(model, seeds))
+            return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
+        acq = UcbAcquisition(model, beta(model.n_train, d_c, self.ucb), variance=self.ucb.paper_compat)
+        fixed = {d_c + j: float(v) for j, v in enumerate(self._u_morph)} if self.contextual else None
         points, _ = ranked_maxima(
             acq,
             d,
@@ -292,6 +295,25 @@ class ControllerSearch:
         )
         u = self._not_a_duplicate(model, points)
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
+
+    def _thompson_ranked(self, model: GaussianProcess, seeds: FloatArray | None) -> FloatArray:
+        """Candidates ``(m, d)`` (Sobol in the trust region, plus the seeds) ranked by one posterior draw."""
+        s = self.settings
+        d_c, d = self.controller_space.dim, model.X_train_.shape[1]
+        if s.trust_region:
+            lower, upper = self._trust_box(model, seeds)
+        else:
+            lower, upper = np.zeros(d), np.ones(d)
+        U = lower[:d_c] + (upper[:d_c] - lower[:d_c]) * sobol_points(s.n_thompson_candidates, d_c, self._rng)
+        P = self._inputs(U, None)
+        if seeds is not None and seeds.shape[0]:
+            S = seeds.copy()
+            S[:, :d_c] = np.clip(S[:, :d_c], lower[:d_c], upper[:d_c])
+            if self.contextual:
+                S[:, d_c:] = self._u_morph
+            P = np.vstack([P, S])
+        draw = model.sample_posterior(P, self._rng)[0]
+        return P[np.argsort(-draw, kind="stable")]
 
     def model_sees_signal(self) -> bool:
         """Whether the current model can tell controllers apart (:func:`optimizer.signal.sees_signal`)."""

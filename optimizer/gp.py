@@ -422,6 +422,28 @@ class GaussianProcess:
         assert self._kernel is not None
         return self.y_mean_ + self.y_std_ * (self._kernel(self.X_train_, X).T @ self.alpha_)
 
+    def sample_posterior(self, X: FloatArray, rng: np.random.Generator, n_samples: int = 1) -> FloatArray:
+        """Joint draws of the latent function at ``X`` from the posterior (Thompson sampling).
+
+        Args:
+            X: ``(m, d)`` query points in the unit cube (``m`` up to a few thousand: the ``(m, m)``
+                posterior covariance is factored).
+            rng: Source of the normal draws.
+            n_samples: Independent draws.
+
+        Returns:
+            ``(n_samples, m)`` function values, original output units.
+        """
+        X = self._check_query(X)
+        assert self._kernel is not None
+        Ks = self._kernel(self.X_train_, X)
+        mean = self.y_mean_ + self.y_std_ * (Ks.T @ self.alpha_)
+        V = scipy.linalg.solve_triangular(self.L_, Ks, lower=True, check_finite=False)
+        cov = self._kernel(X) - V.T @ V
+        C, _ = cholesky_with_jitter(0.5 * (cov + cov.T))
+        draws = rng.standard_normal((X.shape[0], int(n_samples)))
+        return (mean[:, None] + self.y_std_ * (C @ draws)).T
+
     # -- fantasies / incremental data ---------------------------------------------------------------------
     def condition_on(self, X_new: FloatArray, y_new: FloatArray) -> GaussianProcess:
         """A new GP that also conditions on ``(X_new, y_new)``, with the same hyperparameters.

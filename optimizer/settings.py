@@ -162,6 +162,10 @@ class ControllerSearchSettings:
         n_candidates: Scrambled-Sobol candidates of the acquisition maximiser.
         n_polish: L-BFGS-B polish starts of the acquisition maximiser.
         n_seed_points: Best observed points at the current morphology added as candidates.
+        acquisition: ``"ucb"``: maximise GP-UCB (the paper's rule); ``"thompson"``: take the best of
+            ``n_thompson_candidates`` scrambled-Sobol points (inside the trust region) under one joint
+            draw from the posterior, which does not reward a point for its variance alone.
+        n_thompson_candidates: Candidates of the Thompson draw.
         trust_region: Maximise the acquisition inside a trust region around the robot's incumbent
             (:mod:`optimizer.trust_region`) instead of the whole box.
         tr_length_init: Starting side length of the trust region, unit-cube units.
@@ -190,6 +194,8 @@ class ControllerSearchSettings:
     n_candidates: int = 2048
     n_polish: int = 10
     n_seed_points: int = 5
+    acquisition: Literal["ucb", "thompson"] = "thompson"
+    n_thompson_candidates: int = 1024
     trust_region: bool = True
     tr_length_init: float = 0.8
     tr_length_min: float = 2.0**-7
@@ -222,6 +228,9 @@ class ControllerSearchSettings:
         _positive("n_candidates", self.n_candidates, integer=True)
         _positive("n_polish", self.n_polish, integer=True, allow_zero=True)
         _positive("n_seed_points", self.n_seed_points, integer=True, allow_zero=True)
+        if self.acquisition not in ("ucb", "thompson"):
+            raise ValueError(f"acquisition must be 'ucb' or 'thompson', got {self.acquisition!r}")
+        _positive("n_thompson_candidates", self.n_thompson_candidates, integer=True)
         if not isinstance(self.trust_region, bool):
             raise ValueError(f"trust_region must be a bool, got {self.trust_region!r}")
         for name in ("tr_length_init", "tr_length_min", "tr_length_max"):

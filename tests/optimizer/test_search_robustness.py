@@ -53,6 +53,7 @@ def test_on_a_flat_landscape_the_search_fills_the_box_instead_of_seeking_its_cor
 def test_without_the_fallback_and_trust_region_a_flat_landscape_pulls_to_the_corners():
     """The failure the robust defaults exist for: plain GP-UCB over the whole box on pure noise."""
     plain = ControllerSearchSettings(
+        acquisition="ucb",
         n_candidates=512,
         n_restarts_start=1,
         n_restarts_refit=0,
@@ -84,6 +85,39 @@ def test_a_lone_outlier_counts_as_signal_and_the_search_stays_near_it():
     lo, hi = search._trust_box(search.model, None)
     assert np.all(x >= lo[:6] - 1e-12) and np.all(x <= hi[:6] + 1e-12)
     assert np.abs(x - peak).max() <= 0.5 * search.trust_region.length * 4
+
+
+def test_thompson_draws_have_the_posterior_mean_and_variance():
+    from optimizer.gp import GaussianProcess
+
+    rng = np.random.default_rng(7)
+    X = rng.random((20, 3))
+    gp = GaussianProcess().fit(X, np.sin(3 * X).sum(axis=1), rng=rng)
+    P = rng.random((40, 3))
+    draws = gp.sample_posterior(P, np.random.default_rng(8), n_samples=4000)
+    mean, std = gp.predict(P)
+    assert draws.shape == (4000, 40)
+    np.testing.assert_allclose(draws.mean(axis=0), mean, atol=4 * std.max() / np.sqrt(4000) + 1e-9)
+    np.testing.assert_allclose(draws.std(axis=0), std, rtol=0.08, atol=1e-6)
+    # a draw is joint: two nearly identical points get nearly identical values
+    twin = np.vstack([P[0], P[0] + 1e-6])
+    d = gp.sample_posterior(twin, np.random.default_rng(9), n_samples=100)
+    assert np.abs(d[:, 0] - d[:, 1]).max() < 1e-3 * (std[0] + 1e-3)
+
+
+def test_thompson_and_ucb_are_both_available_and_stay_in_the_box():
+    for acquisition in ("thompson", "ucb"):
+        settings = ControllerSearchSettings(n_candidates=256, n_restarts_start=1, acquisition=acquisition)
+        search = _search(settings, seed=11)
+        rng = np.random.default_rng(12)
+        X = rng.random((10, 6))
+        search.tell(X, np.exp(-((X - 0.3) ** 2).sum(axis=1) / 0.2))
+        x = search.ask()
+        assert search.model_sees_signal()
+        lo, hi = search._trust_box(search.model, None)
+        assert np.all(x >= lo[:6] - 1e-12) and np.all(x <= hi[:6] + 1e-12)
+    with pytest.raises(ValueError, match="acquisition must be"):
+        ControllerSearchSettings(acquisition="ei")
 
 
 def test_near_duplicate_rule_keeps_a_copy_only_when_the_model_expects_a_gain():
