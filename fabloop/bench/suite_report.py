@@ -137,13 +137,61 @@ def summarise(
                 },
             }
         fams[fam] = entry
-    return {
+    summary = {
         "definitions": DEFINITIONS,
         "campaign": {**vars(campaign), "n_experiments": budgets[-1]},
         "budgets": budgets,
         "families": fams,
         "runs": runs,
     }
+    summary["acceptance"] = acceptance(summary)
+    return summary
+
+
+#: The method the acceptance checks are about, and its peers.
+SUBJECT = "hpc-bbo-contextual"
+TPE_PEERS = ("tpe-robot", "tpe-joint")
+#: Largest share of controller coordinates on a bound allowed where the optimum is inside the box.
+MAX_BOUND_SHARE = 0.10
+
+
+def acceptance(summary: dict[str, Any]) -> dict[str, Any]:
+    """Issue 16's acceptance checks per family, from a summary (a check is ``None`` when a method is missing).
+
+    ``vs_random``: the subject's median regret is at most random search's at every budget;
+    ``vs_tpe``: at most each TPE peer's from the second wafer on; ``bound_share``: where the optimum is
+    inside the box, at most :data:`MAX_BOUND_SHARE` of its controller coordinates on a bound (at every
+    budget, cumulative).
+    """
+    out: dict[str, Any] = {}
+    for fam, entry in summary["families"].items():
+        ms = entry["methods"]
+        if SUBJECT not in ms:
+            continue
+        me = np.array(ms[SUBJECT]["regret_median"])
+        checks: dict[str, Any] = {"vs_random": None, "vs_tpe": None, "bound_share": None}
+        if "random" in ms:
+            checks["vs_random"] = bool(np.all(me <= np.array(ms["random"]["regret_median"])))
+        peers = [np.array(ms[t]["regret_median"]) for t in TPE_PEERS if t in ms]
+        if peers:
+            checks["vs_tpe"] = bool(all(np.all(me[1:] <= p[1:]) for p in peers))
+        if not entry["optimum_on_bound"]:
+            checks["bound_share"] = bool(max(ms[SUBJECT]["bound_share"]) <= MAX_BOUND_SHARE)
+        out[fam] = checks
+    return out
+
+
+def acceptance_table(summary: dict[str, Any]) -> str:
+    """The acceptance checks as a markdown table (``-`` where a check does not apply)."""
+    lines = [
+        f"| family | {SUBJECT} <= random (every wafer) | <= each TPE peer (wafer 2 on) | "
+        f"<= {100 * MAX_BOUND_SHARE:.0f} % coords on a bound (optimum inside) |",
+        "|---|---|---|---|",
+    ]
+    mark = {True: "pass", False: "FAIL", None: "-"}
+    for fam, c in acceptance(summary).items():
+        lines.append(f"| {fam} | {mark[c['vs_random']]} | {mark[c['vs_tpe']]} | {mark[c['bound_share']]} |")
+    return "\n".join(lines) + "\n"
 
 
 def _pct(values: Sequence[float]) -> str:
@@ -175,6 +223,8 @@ def markdown_table(summary: dict[str, Any]) -> str:
         "Regret: median over seeds after each wafer; shares: mean over seeds, cumulative after each "
         "wafer (w1 / w2 / ...)."
     )
+    if any(c is not None for checks in acceptance(summary).values() for c in checks.values()):
+        lines += ["", "### acceptance checks (issue 16)", "", acceptance_table(summary)]
     return "\n".join(lines) + "\n"
 
 
@@ -212,10 +262,10 @@ def plot(summary: dict[str, Any], out_dir: Path) -> list[Path]:
     plt.close(fig)
 
     methods = list(summary["families"][fams[0]]["methods"])
-    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(fams) * 2), 3.6))
+    fig, axes = plt.subplots(1, 2, figsize=(max(9, 1.3 * len(fams) * 2), 3.8))
     width = 0.8 / len(methods)
     for ax, key, label in (
-        (axes[0], "bound_share", "controller coordinates on a bound"),
+        (axes[0], "bound_share", "controller coords on a bound"),
         (axes[1], "duplicate_share", "near-duplicate proposals"),
     ):
         for i, method in enumerate(methods):
@@ -223,7 +273,7 @@ def plot(summary: dict[str, Any], out_dir: Path) -> list[Path]:
             ax.bar(np.arange(len(fams)) + i * width, vals, width, label=method)
         ax.set_xticks(np.arange(len(fams)) + 0.4 - width / 2)
         ax.set_xticklabels(fams, rotation=30, fontsize=8)
-        ax.set_title(f"share of {label} (full budget)")
+        ax.set_title(f"{label}, share at the full budget", fontsize=10)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(fontsize=7)
     fig.tight_layout()

@@ -43,6 +43,7 @@ def test_quick_preset_end_to_end(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0
     assert len(list((out / "rows").glob("*.jsonl"))) == len(summary["runs"])
     assert "### smooth" in (out / "table.md").read_text()
+    assert set(summary["acceptance"]) == set(p.families)
 
 
 @pytest.mark.parametrize("method", SUITE_METHODS)
@@ -98,3 +99,32 @@ def test_run_metrics_by_hand() -> None:
     assert m["bound_share"] == [1.0, 0.5]
     assert m["duplicate_share"] == [0.5, 0.25]
     assert m["morph_bound_share"] == [0.5, 0.25]
+
+
+def test_acceptance_checks_on_a_hand_made_summary() -> None:
+    from fabloop.bench.suite_report import acceptance
+
+    def m(regret: list[float], bound: list[float]) -> dict:
+        return {"regret_median": regret, "bound_share": bound}
+
+    summary = {
+        "families": {
+            "inside": {
+                "optimum_on_bound": False,
+                "methods": {
+                    "hpc-bbo-contextual": m([0.5, 0.3, 0.2], [0.05, 0.08, 0.12]),
+                    "random": m([0.6, 0.3, 0.25], [0, 0, 0]),
+                    "tpe-robot": m([0.4, 0.35, 0.2], [0, 0, 0]),  # ahead at wafer 1 only: allowed
+                    "tpe-joint": m([0.6, 0.3, 0.1], [0, 0, 0]),  # ahead at wafer 3: a failure
+                },
+            },
+            "edge": {
+                "optimum_on_bound": True,
+                "methods": {"hpc-bbo-contextual": m([0.5, 0.1], [0.9, 0.9]), "random": m([0.4, 0.2], [0, 0])},
+            },
+        }
+    }
+    assert acceptance(summary) == {
+        "inside": {"vs_random": True, "vs_tpe": False, "bound_share": False},
+        "edge": {"vs_random": False, "vs_tpe": None, "bound_share": None},
+    }
