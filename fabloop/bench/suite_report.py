@@ -262,7 +262,7 @@ def plot(summary: dict[str, Any], out_dir: Path) -> list[Path]:
     plt.close(fig)
 
     methods = list(summary["families"][fams[0]]["methods"])
-    fig, axes = plt.subplots(1, 2, figsize=(max(9, 1.3 * len(fams) * 2), 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(max(9.0, 1.8 * len(fams)), 3.8))
     width = 0.8 / len(methods)
     for ax, key, label in (
         (axes[0], "bound_share", "controller coords on a bound"),
