@@ -128,3 +128,15 @@ def test_acceptance_checks_on_a_hand_made_summary() -> None:
         "inside": {"vs_random": True, "vs_tpe": False, "bound_share": False},
         "edge": {"vs_random": False, "vs_tpe": None, "bound_share": None},
     }
+
+
+def test_worker_processes_give_the_same_results(tmp_path: Path) -> None:
+    from fabloop.bench.suite_run import SuitePreset, run_suite
+
+    preset = SuitePreset(name="tiny", families=("smooth",), n_seeds=2, campaign=TINY)
+    kw = {"families": ["smooth"], "methods": ["hpc-bbo", "random"], "seeds": [0, 1]}
+    one = run_suite(preset, jobs=1, out_dir=tmp_path / "one", **kw)
+    two = run_suite(preset, jobs=2, out_dir=tmp_path / "two", **kw)
+    assert one["runs"] == two["runs"]
+    for path in sorted((tmp_path / "one" / "rows").glob("*.jsonl")):
+        assert path.read_text() == (tmp_path / "two" / "rows" / path.name).read_text()
