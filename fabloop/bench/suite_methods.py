@@ -9,8 +9,9 @@ score is the best of them, and the morphology level learns from (morphology, sco
     :func:`optimizer.propose_wafer` for the wafers, :class:`optimizer.ControllerSearch` per robot. The
     non-contextual variant runs ``n_init`` random controllers then ``trials - n_init`` GP-UCB ones per
     robot; the contextual ones ``trials`` GP-UCB trials per robot plus ``n_init`` random controllers
-    once, on the first robot (the engine's schedule), so they make ``n_init`` more experiments, which
-    the report leaves out (it compares at equal experiments).
+    once, on the first robot (the parallel schedule: on every robot of the first wafer), as the engine
+    schedules them, so they make ``n_init`` (``wafer_size x n_init``) more experiments, which the report
+    leaves out (it compares at equal experiments).
 ``random``
     Uniform random morphologies, uniform random controllers.
 ``tpe-robot``
