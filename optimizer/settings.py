@@ -195,7 +195,7 @@ class ControllerSearchSettings:
     n_polish: int = 10
     n_seed_points: int = 5
     acquisition: Literal["ucb", "thompson"] = "thompson"
-    n_thompson_candidates: int = 1024
+    n_thompson_candidates: int = 512
     trust_region: bool = True
     tr_length_init: float = 0.8
     tr_length_min: float = 2.0**-7

@@ -1,5 +1,5 @@
 """The controller search on objectives it was not tuned for: no corners on a flat landscape, no
-near-copies, a trust region that follows the robot's trials (docs/algorithm.md, "Robust search")."""
+near-copies, a trust region that follows the robot's trials (docs/robust-search.md)."""
 
 import numpy as np
 import pytest
