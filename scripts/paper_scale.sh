@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper-scale contextual HPC-BBO campaign through the service (ALGORITHM.md: 21 wafers × 5 robots ×
+# The paper-scale contextual HPC-BBO campaign through the service (docs/algorithm.md §3: 21 wafers × 5 robots ×
 # 50 controller trials, full 401-step episodes), one server on SQLite and 2 simulation workers, timed.
 # The results report goes to docs/results/paper_scale/ (README.md, best_so_far.png, summary.json); the
 # database, logs, export and CSVs to runs/paper_scale/<UTC time>/.

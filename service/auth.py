@@ -30,6 +30,9 @@ _TOKEN_MAX = 200
 #: How long a resolved token stays cached in a process; revocation reaches other replicas within this.
 TOKEN_CACHE_TTL_S = 1.0
 
+#: How the event log names the server itself (planning, reaping, auto-fabrication).
+SYSTEM_ACTOR = "system"
+
 
 @dataclass(frozen=True)
 class Principal:

@@ -7,6 +7,7 @@ it to :func:`service.main.create_app`.
 from __future__ import annotations
 
 from functools import lru_cache
+from importlib import metadata
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -19,6 +20,9 @@ class Settings(BaseSettings):
         database_url: SQLAlchemy URL; ``sqlite:///fabloop.db`` (embedded) or ``postgresql+psycopg://...``.
         reaper_enabled: Run the lease reaper thread in this process.
         reaper_interval_s: Reaper period S; keep it at most a quarter of the shortest campaign lease.
+        planner_enabled: Run the planner thread (proposes the next wafers) in this process.
+        planner_interval_s: Period of the planner's sweep of the database; a wafer that ends in this
+            process wakes it at once, so the period bounds how soon another replica's wafer is planned.
         body_max_bytes: Request bodies above this size get 413.
         page_max: Largest ``limit`` a list route accepts.
         sqlite_busy_timeout_ms: SQLite ``busy_timeout`` (at least 5000).
@@ -32,6 +36,8 @@ class Settings(BaseSettings):
     database_url: SecretStr = SecretStr("sqlite:///fabloop.db")
     reaper_enabled: bool = True
     reaper_interval_s: float = Field(default=2.0, gt=0, le=3600)
+    planner_enabled: bool = True
+    planner_interval_s: float = Field(default=2.0, gt=0, le=3600)
     body_max_bytes: int = Field(default=1024 * 1024, ge=1024, le=256 * 1024 * 1024)
     page_max: int = Field(default=1000, ge=1, le=100_000)
     sqlite_busy_timeout_ms: int = Field(default=10_000, ge=5000, le=600_000)
@@ -56,6 +62,14 @@ class Settings(BaseSettings):
     def is_sqlite(self) -> bool:
         """Whether the database is SQLite."""
         return self.url.startswith("sqlite")
+
+
+def code_version() -> str:
+    """The installed fabloop version (stored with each campaign and in exports)."""
+    try:
+        return metadata.version("fabloop")
+    except metadata.PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "unknown"
 
 
 @lru_cache(maxsize=1)

@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 
 from service import campaigns, repository
 from service.auth import Principal
+from service.config import code_version
 from service.context import ServiceContext
 from service.errors import ImportInvalid, InvalidInput
 from service.models import Campaign, Claim, ControllerTrial, Event, Robot, Wafer
@@ -40,6 +41,7 @@ from service.schemas import (
     TrialPhase,
     WaferStatus,
 )
+from service.views import document
 
 EXPORT_FORMAT: Final = "fabloop-campaign"
 EXPORT_VERSION: Final = 1
@@ -187,7 +189,7 @@ def build_export(session: Session, campaign_id: int, now: datetime | None = None
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    c = repository.get_campaign(session, campaign_id)
+    c = repository.get(session, Campaign, campaign_id)
     wafers = repository.list_wafers(session, campaign_id)
     robots = repository.robots_of_wafers(session, [w.id for w in wafers])
     where: dict[int, tuple[int, int]] = {}
@@ -208,108 +210,27 @@ def build_export(session: Session, campaign_id: int, now: datetime | None = None
         for r in robots[w.id]:
             where[r.id] = (w.index, r.slot)
             trials = [
-                TrialExport(
-                    id=t.id,
-                    trial_id=t.trial_id,
-                    index=t.index,
-                    controller=t.controller,
-                    reward=t.reward,
-                    phase=t.phase,
-                    provenance=t.provenance,
-                    metrics=t.metrics,
-                    wall_s=t.wall_s,
-                    worker=t.worker,
-                    notes=t.notes,
-                    claim_epoch=claim_epoch.get(t.claim_id) if t.claim_id else None,
-                    created_at=t.created_at,
-                )
+                document(TrialExport, t, claim_epoch=claim_epoch.get(t.claim_id) if t.claim_id else None)
                 for t in trials_by_robot.get(r.id, [])
             ]
-            robot_docs.append(
-                RobotExport(
-                    id=r.id,
-                    slot=r.slot,
-                    morphology=r.morphology,
-                    status=r.status,
-                    attempts=r.attempts,
-                    epoch=r.epoch,
-                    best_reward=r.best_reward,
-                    best_reward_any=r.best_reward_any,
-                    best_trial_id=r.best_trial_id,
-                    n_trials=r.n_trials,
-                    claimed_by=r.claimed_by,
-                    ready_at=r.ready_at,
-                    done_at=r.done_at,
-                    trials=trials,
-                )
-            )
-        wafer_docs.append(
-            WaferExport(
-                id=w.id,
-                index=w.index,
-                status=w.status,
-                notes=w.notes,
-                proposed_at=w.proposed_at,
-                ordered_at=w.ordered_at,
-                fabricated_at=w.fabricated_at,
-                completed_at=w.completed_at,
-                cancelled_at=w.cancelled_at,
-                robots=robot_docs,
-            )
-        )
+            robot_docs.append(document(RobotExport, r, trials=trials))
+        wafer_docs.append(document(WaferExport, w, robots=robot_docs))
     claim_docs = [
-        ClaimExport(
-            id=cl.id,
-            wafer_index=where[cl.robot_id][0],
-            slot=where[cl.robot_id][1],
-            worker=cl.worker,
-            epoch=cl.epoch,
-            attempt=cl.attempt,
-            status=cl.status,
-            claimed_at=cl.claimed_at,
-            lease_expires_at=cl.lease_expires_at,
-            heartbeat_at=cl.heartbeat_at,
-            ended_at=cl.ended_at,
-            end_reason=cl.end_reason,
-        )
+        document(ClaimExport, cl, wafer_index=where[cl.robot_id][0], slot=where[cl.robot_id][1])
         for cl in claims
     ]
     event_docs = [
-        EventExport(
-            id=e.id,
-            at=e.at,
-            kind=e.kind,
+        document(
+            EventExport,
+            e,
             wafer_index=wafer_index.get(e.wafer_id) if e.wafer_id else None,
             robot_at=where.get(e.robot_id) if e.robot_id else None,
-            actor=e.actor,
-            data=e.data,
         )
         for e in repository.campaign_events(session, campaign_id)
     ]
-    config = CampaignConfigExport(
-        id=c.id,
-        name=c.name,
-        strategy=c.strategy,
-        status=c.status,
-        morphology_space=c.morphology_space,
-        controller_space=c.controller_space,
-        ucb=c.ucb,
-        wafer_capacity=c.wafer_capacity,
-        wafer_budget=c.wafer_budget,
-        trials_per_robot=c.trials_per_robot,
-        n_init_controllers=c.n_init_controllers,
-        init_design=c.init_design,
-        seed=c.seed,
-        auto_fabricate=c.auto_fabricate,
-        lease_s=c.lease_s,
-        max_attempts=c.max_attempts,
-        notes=c.notes,
-        code_version=c.code_version,
-        created_at=c.created_at,
-        completed_at=c.completed_at,
-    )
+    config = document(CampaignConfigExport, c)
     return CampaignExport(
-        code_version=campaigns.code_version(),
+        code_version=code_version(),
         exported_at=now or datetime.now(UTC),
         campaign=config,
         wafers=wafer_docs,
@@ -564,14 +485,16 @@ def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Princip
     """
     _check_document(doc)
 
-    def write(session: Session) -> int:
+    def write(session: Session) -> CampaignPublic:
         try:
             with session.begin_nested():
-                return _write_import(session, doc)
+                campaign_id = _write_import(session, doc)
         except (IntegrityError, DataError) as exc:
             # DataError: a value the column cannot hold (an integer above INTEGER, a NUL in text on
             # PostgreSQL) is the document's fault, not the server's
             raise ImportInvalid(f"the document breaks a constraint: {type(exc.orig).__name__}") from None
+        return campaigns.campaign_public(session, campaign_id)
 
-    campaign_id = ctx.db.write(write)
-    return ctx.db.read(lambda s: campaigns.campaign_public(s, campaign_id))
+    imported = ctx.db.write(write)
+    ctx.wake_planner()  # an active campaign imported without an open wafer gets its next one
+    return imported

@@ -1,4 +1,5 @@
-"""The application factory: ``create_app(settings)`` builds the FastAPI app, its runtime and its reaper.
+"""The application factory: ``create_app(settings)`` builds the FastAPI app, its runtime, its reaper and
+its planner.
 
 Errors are turned into HTTP answers here, once: every :class:`~service.errors.FabloopError` becomes its
 status with an :class:`~service.schemas.ErrorBody`; request validation errors are 422 ``ErrorBody``;
@@ -22,13 +23,13 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api import campaigns, claims, health, robots, tokens, wafers
-from service.campaigns import code_version
 from service.clock import Clock, SystemClock
-from service.config import Settings, get_settings
+from service.config import Settings, code_version, get_settings
 from service.context import ServiceContext
 from service.dashboard.routes import router as dashboard_router
 from service.db import Database
 from service.errors import FabloopError
+from service.planner import Planner
 from service.reaper import Reaper
 
 log = logging.getLogger(__name__)
@@ -263,21 +264,26 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
 
     Returns:
         The ASGI app. ``app.state.ctx`` is its :class:`~service.context.ServiceContext` and
-        ``app.state.reaper`` its :class:`~service.reaper.Reaper` (running while the app is served when
-        ``settings.reaper_enabled``).
+        ``app.state.reaper`` its :class:`~service.reaper.Reaper` and ``app.state.planner`` its
+        :class:`~service.planner.Planner` (each running while the app is served when
+        ``settings.reaper_enabled`` / ``settings.planner_enabled``).
     """
     settings = settings or get_settings()
     ctx = ServiceContext(db=Database(settings), clock=clock or SystemClock(), settings=settings)
     reaper = Reaper(ctx, interval_s=settings.reaper_interval_s)
+    planner = Planner(ctx, interval_s=settings.planner_interval_s)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if settings.reaper_enabled:
             reaper.start()
+        if settings.planner_enabled:
+            planner.start()
         try:
             yield
         finally:
             reaper.stop()
+            planner.stop()
             ctx.db.dispose()
 
     app = FastAPI(
@@ -292,6 +298,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     )
     app.state.ctx = ctx
     app.state.reaper = reaper
+    app.state.planner = planner
     _install_handlers(app)
     for module in (health, campaigns, wafers, robots, claims, tokens):
         app.include_router(module.router)

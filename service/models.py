@@ -1,7 +1,7 @@
 """ORM models (SQLAlchemy 2, typed): Campaign → Wafer → Robot → ControllerTrial, plus Claim, Worker,
 ApiToken and the append-only Event log.
 
-The constraints carry the guarantees (RELIABILITY.md, data integrity): one wafer per (campaign, index),
+The constraints carry the guarantees (docs/reliability.md §3): one wafer per (campaign, index),
 one robot per (wafer, slot), at most one active claim per robot (partial unique index), one trial per
 client ``trial_id`` and per (robot, index), finite rewards, and CHECKs on every status.
 

@@ -1,8 +1,8 @@
 """The lease reaper: a daemon thread of the server that re-queues lapsed claims every S seconds.
 
-Every ``plan_every`` passes it also plans campaigns left without an open wafer (a crash between a
-wafer's completion and the next proposal, or an optimizer failure). Several replicas may each run one:
-reaping is one conditional UPDATE per claim and planning re-checks under the campaign lock.
+Several replicas may each run one: reaping is one conditional UPDATE per claim, so each lapsed claim
+is reaped once. A robot the reaper gives up on (``needs_attention``) may end its wafer; the reaper then
+wakes this process's planner (``service.planner``), which proposes the next wafer.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from service import campaigns, claims
+from service import claims
 from service.context import ServiceContext
 
 log = logging.getLogger(__name__)
@@ -22,25 +22,21 @@ class Reaper:
     Args:
         ctx: The server's runtime.
         interval_s: Period S between passes (keep S at most a quarter of the shortest lease).
-        plan_every: Passes between two planning sweeps.
     """
 
-    def __init__(self, ctx: ServiceContext, *, interval_s: float, plan_every: int = 10) -> None:
+    def __init__(self, ctx: ServiceContext, *, interval_s: float) -> None:
         self.ctx = ctx
         self.interval_s = interval_s
-        self.plan_every = plan_every
         self.passes = 0
         self.reaped = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def run_once(self) -> int:
-        """One pass: reap lapsed claims, and every ``plan_every`` passes plan stuck campaigns."""
+        """One pass: reap lapsed claims. Returns how many this pass reaped."""
         reaped = claims.reap_expired(self.ctx)
         self.passes += 1
         self.reaped += reaped
-        if self.passes % self.plan_every == 1:
-            campaigns.plan_stuck_campaigns(self.ctx)
         return reaped
 
     def _loop(self) -> None:

@@ -12,14 +12,21 @@ from __future__ import annotations
 import uuid
 from collections.abc import Sequence
 from datetime import datetime
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 from sqlalchemy import CursorResult, bindparam, case, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.errors import CampaignNotFound, ClaimNotFound, RobotNotFound, TokenNotFound, WaferNotFound
+from service.errors import (
+    CampaignNotFound,
+    ClaimNotFound,
+    NotFound,
+    RobotNotFound,
+    TokenNotFound,
+    WaferNotFound,
+)
 from service.models import (
     TERMINAL_ROBOT_STATES,
     ApiToken,
@@ -40,75 +47,33 @@ OPEN_WAFER_STATES = (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABR
 # ----------------------------------------------------------------------------- single rows
 
 
-def get_campaign(session: Session, campaign_id: int, *, lock: bool = False) -> Campaign:
-    """Return the campaign, optionally locking its row (the planning lock).
+#: The error raised when a row of each model is missing, and the noun its message uses.
+_NOT_FOUND: dict[type[Any], tuple[type[NotFound], str]] = {
+    Campaign: (CampaignNotFound, "campaign"),
+    Wafer: (WaferNotFound, "wafer"),
+    Robot: (RobotNotFound, "robot"),
+    Claim: (ClaimNotFound, "claim"),
+    ApiToken: (TokenNotFound, "token"),
+}
+
+_M = TypeVar("_M", Campaign, Wafer, Robot, Claim, ApiToken)
+
+
+def get(session: Session, model: type[_M], row_id: int, *, lock: bool = False) -> _M:
+    """Return one row by id, optionally locking it (``FOR NO KEY UPDATE``, reloaded from the database).
+
+    The campaign's lock is the planning lock; every fenced write on a claim locks the claim first.
 
     Raises:
-        CampaignNotFound: if there is no such campaign.
+        CampaignNotFound, WaferNotFound, RobotNotFound, ClaimNotFound, TokenNotFound: no such row.
     """
-    stmt = select(Campaign).where(Campaign.id == campaign_id)
+    stmt = select(model).where(model.id == row_id)
     if lock:
         stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
-        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
-    return row
-
-
-def get_wafer(session: Session, wafer_id: int, *, lock: bool = False) -> Wafer:
-    """Return the wafer, optionally locking its row.
-
-    Raises:
-        WaferNotFound: if there is no such wafer.
-    """
-    stmt = select(Wafer).where(Wafer.id == wafer_id)
-    if lock:
-        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
-    row = session.scalars(stmt).first()
-    if row is None:
-        raise WaferNotFound(f"wafer {wafer_id} does not exist")
-    return row
-
-
-def get_robot(session: Session, robot_id: int, *, lock: bool = False) -> Robot:
-    """Return the robot, optionally locking its row.
-
-    Raises:
-        RobotNotFound: if there is no such robot.
-    """
-    stmt = select(Robot).where(Robot.id == robot_id)
-    if lock:
-        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
-    row = session.scalars(stmt).first()
-    if row is None:
-        raise RobotNotFound(f"robot {robot_id} does not exist")
-    return row
-
-
-def get_claim(session: Session, claim_id: int, *, lock: bool = False) -> Claim:
-    """Return the claim, optionally locking its row (every fenced write does).
-
-    Raises:
-        ClaimNotFound: if there is no such claim.
-    """
-    stmt = select(Claim).where(Claim.id == claim_id)
-    if lock:
-        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
-    row = session.scalars(stmt).first()
-    if row is None:
-        raise ClaimNotFound(f"claim {claim_id} does not exist")
-    return row
-
-
-def get_token(session: Session, token_id: int) -> ApiToken:
-    """Return the API token row.
-
-    Raises:
-        TokenNotFound: if there is no such token.
-    """
-    row = session.get(ApiToken, token_id)
-    if row is None:
-        raise TokenNotFound(f"token {token_id} does not exist")
+        error, noun = _NOT_FOUND[model]
+        raise error(f"{noun} {row_id} does not exist")
     return row
 
 

@@ -1,10 +1,15 @@
 """The wire contract of the fabloop REST API (``/api/v1``), shared by the server and the workers.
 
-This module imports only pydantic and the standard library, so a worker that imports it pulls in
-nothing of the server. Request models forbid extra fields and non-finite floats; strings and lists
-are bounded. Physical quantities travel in physical units, in the order of their space.
+It imports pydantic, the standard library and the optimizer's value types (``optimizer.Space``,
+``UcbSettings``, the paper's spaces), nothing of the server, so a worker that imports it pulls in no
+database or web framework (an import-linter contract keeps it so). It also holds the one converter
+between the wire contract and the optimizer (:func:`optimizer_space`, :func:`ucb_settings`,
+:func:`check_controller`), used by the server and by the workers alike.
 
-Names follow STYLE.md §9.3: ``<Noun>Create`` for requests that create, ``<Noun>Public`` for what the
+Request models forbid extra fields and non-finite floats; strings and lists are bounded. Physical
+quantities travel in physical units, in the order of their space.
+
+Names follow one convention: ``<Noun>Create`` for requests that create, ``<Noun>Public`` for what the
 server returns, ``<Nouns>Public`` for paginated lists, and verbs (``ClaimRequest``, ``TrialReport``,
 ``Heartbeat``) where there is no noun.
 """
@@ -12,9 +17,10 @@ server returns, ``<Nouns>Public`` for paginated lists, and verbs (``ClaimRequest
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 from uuid import UUID
 
 from pydantic import (
@@ -27,7 +33,7 @@ from pydantic import (
     model_validator,
 )
 
-from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, Space
+from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, Param, Space, UcbSettings
 
 #: Longest accepted name (campaign, worker, parameter, operator, station...).
 NAME_MAX = 200
@@ -69,10 +75,13 @@ class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class _Response(BaseModel):
-    """Base of every response body (read from ORM rows by attribute)."""
+def _examples(examples: list[Any]) -> ConfigDict:
+    """A request model's config: its base's (no unknown fields, finite floats) plus OpenAPI examples."""
+    return ConfigDict(json_schema_extra={"examples": examples})
 
-    model_config = ConfigDict(from_attributes=True)
+
+class _Response(BaseModel):
+    """Base of every response body (built from rows by ``service.views.document``)."""
 
 
 # --------------------------------------------------------------------------------------------- enums
@@ -111,7 +120,7 @@ class WaferStatus(StrEnum):
     FABRICATED = "fabricated"
     #: At least one robot claimed by a worker.
     TESTING = "testing"
-    #: Every robot terminal; the next wafer was proposed (or the campaign completed).
+    #: Every robot terminal; the planner proposes the next wafer (or completes the campaign).
     COMPLETE = "complete"
     #: Cancelled by staff; its robots are left out of the model.
     CANCELLED = "cancelled"
@@ -180,11 +189,7 @@ class ParamSpec(_Request):
     high: FiniteFloat
     unit: Annotated[str, Field(max_length=32, pattern=r"^[^\x00-\x1f\x7f]*$")] = ""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={"examples": [{"name": "leg_scale_front", "low": 0.7, "high": 1.4, "unit": ""}]},
-    )
+    model_config = _examples([{"name": "leg_scale_front", "low": 0.7, "high": 1.4, "unit": ""}])
 
     @model_validator(mode="after")
     def _check_bounds(self) -> ParamSpec:
@@ -202,9 +207,9 @@ def _specs(space: Space) -> list[ParamSpec]:
     return [ParamSpec(name=p.name, low=p.low, high=p.high, unit=p.unit) for p in space.params]
 
 
-#: The paper's morphology space: 3 leg-pair scales in [0.7, 1.4] (ALGORITHM.md §8.1).
+#: The paper's morphology space: 3 leg-pair scales in [0.7, 1.4] (docs/algorithm.md §1).
 PAPER_MORPHOLOGY_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_MORPHOLOGY_SPACE))
-#: The paper's controller space: the 8 CPG parameters (ALGORITHM.md §8.1).
+#: The paper's controller space: the 8 CPG parameters (docs/algorithm.md §1).
 PAPER_CONTROLLER_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_CONTROLLER_SPACE))
 
 
@@ -216,7 +221,7 @@ def _check_unique_names(space: list[ParamSpec], label: str) -> list[ParamSpec]:
 
 
 class UcbSpec(_Request):
-    """GP-UCB exploration settings (ALGORITHM.md: beta schedule, ``paper_compat``)."""
+    """GP-UCB exploration settings (docs/algorithm.md §5: beta schedule, ``paper_compat``)."""
 
     beta_schedule: Literal["brochu", "constant"] = "brochu"
     nu: Annotated[float, BeforeValidator(_json_number), Field(gt=0, le=100, allow_inf_nan=False)] = 0.1
@@ -225,15 +230,61 @@ class UcbSpec(_Request):
     sqrt_beta: Annotated[float, BeforeValidator(_json_number), Field(gt=0, le=100, allow_inf_nan=False)] = 2.0
     paper_compat: StrictBool = False
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False}
-            ]
-        },
+    model_config = _examples(
+        [{"beta_schedule": "brochu", "nu": 0.1, "delta": 0.1, "sqrt_beta": 2.0, "paper_compat": False}]
     )
+
+
+# --------------------------------------------------------------------------------------------- the optimizer
+
+#: How a campaign draws its wafer 0 (and how the ``random`` strategy draws every wafer).
+InitDesign = Literal["sobol", "random"]
+
+
+def optimizer_space(params: Iterable[ParamSpec | Mapping[str, Any]]) -> Space:
+    """The optimizer's :class:`~optimizer.Space` of a wire space (``ParamSpec`` models or the dicts a
+    campaign row stores), in the space's order."""
+    return Space(
+        tuple(
+            Param(p.name, p.low, p.high, p.unit)
+            if isinstance(p, ParamSpec)
+            else Param(p["name"], p["low"], p["high"], p.get("unit", ""))
+            for p in params
+        )
+    )
+
+
+def ucb_settings(ucb: UcbSpec | Mapping[str, Any]) -> UcbSettings:
+    """The optimizer's :class:`~optimizer.UcbSettings` of a campaign's ``UcbSpec`` (or its stored dict)."""
+    return UcbSettings.from_dict(ucb.model_dump() if isinstance(ucb, UcbSpec) else ucb)
+
+
+def init_design(value: str) -> InitDesign:
+    """A stored ``init_design`` as the optimizer's literal.
+
+    Raises:
+        ValueError: if it is neither ``sobol`` nor ``random``.
+    """
+    if value not in ("sobol", "random"):
+        raise ValueError(f"init_design must be 'sobol' or 'random', got {value!r}")
+    return cast(InitDesign, value)
+
+
+def check_controller(space: Space, values: Sequence[float]) -> list[float]:
+    """Check a point against a space with the optimizer's bounds check (one tolerance everywhere).
+
+    Returns:
+        The values as floats, clipped onto the bounds when within the tolerance outside them.
+
+    Raises:
+        ValueError: wrong length, a non-finite value, or a value outside its bounds (naming it).
+    """
+    if len(values) != space.dim:
+        raise ValueError(
+            f"controller has {len(values)} values; the campaign's space has {space.dim} "
+            f"({', '.join(space.names)})"
+        )
+    return [float(v) for v in space.validate(values)]
 
 
 # --------------------------------------------------------------------------------------------- campaigns
@@ -254,7 +305,7 @@ class CampaignCreate(_Request):
     trials_per_robot: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=10_000)] = 30
     #: Initial random controllers before GP-UCB (the paper's init_uc).
     n_init_controllers: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=10_000)] = 5
-    init_design: Literal["sobol", "random"] = "sobol"
+    init_design: InitDesign = "sobol"
     ucb: UcbSpec = Field(default_factory=UcbSpec)
     seed: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=2**63 - 1)] = 0
     #: Order and fabricate each proposed wafer at once, all good (simulation campaigns).
@@ -267,27 +318,23 @@ class CampaignCreate(_Request):
     max_attempts: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
     notes: Notes = ""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "name": "hexapod-paper-repro",
-                    "strategy": "hpc-bbo-contextual",
-                    "wafer_capacity": 5,
-                    "wafer_budget": 6,
-                    "trials_per_robot": 30,
-                    "n_init_controllers": 5,
-                    "init_design": "sobol",
-                    "seed": 1,
-                    "auto_fabricate": True,
-                    "lease_s": 60,
-                    "max_attempts": 3,
-                    "notes": "paper settings",
-                }
-            ]
-        },
+    model_config = _examples(
+        [
+            {
+                "name": "hexapod-paper-repro",
+                "strategy": "hpc-bbo-contextual",
+                "wafer_capacity": 5,
+                "wafer_budget": 6,
+                "trials_per_robot": 30,
+                "n_init_controllers": 5,
+                "init_design": "sobol",
+                "seed": 1,
+                "auto_fabricate": True,
+                "lease_s": 60,
+                "max_attempts": 3,
+                "notes": "paper settings",
+            }
+        ]
     )
 
     @field_validator("morphology_space")
@@ -340,7 +387,7 @@ class CampaignPublic(_Response):
     wafer_budget: int
     trials_per_robot: int
     n_init_controllers: int
-    init_design: Literal["sobol", "random"]
+    init_design: InitDesign
     ucb: UcbSpec
     seed: int
     auto_fabricate: bool
@@ -427,11 +474,7 @@ class WaferOrder(_Request):
 
     notes: Notes = ""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={"examples": [{"notes": "PO 4411, fab run 17"}]},
-    )
+    model_config = _examples([{"notes": "PO 4411, fab run 17"}])
 
 
 class FabricationReport(_Request):
@@ -441,11 +484,7 @@ class FabricationReport(_Request):
     defective_slots: Annotated[list[Index], Field(max_length=64)] = Field(default_factory=list)
     notes: Notes = ""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={"examples": [{"defective_slots": [3], "notes": "slot 3 leg snapped at release"}]},
-    )
+    model_config = _examples([{"defective_slots": [3], "notes": "slot 3 leg snapped at release"}])
 
     @field_validator("defective_slots")
     @classmethod
@@ -460,9 +499,7 @@ class WaferCancel(_Request):
 
     reason: Notes = ""
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"reason": "fab line down"}]}
-    )
+    model_config = _examples([{"reason": "fab line down"}])
 
 
 # --------------------------------------------------------------------------------------------- trials
@@ -505,24 +542,20 @@ class TrialReport(_Request):
         float, BeforeValidator(_json_number), Field(ge=0, le=86_400 * 30, allow_inf_nan=False)
     ] = 0.0
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "epoch": 1,
-                    "trial_id": "0b8f7a64-3c1e-4f7e-9a51-2f4f7d7e0c11",
-                    "index": 0,
-                    "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
-                    "reward": 1.23,
-                    "phase": "init",
-                    "provenance": {"kind": "sim", "config_hash": "3f2a9c"},
-                    "metrics": {"dx": 1.23, "dy": -0.04},
-                    "wall_s": 2.1,
-                }
-            ]
-        },
+    model_config = _examples(
+        [
+            {
+                "epoch": 1,
+                "trial_id": "0b8f7a64-3c1e-4f7e-9a51-2f4f7d7e0c11",
+                "index": 0,
+                "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
+                "reward": 1.23,
+                "phase": "init",
+                "provenance": {"kind": "sim", "config_hash": "3f2a9c"},
+                "metrics": {"dx": 1.23, "dy": -0.04},
+                "wall_s": 2.1,
+            }
+        ]
     )
 
 
@@ -539,20 +572,16 @@ class ManualTrial(_Request):
     metrics: Metrics = Field(default_factory=dict)
     notes: Notes = ""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
-                    "reward": 0.41,
-                    "operator": "A. Liao",
-                    "station": "stand-2",
-                    "notes": "tethered, 20 s",
-                }
-            ]
-        },
+    model_config = _examples(
+        [
+            {
+                "controller": [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8],
+                "reward": 0.41,
+                "operator": "A. Liao",
+                "station": "stand-2",
+                "notes": "tethered, 20 s",
+            }
+        ]
     )
 
 
@@ -595,9 +624,7 @@ class ClaimRequest(_Request):
     #: Only claim robots of this campaign.
     campaign_id: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=ROW_ID_MAX)] | None = None
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"worker_name": "lab-pc-3/1"}]}
-    )
+    model_config = _examples([{"worker_name": "lab-pc-3/1"}])
 
 
 class ClaimGranted(_Response):
@@ -621,9 +648,7 @@ class Heartbeat(_Request):
 
     epoch: Epoch
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]}
-    )
+    model_config = _examples([{"epoch": 1}])
 
 
 class LeaseStatus(_Response):
@@ -639,9 +664,7 @@ class ClaimComplete(_Request):
 
     epoch: Epoch
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [{"epoch": 1}]}
-    )
+    model_config = _examples([{"epoch": 1}])
 
 
 class ClaimRelease(_Request):
@@ -651,11 +674,7 @@ class ClaimRelease(_Request):
     reason: Notes = ""
     failed: StrictBool = False
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={"examples": [{"epoch": 1, "reason": "worker shutting down", "failed": False}]},
-    )
+    model_config = _examples([{"epoch": 1, "reason": "worker shutting down", "failed": False}])
 
 
 # --------------------------------------------------------------------------------------------- tokens, errors
@@ -671,15 +690,11 @@ class TokenCreate(_Request):
         Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=TOKEN_EXPIRY_DAYS_MAX)] | None
     ) = None
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {"role": "worker", "name": "lab-pc-3"},
-                {"role": "staff", "name": "visiting-student", "expires_in_days": 90},
-            ]
-        },
+    model_config = _examples(
+        [
+            {"role": "worker", "name": "lab-pc-3"},
+            {"role": "staff", "name": "visiting-student", "expires_in_days": 90},
+        ]
     )
 
 

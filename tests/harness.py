@@ -7,7 +7,7 @@ Reusable by any test that kills, pauses or restarts processes (the worker tests,
   for the staff API; teardown that kills every process group it started.
 * :class:`ServerProc` / :class:`WorkerProc`: one process each, in its own process group, output to a log
   file; ``kill(signal)``, ``stop()`` (SIGTERM, then SIGKILL), restart on the same port.
-* :class:`Ledger`: the Jepsen-style check of RELIABILITY.md: from the workers' JSON logs, the trials the
+* :class:`Ledger`: the Jepsen-style check of docs/reliability.md §4: from the workers' JSON logs, the trials the
   server acknowledged (``trial_posted``) and those in flight (``trial_posting``), compared with the rows
   in the database: ``lost``, ``duplicated``, ``unexpected`` and the per-robot index repeats.
 
@@ -20,7 +20,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,6 +32,8 @@ from typing import Any, TypeVar
 
 import httpx
 
+from fabloop.local import create_tokens, free_port, wait_for_health
+
 T = TypeVar("T")
 
 BIN = Path(sys.executable).parent
@@ -44,13 +45,6 @@ BASE_ENV = {
     "MKL_NUM_THREADS": "1",
     "PYTHONUNBUFFERED": "1",
 }
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(
@@ -197,21 +191,11 @@ class ServerProc(Proc):
         return self
 
     def wait_healthy(self, timeout_s: float = 30.0) -> None:
-        """Block until ``GET /health`` answers 200 (raise with the log tail if the process died)."""
-
-        def healthy() -> bool:
-            if not self.alive():
-                raise RuntimeError(
-                    f"server exited with {self.popen.poll() if self.popen else None}:\n"
-                    f"{self.log_text()[-3000:]}"
-                )
-            try:
-                return httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200
-            except httpx.HTTPError:
-                return False
-
+        """Block until ``GET /health`` answers 200 (fail with the log tail if the process died)."""
         try:
-            wait_for(healthy, timeout_s=timeout_s, interval_s=0.1, what="server /health")
+            wait_for_health(
+                self.url, timeout_s=timeout_s, alive=self.alive, log_tail=lambda: self.log_text()[-3000:]
+            )
         except RuntimeError as exc:
             raise AssertionError(str(exc)) from None
 
@@ -445,24 +429,7 @@ class Deployment:
         )
 
     def _create_tokens(self) -> dict[str, str]:
-        from service import auth
-        from service.clock import utc_now
-        from service.config import Settings
-        from service.db import Database
-        from service.schemas import Role
-
-        db = Database(Settings(database_url=self.db_url, reaper_enabled=False))
-        try:
-            out = {}
-            for key, role in (("admin", Role.ADMIN), ("staff", Role.STAFF), ("worker", Role.WORKER)):
-                out[key] = db.write(
-                    lambda s, r=role, k=key: auth.create_token(s, role=r, name=f"harness-{k}", now=utc_now())[
-                        1
-                    ]
-                )
-            return out
-        finally:
-            db.dispose()
+        return create_tokens(self.db_url, {k: (k, f"harness-{k}") for k in ("admin", "staff", "worker")})
 
     def close(self) -> None:
         """Kill every process group started, close clients, drop the PostgreSQL database."""

@@ -1,7 +1,8 @@
 """Per-robot controller tuning: joins a claim's campaign settings to :class:`optimizer.ControllerSearch`.
 
 The only module of the workers that speaks both the wire contract (``service.schemas``) and the
-optimizer's arrays. A :class:`RobotTuner` is built from a :class:`~service.schemas.ClaimGranted`:
+optimizer's arrays; the spaces and UCB settings come through the contract's one converter
+(``service.schemas.optimizer_space`` / ``ucb_settings``, the same the server plans with). A :class:`RobotTuner` is built from a :class:`~service.schemas.ClaimGranted`:
 
 * the robot's already-posted trials (a resume after a crash) are told first and count toward the
   budget ``trials_per_robot``; the next trial index follows the highest posted one, so none repeats;
@@ -19,24 +20,8 @@ from uuid import UUID
 
 import numpy as np
 
-from optimizer import ControllerSearch, Param, Space, UcbSettings
-from service.schemas import ClaimGranted, ParamSpec, TrialPhase, TrialPublic
-
-
-def space_from_specs(specs: Iterable[ParamSpec]) -> Space:
-    """The optimizer's :class:`Space` for a campaign's list of :class:`ParamSpec`."""
-    return Space(tuple(Param(p.name, p.low, p.high, p.unit) for p in specs))
-
-
-def ucb_from_spec(spec: object) -> UcbSettings:
-    """The optimizer's :class:`UcbSettings` for the campaign's ``UcbSpec``."""
-    return UcbSettings(
-        beta_schedule=spec.beta_schedule,  # type: ignore[attr-defined]
-        nu=spec.nu,  # type: ignore[attr-defined]
-        delta=spec.delta,  # type: ignore[attr-defined]
-        sqrt_beta=spec.sqrt_beta,  # type: ignore[attr-defined]
-        paper_compat=spec.paper_compat,  # type: ignore[attr-defined]
-    )
+from optimizer import ControllerSearch
+from service.schemas import ClaimGranted, TrialPhase, TrialPublic, optimizer_space, ucb_settings
 
 
 class RobotTuner:
@@ -53,8 +38,8 @@ class RobotTuner:
         self.robot_id = claim.robot.id
         self.contextual = bool(campaign.contextual)
         self.budget = int(campaign.trials_per_robot)
-        self.controller_space = space_from_specs(campaign.controller_space)
-        self.morphology_space = space_from_specs(campaign.morphology_space)
+        self.controller_space = optimizer_space(campaign.controller_space)
+        self.morphology_space = optimizer_space(campaign.morphology_space)
         # Seeded by campaign, robot and attempt so a resumed robot never replays its first random draws.
         rng = np.random.default_rng([campaign.seed, claim.robot.id, claim.robot.attempts, len(claim.trials)])
         self.search = search or ControllerSearch(
@@ -63,7 +48,7 @@ class RobotTuner:
             morphology=np.asarray(claim.robot.morphology, dtype=float),
             contextual=self.contextual,
             n_init=int(campaign.n_init_controllers),
-            ucb=ucb_from_spec(campaign.ucb),
+            ucb=ucb_settings(campaign.ucb),
             rng=rng,
         )
         self._told: set[UUID] = set()

@@ -1,4 +1,4 @@
-"""From evaluation rows to the paper's curves and tables (ALGORITHM.md §7, §8.8). Pure numpy, no I/O.
+"""From evaluation rows to the paper's curves and tables (docs/algorithm.md §6). Pure numpy, no I/O.
 
 Per run, the score of a robot (morphology) is ``R*``: the best of its scored trials (HPC-BBO: its
 GP-UCB trials, the random initial controllers excluded, §8.4; a baseline evaluation is a robot with a
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-#: Cycles of the best-so-far table (ALGORITHM.md §7, Table 1).
+#: Cycles of the best-so-far table (docs/algorithm.md §6, Table 1).
 TABLE_CYCLES: tuple[int, ...] = (1, 2, 4, 6)
 #: The cycle whose contextual HPC-BBO median is the target of cycles-to-target.
 TARGET_CYCLE = 4

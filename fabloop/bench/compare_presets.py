@@ -1,4 +1,4 @@
-"""Budgets of the paper comparison (``fabloop bench compare --preset ...``), ALGORITHM.md §7, §8.5, §8.7.
+"""Budgets of the paper comparison (``fabloop bench compare --preset ...``), docs/algorithm.md §3, §6.
 
 A preset fixes everything a run's numbers depend on except the method and the seed: the wafer budget
 of HPC-BBO, the controller budget per robot, the evaluation budget of the joint-space baselines and the
@@ -105,7 +105,7 @@ PRESETS: dict[str, Preset] = {
         n_control_steps=60,
         share_every=2,
     ),
-    # ALGORITHM.md §7 reduced reproduction; baselines get >= 100 evaluations to see where they cross.
+    # docs/algorithm.md §3 reduced reproduction; baselines get >= 100 evaluations to see where they cross.
     "reduced": Preset(
         name="reduced",
         n_wafers=6,

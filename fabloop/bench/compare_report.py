@@ -422,7 +422,7 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
     L.append(
         "Reproduction of Fig. 3, Table I and Fig. 4 of Liao et al., *Data-efficient Learning of Morphology and "
         "Controller for a Microrobot* (ICRA 2019) on fabloop's PyBullet hexapod, with the optimizer engine the "
-        "service and the workers use (ALGORITHM.md §7, §8.7).\n"
+        "service and the workers use (docs/algorithm.md §6).\n"
     )
     L.append("## How this was made\n")
     L.append("```")

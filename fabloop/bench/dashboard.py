@@ -269,7 +269,7 @@ def run(
         built = build_campaign(url, wafers=wafers, robots=robots, trials=trials, seed=seed)
         build_s = time.perf_counter() - t0
         SLICES.clear()
-        app = create_app(Settings(database_url=url, reaper_enabled=False))
+        app = create_app(Settings(database_url=url, reaper_enabled=False, planner_enabled=False))
         cid = built["campaign_id"]
         with TestClient(app, base_url="http://127.0.0.1") as client:
             r = client.post("/dashboard/login", json={"token": built["token"]})

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,6 +39,8 @@ from pathlib import Path
 from typing import Any
 
 import typer
+
+from fabloop.local import create_tokens, free_port, wait_for_health
 
 TARGET_POSTS_PER_S = 250.0
 TARGET_P99_MS = 100.0
@@ -140,46 +141,26 @@ def fresh_database(db: str) -> Iterator[BenchDatabase]:
     yield BenchDatabase(url=db, kind="sqlite" if db.startswith("sqlite") else "postgresql")
 
 
-def _create_tokens(url: str, n_workers: int) -> tuple[str, list[str]]:
+def bench_tokens(url: str, n_workers: int) -> tuple[str, list[str]]:
     """One staff token and ``n_workers`` worker tokens, written straight into the database."""
-    from service import auth
-    from service.config import Settings
-    from service.db import Database
-    from service.schemas import Role
-
-    database = Database(Settings(database_url=url, reaper_enabled=False))
-    now = datetime.now(UTC)
-    try:
-
-        def write(session: Any) -> tuple[str, list[str]]:
-            staff = auth.create_token(session, role=Role.STAFF, name="bench-staff", now=now)[1]
-            workers = [
-                auth.create_token(session, role=Role.WORKER, name=f"bench-worker-{i}", now=now)[1]
-                for i in range(n_workers)
-            ]
-            return staff, workers
-
-        return database.write(write)
-    finally:
-        database.dispose()
+    wanted = {"staff": ("staff", "bench-staff")} | {
+        f"worker-{i}": ("worker", f"bench-worker-{i}") for i in range(n_workers)
+    }
+    tokens = create_tokens(url, wanted)
+    return tokens["staff"], [tokens[f"worker-{i}"] for i in range(n_workers)]
 
 
 # ----------------------------------------------------------------------------- the server
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextmanager
-def server_process(url: str, log_path: Path, processes: int = 1) -> Iterator[tuple[str, int]]:
+def server_process(
+    url: str, log_path: Path, processes: int = 1, tree: Path | None = None
+) -> Iterator[tuple[str, int]]:
     """``fabloop serve`` on 127.0.0.1 in a subprocess; yields its base URL and pid once ``/health``
-    answers."""
-    import httpx
+    answers. With ``tree`` the server runs from that checkout (its cwd, first on ``PYTHONPATH``)."""
 
-    port = _free_port()
+    port = free_port()
     cmd = [
         sys.executable,
         "-c",
@@ -197,23 +178,19 @@ def server_process(url: str, log_path: Path, processes: int = 1) -> Iterator[tup
         "--processes",
         str(processes),
     ]
-    env = dict(os.environ, FABLOOP_DATABASE_URL=url)
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        proc = subprocess.Popen(
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=_server_env(url, tree),
+            cwd=tree,
+        )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"the server exited with {proc.returncode}: {_tail(log_path)}")
-            try:
-                if httpx.get(f"{base}/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the server did not answer /health within 90 s: {_tail(log_path)}")
-            time.sleep(0.2)
+        wait_for_health(
+            base, timeout_s=90, alive=lambda: proc.poll() is None, log_tail=lambda: _tail(log_path)
+        )
         yield base, proc.pid
     finally:
         proc.terminate()
@@ -222,6 +199,13 @@ def server_process(url: str, log_path: Path, processes: int = 1) -> Iterator[tup
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+
+
+def _server_env(url: str, tree: Path | None) -> dict[str, str]:
+    env = dict(os.environ, FABLOOP_DATABASE_URL=url)
+    if tree is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(tree.resolve()), env.get("PYTHONPATH")) if p)
+    return env
 
 
 def _process_tree(pid: int) -> list[int]:
@@ -598,7 +582,7 @@ def run(
     }
     with fresh_database(db) as database, tempfile.TemporaryDirectory(prefix="fabloop-bench-log-") as tmp:
         result["db"] = database.kind
-        staff, workers = _create_tokens(database.url, clients)
+        staff, workers = bench_tokens(database.url, clients)
         log_path = Path(tmp) / "server.log"
         say(f"starting fabloop serve on {database.kind} ...")
         with server_process(database.url, log_path, processes) as (base, pid):

@@ -2,13 +2,14 @@
 
 import typer
 
-from fabloop.bench import compare, dashboard, optimizer, service, sim, suite
+from fabloop.bench import compare, dashboard, optimizer, planner, service, sim, suite
 
 app = typer.Typer(no_args_is_help=True)
 
 optimizer.register(app)  # bench optimizer
 sim.register(app)  # bench sim
 service.register(app)  # bench service
+planner.register(app)  # bench planner
 compare.register(app)  # bench compare, bench report
 dashboard.register(app)  # bench dashboard
 suite.register(app)  # bench suite

@@ -64,7 +64,7 @@ class DemoConfig:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
-#: Named settings: ``demo`` (a few minutes on 2 cores) and ``paper`` (ALGORITHM.md: 21 × 5 × 50, 401 steps).
+#: Named settings: ``demo`` (a few minutes on 2 cores) and ``paper`` (docs/algorithm.md §3: 21 × 5 × 50, 401 steps).
 PRESETS: dict[str, dict[str, Any]] = {
     "demo": {},
     "paper": {
@@ -195,7 +195,7 @@ def _write_report(
 def report_run(run_dir: Path, report_dir: Path | None, *, notes: tuple[str, ...] = ()) -> int:
     """Write the results (and the report) of an earlier or interrupted run from its database.
 
-    Starts a server without a reaper on the run's database (nothing is changed), reads the newest
+    Starts a server without a reaper or planner on the run's database (nothing is changed), reads the newest
     campaign through the API, writes ``results/`` and, with ``report_dir``, the Markdown report.
     """
     tokens_path = run_dir / "tokens.json"

@@ -10,9 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,13 +18,7 @@ from typing import Any
 import httpx
 
 from fabloop.demo.procs import Child, Children
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free on ``host`` right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+from fabloop.local import create_tokens, free_port, wait_for_health
 
 
 def fabloop_executable() -> str:
@@ -76,34 +68,6 @@ def server_argv(host: str, port: int) -> list[str]:
     ]
 
 
-def create_tokens(db_url: str, names: dict[str, str]) -> dict[str, str]:
-    """Create one token per role (``{"staff": "demo-staff", ...}``) directly in the database.
-
-    Returns:
-        The plaintext tokens by role (shown once; only their hashes are stored).
-    """
-    from sqlalchemy.orm import Session
-
-    from service import auth
-    from service.clock import utc_now
-    from service.config import Settings
-    from service.db import Database
-    from service.schemas import Role
-
-    db = Database(Settings(database_url=db_url, reaper_enabled=False))
-    try:
-        out: dict[str, str] = {}
-        for role_name, token_name in names.items():
-
-            def create(session: Session, role: Role = Role(role_name), name: str = token_name) -> str:
-                return auth.create_token(session, role=role, name=name, now=utc_now())[1]
-
-            out[role_name] = db.write(create)
-        return out
-    finally:
-        db.dispose()
-
-
 @dataclass
 class LocalStack:
     """One server and its workers on this machine.
@@ -114,7 +78,8 @@ class LocalStack:
         host: Interface the server listens on.
         port: Server port (default: a free one).
         reaper_interval_s: Server reaper period S.
-        reaper_enabled: Run the server's lease reaper (off to only read a stopped run's database).
+        reaper_enabled: Run the server's lease reaper and planner (off to only read a stopped run's
+            database).
     """
 
     run_dir: Path
@@ -154,7 +119,7 @@ class LocalStack:
     def make_tokens(self) -> dict[str, str]:
         """Create the admin, staff and worker tokens and keep them in a 0600 file of the run directory."""
         self.tokens = create_tokens(
-            self.db_url, {"admin": "demo-admin", "staff": "demo-staff", "worker": "demo-worker"}
+            self.db_url, {role: (role, f"demo-{role}") for role in ("admin", "staff", "worker")}
         )
         path = self.run_dir / "tokens.json"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -167,31 +132,17 @@ class LocalStack:
         env = {
             "FABLOOP_DATABASE_URL": self.db_url,
             "FABLOOP_REAPER_ENABLED": "true" if self.reaper_enabled else "false",
+            "FABLOOP_PLANNER_ENABLED": "true" if self.reaper_enabled else "false",
             "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
         }
         self.server = self.children.start(
             Child("server", server_argv(self.host, self.port), self.run_dir / "logs" / "server.log", env=env)
         )
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if not self.server.alive():
-                raise RuntimeError(
-                    f"the server exited with status {self.server.returncode()}:\n{self.server.log_tail()}"
-                )
-            try:
-                if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
-                    self._http = httpx.Client(
-                        base_url=self.url,
-                        timeout=30.0,
-                        headers={"Authorization": f"Bearer {self.tokens['staff']}"},
-                    )
-                    return self.server
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(
-            f"the server did not answer /health within {timeout_s:g} s:\n{self.server.log_tail()}"
+        wait_for_health(self.url, timeout_s=timeout_s, alive=self.server.alive, log_tail=self.server.log_tail)
+        self._http = httpx.Client(
+            base_url=self.url, timeout=30.0, headers={"Authorization": f"Bearer {self.tokens['staff']}"}
         )
+        return self.server
 
     def start_worker(
         self,

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response, status
 
-from service import campaigns, claims, exports
+from service import campaigns, exports, wafers
 from service.api.deps import After, AnyRole, CampaignId, CtxDep, Limit, StaffRole, errors
 from service.schemas import (
     ROW_ID_MAX,
@@ -62,7 +62,7 @@ def cancel_campaign(campaign_id: CampaignId, ctx: CtxDep, principal: StaffRole) 
 @router.get("/{campaign_id}/wafers", response_model=WafersPublic, responses=errors(404))
 def list_wafers(campaign_id: CampaignId, ctx: CtxDep, _: AnyRole) -> WafersPublic:
     """The campaign's wafers by index, each with its robots."""
-    return ctx.db.read(lambda s: campaigns.list_wafers(s, campaign_id))
+    return ctx.db.read(lambda s: wafers.list_wafers(s, campaign_id))
 
 
 @router.get("/{campaign_id}/trials", response_model=TrialsPage, responses=errors(404))
@@ -70,7 +70,7 @@ def list_trials(
     campaign_id: CampaignId, ctx: CtxDep, _: AnyRole, after: After = 0, limit: Limit = 1000
 ) -> TrialsPage:
     """The campaign's trials with id above ``after`` (contextual workers poll this for their siblings')."""
-    return ctx.db.read(lambda s: claims.campaign_trials(s, campaign_id, after=after, limit=limit))
+    return ctx.db.read(lambda s: campaigns.campaign_trials(s, campaign_id, after=after, limit=limit))
 
 
 @router.get(

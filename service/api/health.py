@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from sqlalchemy import text
 
-from service import campaigns
 from service.api.deps import CtxDep
+from service.config import code_version
 from service.schemas import HealthPublic
 
 router = APIRouter(tags=["health"])
@@ -22,4 +22,4 @@ def health(ctx: CtxDep, response: Response) -> HealthPublic:
         ok = False
     if not ok:
         response.status_code = 503
-    return HealthPublic(status="ok" if ok else "degraded", database=ok, version=campaigns.code_version())
+    return HealthPublic(status="ok" if ok else "degraded", database=ok, version=code_version())

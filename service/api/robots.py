@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from service import claims
+from service import robots
 from service.api.deps import AnyRole, CtxDep, RobotId, StaffRole, errors
 from service.schemas import ManualTrial, RobotPublic, TrialPublic, TrialsPage
 
@@ -14,13 +14,13 @@ router = APIRouter(prefix="/api/v1/robots", tags=["robots"])
 @router.get("/{robot_id}", response_model=RobotPublic, responses=errors(404))
 def get_robot(robot_id: RobotId, ctx: CtxDep, _: AnyRole) -> RobotPublic:
     """One robot."""
-    return ctx.db.read(lambda s: claims.robot_public(s, robot_id))
+    return ctx.db.read(lambda s: robots.robot_public(s, robot_id))
 
 
 @router.get("/{robot_id}/trials", response_model=TrialsPage, responses=errors(404))
 def list_robot_trials(robot_id: RobotId, ctx: CtxDep, _: AnyRole) -> TrialsPage:
     """Every trial of the robot, by index."""
-    return ctx.db.read(lambda s: claims.robot_trials(s, robot_id))
+    return ctx.db.read(lambda s: robots.robot_trials(s, robot_id))
 
 
 @router.post(
@@ -36,7 +36,7 @@ def post_manual_trial(
     robot_id: RobotId, body: ManualTrial, ctx: CtxDep, principal: StaffRole, response: Response
 ) -> TrialPublic:
     """Staff post a trial run by hand on a real test stand (provenance ``real``)."""
-    trial, created = claims.record_manual_trial(ctx, principal, robot_id, body)
+    trial, created = robots.record_manual_trial(ctx, principal, robot_id, body)
     if not created:
         response.status_code = status.HTTP_200_OK
     return trial

@@ -6,7 +6,7 @@ from typing import Literal
 
 from fastapi import APIRouter, Response
 
-from service import campaigns
+from service import wafers
 from service.api.deps import AnyRole, CtxDep, StaffRole, WaferId, errors
 from service.schemas import FabricationReport, WaferCancel, WaferOrder, WaferPublic
 
@@ -16,7 +16,7 @@ router = APIRouter(prefix="/api/v1/wafers", tags=["wafers"])
 @router.get("/{wafer_id}", response_model=WaferPublic, responses=errors(404))
 def get_wafer(wafer_id: WaferId, ctx: CtxDep, _: AnyRole) -> WaferPublic:
     """One wafer with its robots."""
-    return ctx.db.read(lambda s: campaigns.wafer_public(s, wafer_id))
+    return ctx.db.read(lambda s: wafers.wafer_public(s, wafer_id))
 
 
 @router.post("/{wafer_id}/order", response_model=WaferPublic, responses=errors(403, 404, 409))
@@ -24,7 +24,7 @@ def order_wafer(
     wafer_id: WaferId, ctx: CtxDep, principal: StaffRole, body: WaferOrder | None = None
 ) -> WaferPublic:
     """Place the order of a proposed wafer."""
-    return campaigns.order_wafer(ctx, wafer_id, body or WaferOrder(), principal)
+    return wafers.order_wafer(ctx, wafer_id, body or WaferOrder(), principal)
 
 
 @router.post("/{wafer_id}/fabricated", response_model=WaferPublic, responses=errors(403, 404, 409))
@@ -32,15 +32,15 @@ def record_fabrication(
     wafer_id: WaferId, ctx: CtxDep, principal: StaffRole, body: FabricationReport | None = None
 ) -> WaferPublic:
     """Record an ordered wafer's arrival with its defective slots; good robots become ready."""
-    return campaigns.record_fabrication(ctx, wafer_id, body or FabricationReport(), principal)
+    return wafers.record_fabrication(ctx, wafer_id, body or FabricationReport(), principal)
 
 
 @router.post("/{wafer_id}/cancel", response_model=WaferPublic, responses=errors(403, 404, 409))
 def cancel_wafer(
     wafer_id: WaferId, ctx: CtxDep, principal: StaffRole, body: WaferCancel | None = None
 ) -> WaferPublic:
-    """Cancel a wafer that is not complete; the next wafer is proposed from the data so far."""
-    return campaigns.cancel_wafer(ctx, wafer_id, body or WaferCancel(), principal)
+    """Cancel a wafer that is not complete; the planner proposes the next from the data so far."""
+    return wafers.cancel_wafer(ctx, wafer_id, body or WaferCancel(), principal)
 
 
 @router.get(
@@ -51,6 +51,6 @@ def order_sheet(
     wafer_id: WaferId, ctx: CtxDep, _: AnyRole, format: Literal["csv", "json"] = "csv"
 ) -> Response:
     """The wafer's order sheet: one row per slot, morphology in physical units."""
-    body, media_type = ctx.db.read(lambda s: campaigns.order_sheet(s, wafer_id, format))
+    body, media_type = ctx.db.read(lambda s: wafers.order_sheet(s, wafer_id, format))
     headers = {"Content-Disposition": f'attachment; filename="wafer-{wafer_id}.{format}"'}
     return Response(content=body, media_type=media_type, headers=headers)

@@ -1,7 +1,7 @@
 """Staff actions of the campaign page: read the form fields as typed, then call the service's use cases.
 
 Nothing here decides what is allowed: ordering, fabrication, cancellation and manual trials are
-``service.campaigns`` / ``service.claims`` calls, whose errors (an illegal transition, an unknown slot,
+``service.wafers`` / ``service.campaigns`` / ``service.robots`` calls, whose errors (an illegal transition, an unknown slot,
 a controller outside its space...) reach the page as their own messages. This module only turns
 ``"1, 3"`` into ``[1, 3]`` and says clearly when it cannot.
 """
@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from service import campaigns, claims, repository
+from service import campaigns, repository, robots, wafers
 from service.context import ServiceContext
 from service.dashboard.errors import FormInvalid
 from service.dashboard.schemas import (
@@ -26,6 +26,7 @@ from service.dashboard.schemas import (
     OrderForm,
 )
 from service.dashboard.sessions import DashboardUser
+from service.models import Campaign, Robot
 from service.schemas import FabricationReport, ManualTrial, TrialPhase, WaferCancel, WaferOrder
 
 M = TypeVar("M", bound=BaseModel)
@@ -90,7 +91,7 @@ def parse_numbers(text: str, what: str) -> list[float]:
 
 def order(ctx: ServiceContext, user: DashboardUser, wafer_id: int, form: OrderForm) -> ActionResult:
     """Place the order of a proposed wafer."""
-    wafer = campaigns.order_wafer(ctx, wafer_id, _build(WaferOrder, notes=form.notes), user.require_staff())
+    wafer = wafers.order_wafer(ctx, wafer_id, _build(WaferOrder, notes=form.notes), user.require_staff())
     return ActionResult(message=f"Wafer {wafer.index} ordered.")
 
 
@@ -99,7 +100,7 @@ def fabricated(
 ) -> ActionResult:
     """Record the arrival of an ordered wafer with its defective slots."""
     report = _build(FabricationReport, defective_slots=parse_slots(form.defective_slots), notes=form.notes)
-    wafer = campaigns.record_fabrication(ctx, wafer_id, report, user.require_staff())
+    wafer = wafers.record_fabrication(ctx, wafer_id, report, user.require_staff())
     bad = report.defective_slots
     tail = (
         f"; defective: slot{'s' if len(bad) > 1 else ''} {', '.join(map(str, bad))}" if bad else "; all good"
@@ -111,11 +112,9 @@ def cancel_wafer(
     ctx: ServiceContext, user: DashboardUser, wafer_id: int, form: CancelWaferForm
 ) -> ActionResult:
     """Cancel a wafer that is not complete."""
-    wafer = campaigns.cancel_wafer(
-        ctx, wafer_id, _build(WaferCancel, reason=form.reason), user.require_staff()
-    )
+    wafer = wafers.cancel_wafer(ctx, wafer_id, _build(WaferCancel, reason=form.reason), user.require_staff())
     return ActionResult(
-        message=f"Wafer {wafer.index} cancelled; the next wafer is proposed from the data so far."
+        message=f"Wafer {wafer.index} cancelled; the next wafer will be proposed from the data so far."
     )
 
 
@@ -150,14 +149,14 @@ def manual_trial(
         station=form.station.strip(),
         notes=form.notes,
     )
-    trial, _ = claims.record_manual_trial(ctx, principal, robot_id, body)
+    trial, _ = robots.record_manual_trial(ctx, principal, robot_id, body)
     return ActionResult(
         message=f"Trial {trial.index} of robot {robot_id} recorded (reward {trial.reward:g})."
     )
 
 
 def _best_controller(session: Any, robot_id: int) -> list[float]:
-    robot = repository.get_robot(session, robot_id)
+    robot = repository.get(session, Robot, robot_id)
     if robot.best_trial_id is not None:
         trial = repository.find_trial(session, robot.best_trial_id)
         if trial is not None:
@@ -165,7 +164,7 @@ def _best_controller(session: Any, robot_id: int) -> list[float]:
     trials = repository.robot_trials(session, robot_id)
     if trials:
         return [float(v) for v in max(trials, key=lambda t: (t.reward, -t.index)).controller]
-    campaign = repository.get_campaign(session, robot.campaign_id)
+    campaign = repository.get(session, Campaign, robot.campaign_id)
     names = ", ".join(p["name"] for p in campaign.controller_space)
     raise FormInvalid(
         f"controller: robot {robot_id} has no trial to reuse; enter {len(campaign.controller_space)} numbers ({names})"

@@ -34,7 +34,7 @@ from service.dashboard.schemas import (
     GaitPublic,
     GaitUpload,
 )
-from service.models import CrossEvaluation, Robot, RobotGait
+from service.models import Campaign, CrossEvaluation, Robot, RobotGait
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -105,7 +105,7 @@ def store_gait(ctx: ServiceContext, robot_id: int, body: GaitUpload, principal: 
 
     def write(session: Session) -> GaitPublic:
         now = ctx.clock.now()
-        robot = repository.get_robot(session, robot_id)
+        robot = repository.get(session, Robot, robot_id)
         row = session.get(RobotGait, robot.id)
         if row is None:
             row = RobotGait(robot_id=robot.id, campaign_id=robot.campaign_id)
@@ -136,7 +136,7 @@ def load_gait(session: Session, robot_id: int) -> RobotGait:
     Raises:
         RobotNotFound, GaitNotFound.
     """
-    repository.get_robot(session, robot_id)
+    repository.get(session, Robot, robot_id)
     row = session.get(RobotGait, robot_id)
     if row is None:
         raise GaitNotFound(f"robot {robot_id} has no gait image")
@@ -152,7 +152,7 @@ def delete_gait(ctx: ServiceContext, robot_id: int, principal: Principal) -> Non
 
     def write(session: Session) -> None:
         row = load_gait(session, robot_id)
-        robot = repository.get_robot(session, robot_id)
+        robot = repository.get(session, Robot, robot_id)
         session.delete(row)
         repository.add_event(
             session,
@@ -214,7 +214,7 @@ def store_cross_evaluation(
 
     def write(session: Session) -> CrossEvaluationPublic:
         now = ctx.clock.now()
-        repository.get_campaign(session, campaign_id)
+        repository.get(session, Campaign, campaign_id)
         found = set(
             session.scalars(
                 select(Robot.id).where(Robot.campaign_id == campaign_id, Robot.id.in_(body.robot_ids))
@@ -252,7 +252,7 @@ def load_cross_evaluation(session: Session, campaign_id: int) -> CrossEvaluation
     Raises:
         CampaignNotFound, CrossEvaluationNotFound.
     """
-    repository.get_campaign(session, campaign_id)
+    repository.get(session, Campaign, campaign_id)
     row = session.get(CrossEvaluation, campaign_id)
     if row is None:
         raise CrossEvaluationNotFound(f"campaign {campaign_id} has no cross-evaluation yet")

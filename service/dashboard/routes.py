@@ -25,7 +25,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
-from service import campaigns, exports
+from service import exports, wafers
 from service.api.deps import CampaignId, CtxDep, RobotId, WaferId
 from service.dashboard import actions, api, attachments, sessions, viewmodel
 from service.dashboard.errors import SignInRequired
@@ -337,7 +337,7 @@ def export_csv(
 @pages.get("/dashboard/wafers/{wafer_id}/order-sheet.{fmt}")
 def order_sheet(wafer_id: WaferId, fmt: Literal["csv", "json"], ctx: CtxDep, _: UserDep) -> Response:
     """A wafer's order sheet (one row per slot, morphology in physical units)."""
-    body, media_type = ctx.db.read(lambda s: campaigns.order_sheet(s, wafer_id, fmt))
+    body, media_type = ctx.db.read(lambda s: wafers.order_sheet(s, wafer_id, fmt))
     return _download(body, media_type, f"wafer-{wafer_id}-order-sheet.{fmt}")
 
 

@@ -164,7 +164,7 @@ def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
     Raises:
         CampaignNotFound.
     """
-    c = repository.get_campaign(session, campaign_id)
+    c = repository.get(session, Campaign, campaign_id)
     return {
         "id": c.id,
         "name": c.name,
@@ -204,7 +204,7 @@ def campaign_data(
     Raises:
         CampaignNotFound.
     """
-    c = repository.get_campaign(session, campaign_id)
+    c = repository.get(session, Campaign, campaign_id)
     wafers = session.execute(
         select(
             Wafer.id,

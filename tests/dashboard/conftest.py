@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,14 +21,12 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from service import auth
+from fabloop.local import create_tokens, free_port, wait_for_health
 from service.clock import FakeClock
 from service.config import Settings
 from service.dashboard.gp_slices import SLICES
-from service.db import Database
 from service.main import create_app
 from service.migrate import upgrade
-from service.schemas import Role
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
@@ -44,7 +40,7 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-ROLES = (("admin", Role.ADMIN), ("staff", Role.STAFF), ("worker", Role.WORKER))
+ROLES = ("admin", "staff", "worker")
 
 
 @pytest.fixture(scope="session")
@@ -63,12 +59,9 @@ def dash_db_url(dashboard_template: Path, tmp_path: Path) -> str:
     return f"sqlite:///{path}"
 
 
-def create_tokens(db: Database, clock: Any) -> dict[str, str]:
+def role_tokens(db_url: str, now: Any = None) -> dict[str, str]:
     """One token per role, written straight into the database."""
-    return {
-        key: db.write(lambda s, r=role, k=key: auth.create_token(s, role=r, name=k, now=clock.now())[1])
-        for key, role in ROLES
-    }
+    return create_tokens(db_url, {key: (key, key) for key in ROLES}, now=now)
 
 
 @dataclass
@@ -80,6 +73,10 @@ class Dash:
     clock: FakeClock
     tokens: dict[str, str]
 
+    def plan(self) -> int:
+        """One pass of the app's planner (no planner thread runs here); the wafers it proposed."""
+        return self.app.state.planner.run_once()
+
     def h(self, role: str = "staff") -> dict[str, str]:
         """Bearer headers of a role's token."""
         return {"Authorization": f"Bearer {self.tokens[role]}"}
@@ -87,23 +84,19 @@ class Dash:
 
 @pytest.fixture
 def dash(dash_db_url: str) -> Iterator[Dash]:
-    """The app on a fresh database and a fake clock (no reaper thread)."""
+    """The app on a fresh database and a fake clock (no reaper or planner thread)."""
     SLICES.clear()
     clock = FakeClock()
-    app = create_app(Settings(database_url=dash_db_url, reaper_enabled=False), clock=clock)
-    tokens = create_tokens(app.state.ctx.db, clock)
+    app = create_app(
+        Settings(database_url=dash_db_url, reaper_enabled=False, planner_enabled=False), clock=clock
+    )
+    tokens = role_tokens(dash_db_url, clock.now())
     with TestClient(app, base_url="http://127.0.0.1") as client:
         yield Dash(client=client, app=app, clock=clock, tokens=tokens)
     SLICES.clear()
 
 
 # ----------------------------------------------------------------------------- a live server
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -123,12 +116,8 @@ class LiveServer:
 @pytest.fixture
 def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
     """``uvicorn service.main:create_app --factory`` on a free port, stopped (and waited for) afterwards."""
-    db = Database(Settings(database_url=dash_db_url, reaper_enabled=False))
-    from service.clock import SystemClock
-
-    tokens = create_tokens(db, SystemClock())
-    db.dispose()
-    port = _free_port()
+    tokens = role_tokens(dash_db_url)
+    port = free_port()
     env = {
         **os.environ,
         "FABLOOP_DATABASE_URL": dash_db_url,
@@ -160,18 +149,12 @@ def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
         )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            if process.poll() is not None:
-                raise RuntimeError(f"uvicorn exited early:\n{log_path.read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{url}/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"uvicorn did not answer in 30 s:\n{log_path.read_text()[-3000:]}")
-            time.sleep(0.1)
+        wait_for_health(
+            url,
+            timeout_s=30,
+            alive=lambda: process.poll() is None,
+            log_tail=lambda: log_path.read_text()[-3000:],
+        )
         yield LiveServer(url=url, tokens=tokens, process=process, log_path=log_path)
     finally:
         process.terminate()

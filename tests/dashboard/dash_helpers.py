@@ -8,7 +8,9 @@ import base64
 import io
 import math
 import re
+import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,11 +35,18 @@ def controller_at(settings: dict[str, Any], u: float) -> list[float]:
 
 @dataclass
 class ScriptedWorker:
-    """A worker that claims robots and posts trials over HTTP, as a daemon would."""
+    """A worker that claims robots and posts trials over HTTP, as a daemon would.
+
+    When nothing is ready it runs ``plan`` (the in-process app's planner pass: no planner thread runs
+    there) and claims again if that proposed a wafer; against a live server (whose planner thread
+    proposes the next wafer shortly after the last robot completes) it polls for up to ``wait_s``.
+    """
 
     client: Any
     token: str
     name: str = "scripted-worker"
+    plan: Callable[[], int] | None = None
+    wait_s: float = 0.0
     grant: dict[str, Any] | None = None
     posted: int = 0
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
@@ -53,7 +62,19 @@ class ScriptedWorker:
             headers=self.headers,
         )
         if r.status_code == 204:
-            return None
+            if self.plan is not None and self.plan():
+                return self.claim(campaign_id)
+            if self.wait_s > 0:
+                deadline = time.monotonic() + self.wait_s
+                while r.status_code == 204 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    r = self.client.post(
+                        "/api/v1/claims",
+                        json={"worker_name": self.name, "campaign_id": campaign_id},
+                        headers=self.headers,
+                    )
+            if r.status_code == 204:
+                return None
         assert r.status_code == 201, r.text
         self.grant = r.json()
         self.posted = len(self.grant["trials"])

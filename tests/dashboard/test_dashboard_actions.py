@@ -77,6 +77,7 @@ def test_cancel_wafer_proposes_the_next_and_cancel_campaign_needs_confirmation(s
     cid, wafer = _manual_campaign(dash)
     r = post(f"/dashboard/api/wafers/{wafer['id']}/cancel", {"reason": "fab line down"})
     assert r.status_code == 200 and "cancelled" in r.json()["message"]
+    assert dash.plan() == 1
     wafers = wafers_of(dash.client, cid, dash.tokens["staff"])
     assert [w["status"] for w in wafers] == ["cancelled", "proposed"]
     r = post(f"/dashboard/api/campaigns/{cid}/cancel", {"confirm": False})
@@ -96,7 +97,7 @@ def test_manual_trials_check_every_field_and_reuse_the_best_controller(staff: An
         "/api/v1/campaigns", json=campaign_body(wafer_capacity=2, trials_per_robot=3), headers=dash.h()
     )
     cid = r.json()["id"]
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     done = worker.tune(cid, 3)
     ready = next(
         r for r in wafers_of(dash.client, cid, dash.tokens["staff"])[0]["robots"] if r["status"] == "ready"

@@ -34,7 +34,7 @@ def _tuned_campaign(dash: Any, robots: int = 3) -> int:
         "/api/v1/campaigns", json=campaign_body(wafer_capacity=3, trials_per_robot=3), headers=dash.h()
     )
     cid = r.json()["id"]
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     for _ in range(robots):
         worker.tune(cid, 3)
     return cid

@@ -29,7 +29,7 @@ def _fill_campaign(http: Any, tokens: dict[str, str]) -> dict[str, Any]:
     )
     assert r.status_code == 201, r.text
     campaign_id = r.json()["id"]
-    worker = ScriptedWorker(http, tokens["worker"], name=HOSTILE_WORKER)
+    worker = ScriptedWorker(http, tokens["worker"], name=HOSTILE_WORKER, wait_s=30.0)
     for _ in range(15):  # wafers 0-2 fully tuned
         assert worker.tune(campaign_id, 8) is not None
     best = http.get(f"/api/v1/campaigns/{campaign_id}", headers=staff).json()["best"]

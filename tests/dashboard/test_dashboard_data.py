@@ -48,7 +48,7 @@ def test_cards_follow_the_worker_and_mark_defective_slots(dash: Any) -> None:
     )
     assert r.status_code == 200 and "defective: slot 1" in r.json()["message"]
 
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"], name="lab-pc-3/1")
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan, name="lab-pc-3/1")
     grant = worker.claim(cid)
     worker.post_trial()
     worker.post_trial()
@@ -66,7 +66,7 @@ def test_cards_follow_the_worker_and_mark_defective_slots(dash: Any) -> None:
 
 def test_fig3_series_and_learning_curves_match_the_trials(dash: Any) -> None:
     cid = _campaign(dash, wafer_capacity=3, wafer_budget=3, trials_per_robot=4)
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     for _ in range(7):  # wafers 0 and 1, and one robot of wafer 2
         worker.tune(cid, 4)
     sign_in(dash.client, dash.tokens["staff"])
@@ -106,7 +106,7 @@ def test_fig3_series_and_learning_curves_match_the_trials(dash: Any) -> None:
 
 def test_gp_slices_are_the_optimizers_gp_through_the_best_morphology(dash: Any) -> None:
     cid = _campaign(dash, wafer_capacity=3, trials_per_robot=3)
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     sign_in(dash.client, dash.tokens["staff"])
     worker.tune(cid, 3)
     worker.tune(cid, 3)
@@ -151,7 +151,7 @@ def test_polls_get_304_until_something_changes_and_pending_fits_are_not_frozen(
     dash: Any, monkeypatch: Any
 ) -> None:
     cid = _campaign(dash, wafer_capacity=3, trials_per_robot=3)
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     for _ in range(3):
         worker.tune(cid, 3)
     sign_in(dash.client, dash.tokens["staff"])
@@ -183,7 +183,7 @@ def test_polls_get_304_until_something_changes_and_pending_fits_are_not_frozen(
 def test_campaign_list_shows_progress_and_best(dash: Any) -> None:
     a = _campaign(dash, name="alpha", wafer_capacity=2, wafer_budget=2, trials_per_robot=2)
     _campaign(dash, name="beta", strategy="random")
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"])
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     worker.tune(a, 2)
     worker.tune(a, 2)
     sign_in(dash.client, dash.tokens["staff"])
@@ -198,7 +198,7 @@ def test_campaign_list_shows_progress_and_best(dash: Any) -> None:
 
 def test_downloads_reuse_the_service_exports(dash: Any) -> None:
     cid = _campaign(dash, wafer_capacity=2, trials_per_robot=2)
-    ScriptedWorker(dash.client, dash.tokens["worker"]).tune(cid, 2)
+    ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan).tune(cid, 2)
     sign_in(dash.client, dash.tokens["staff"])
     doc = dash.client.get(f"/dashboard/campaigns/{cid}/export.json")
     assert doc.status_code == 200 and "attachment" in doc.headers["content-disposition"]

@@ -60,7 +60,7 @@ def test_hostile_strings_render_as_text(
         dash.client.post(f"/dashboard/api/wafers/{wafer}/fabricated", json={}, headers=post).status_code
         == 200
     )
-    worker = ScriptedWorker(dash.client, dash.tokens["worker"], name=worker_name)
+    worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan, name=worker_name)
     done = worker.tune(cid, 2)
     worker.claim(cid)
     worker.post_trial()

@@ -2,7 +2,7 @@
 
 :class:`Cluster` is a :class:`harness.Deployment` with ``replicas`` server processes on one fresh
 PostgreSQL database (each running its own reaper), workers pinned to a replica (round-robin), a staff
-client that fails over between replicas, and the claim-history checks of RELIABILITY.md: no two
+client that fails over between replicas, and the claim-history checks of docs/reliability.md §4: no two
 overlapping active lease intervals on a robot, and the reclaim latency of every orphaned lease.
 """
 
@@ -18,7 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from harness import FABLOOP, Deployment, ServerProc, WorkerProc, as_epoch_s, free_port
+from harness import FABLOOP, Deployment, ServerProc, WorkerProc, as_epoch_s
+
+from fabloop.local import free_port
 
 
 class Cluster(Deployment):

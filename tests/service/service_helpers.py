@@ -8,10 +8,9 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from service import auth
+from fabloop.local import create_tokens
 from service.clock import FakeClock
 from service.config import Settings
-from service.schemas import Role
 
 
 @dataclass
@@ -27,6 +26,11 @@ class Api:
     def ctx(self) -> Any:
         """The app's ServiceContext."""
         return self.app.state.ctx
+
+    def plan(self) -> int:
+        """Run one pass of the app's planner (no planner thread runs in these tests); returns the
+        number of wafers it proposed."""
+        return self.app.state.planner.run_once()
 
     def h(self, role: str) -> dict[str, str]:
         """Authorization headers of a role's token."""
@@ -102,11 +106,14 @@ def tune_robot(
 
 
 def run_worker(api: Api, *, role: str = "worker", max_claims: int = 1000) -> int:
-    """Claim and tune robots until nothing is ready; return how many were tuned."""
+    """Claim and tune robots until nothing is ready, running the planner whenever nothing is (as the
+    server's planner thread would); return how many were tuned."""
     tuned = 0
     for _ in range(max_claims):
         r = api.post("/api/v1/claims", {"worker_name": f"{role}-1"}, role=role)
         if r.status_code == 204:
+            if api.plan():
+                continue  # a new wafer: claim from it
             return tuned
         assert r.status_code == 201, r.text
         tune_robot(api, r.json(), role=role)
@@ -115,21 +122,14 @@ def run_worker(api: Api, *, role: str = "worker", max_claims: int = 1000) -> int
 
 
 def make_settings(db_url: str, **overrides: Any) -> Settings:
-    """Test settings: no reaper thread unless asked for."""
-    return Settings(**({"database_url": db_url, "reaper_enabled": False} | overrides))
+    """Test settings: no reaper or planner thread unless asked for (tests run their passes)."""
+    return Settings(
+        **({"database_url": db_url, "reaper_enabled": False, "planner_enabled": False} | overrides)
+    )
 
 
 def add_tokens(app: Any) -> dict[str, str]:
-    """Create one token per role (two workers) directly in the app's database."""
+    """Create one token per role (two workers) directly in the app's database, at the app's clock."""
     ctx = app.state.ctx
-    out = {}
-    for key, role in (
-        ("admin", Role.ADMIN),
-        ("staff", Role.STAFF),
-        ("worker", Role.WORKER),
-        ("worker_b", Role.WORKER),
-    ):
-        out[key] = ctx.db.write(
-            lambda s, r=role, k=key: auth.create_token(s, role=r, name=k, now=ctx.clock.now())[1]
-        )
-    return out
+    roles = {"admin": "admin", "staff": "staff", "worker": "worker", "worker_b": "worker"}
+    return create_tokens(ctx.settings.url, {k: (r, k) for k, r in roles.items()}, now=ctx.clock.now())

@@ -120,6 +120,7 @@ def test_all_defective_wafer_completes_and_next_is_proposed(api: Api) -> None:
     api.post(f"/api/v1/wafers/{w0['id']}/order")
     r = api.post(f"/api/v1/wafers/{w0['id']}/fabricated", {"defective_slots": [0, 1, 2]})
     assert r.json()["status"] == "complete"
+    assert api.plan() == 1
     wafers = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"]
     assert [w["status"] for w in wafers] == ["complete", "proposed"]
 
@@ -149,6 +150,7 @@ def test_cancel_wafer_fails_robots_ends_claims_and_proposes_replacement(api: Api
     assert all(rb["status"] == "failed" for rb in r.json()["robots"])
     hb = api.post(f"/api/v1/claims/{grant['claim_id']}/heartbeat", {"epoch": grant["epoch"]}, role="worker")
     assert hb.status_code == 409 and hb.json()["code"] == "claim_not_active"
+    assert api.plan() == 1
     wafers = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"]
     assert [w["status"] for w in wafers] == ["cancelled", "fabricated"]
     assert api.post(f"/api/v1/wafers/{w0}/cancel", {}).json()["code"] == "invalid_transition"

@@ -97,7 +97,8 @@ def test_lease_expiry_reaping_and_needs_attention_after_max_attempts(api: Api) -
     assert claim_cases.reap_expired(api.ctx) == 1
     robot = api.get(f"/api/v1/robots/{g1['robot']['id']}").json()
     assert robot["status"] == "needs_attention" and robot["attempts"] == 2
-    # its wafer (K=1) is now complete and the next wafer was proposed (the robot is never re-offered)
+    # its wafer (K=1) is now complete; the planner proposes the next (the robot is never re-offered)
+    assert api.plan() == 1
     assert _claim(api)["robot"]["id"] != g1["robot"]["id"]
     c = api.get(f"/api/v1/campaigns/{g1['campaign']['id']}/wafers").json()["items"]
     assert [w["status"] for w in c] == ["complete", "testing"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections import Counter
@@ -12,41 +11,23 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from fastapi.testclient import TestClient
-from service_helpers import add_tokens, make_settings, small_campaign, trial_body
+from service_helpers import Api, add_tokens, make_settings, small_campaign, trial_body, tune_robot
 from sqlalchemy import func, select
 
+from fabloop.local import serve_in_thread
+from service.clock import FakeClock
 from service.main import create_app
-from service.models import Claim, ControllerTrial, Robot, Wafer
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from service.models import Claim, ControllerTrial, Event, Robot, Wafer
 
 
 @contextmanager
 def live_server(db_url: str, **settings: Any) -> Iterator[tuple[str, Any, dict[str, str]]]:
-    """Serve the app with uvicorn in a thread; yield (base URL, app, tokens)."""
-    app = create_app(make_settings(db_url, **settings))
+    """Serve the app with uvicorn in a thread (with its planner thread); yield (base URL, app, tokens)."""
+    app = create_app(make_settings(db_url, **({"planner_enabled": True} | settings)))
     tokens = add_tokens(app)
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not server.started:
-        assert time.monotonic() < deadline, "server did not start"
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}", app, tokens
-    finally:
-        server.should_exit = True
-        thread.join(10)
+    with serve_in_thread(app) as base:
+        yield base, app, tokens
 
 
 def _run_threads(n: int, target: Any) -> list[Any]:
@@ -190,6 +171,33 @@ def test_two_apps_on_one_database_reap_each_claim_once(db_url: str, n: int) -> N
         db = apps[0].state.ctx.db
         assert db.read(lambda s: s.scalar(select(func.count()).where(Claim.status == "expired"))) == 10
         assert db.read(lambda s: s.scalar(select(func.count()).where(Robot.status == "ready"))) == 10
+    for app in apps[1:]:
+        app.state.ctx.db.dispose()
+
+
+@pytest.mark.parametrize("n", [3])
+def test_replicas_planners_propose_each_wafer_once(db_url: str, n: int) -> None:
+    """Three replicas' planners racing on a campaign whose wafer just ended: one wafer is proposed."""
+    apps = [create_app(make_settings(db_url)) for _ in range(n)]
+    tokens = add_tokens(apps[0])
+    with TestClient(apps[0]) as client:
+        api = Api(client=client, app=apps[0], clock=FakeClock(), tokens=tokens)  # system clock in the app
+        cid = api.post("/api/v1/campaigns", small_campaign(wafer_capacity=2, wafer_budget=3)).json()["id"]
+        for _ in range(2):
+            tune_robot(api, api.post("/api/v1/claims", {}, role="worker").json())
+        proposed = _run_threads(n, lambda i: apps[i].state.planner.run_once())
+        assert sum(proposed) == 1
+        proposed = _run_threads(n, lambda i: apps[i].state.planner.run_once())
+        assert sum(proposed) == 0  # wafer 1 is open: nothing to plan
+        db = apps[0].state.ctx.db
+        indices = db.read(lambda s: s.scalars(select(Wafer.index).where(Wafer.campaign_id == cid)).all())
+        assert sorted(indices) == [0, 1]
+        events = db.read(
+            lambda s: s.scalar(
+                select(func.count()).where(Event.campaign_id == cid, Event.kind == "wafer_proposed")
+            )
+        )
+        assert events == 2
     for app in apps[1:]:
         app.state.ctx.db.dispose()
 

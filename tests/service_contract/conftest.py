@@ -1,4 +1,4 @@
-"""Fixtures of the service-contract tests (RELIABILITY.md S1-S4, R9, R10).
+"""Fixtures of the service-contract tests (docs/reliability.md: S1-S4, R9, R10).
 
 They reuse the service suite's fixtures rather than defining new ones: ``backend`` (SQLite and
 PostgreSQL), ``db_url`` (a freshly migrated database per test), ``api`` (the app on a fake clock with

@@ -16,9 +16,10 @@ when none is ``bo``); every status change since the previous step is a legal lif
 Budgets: the ``ci`` profile (default) is derandomized, ``max_examples=60``,
 ``stateful_step_count=50`` (~3,000 steps per backend, 45-60 s on the shared, loaded 2-core box);
 ``HYPOTHESIS_PROFILE=nightly`` runs 2,000 random examples of 100 steps with an example database
-outside the tree. RELIABILITY.md asks 200 CI examples; 60 keeps the folder inside its time budget,
-and the run must still produce every outcome in ``REQUIRED_OUTCOMES`` (so it cannot silently stop
-exploring), while ``test_scripted_rare_interleavings`` pins the rare paths through the same model.
+outside the tree. The reliability contract asks 200 CI examples; 60 keeps the folder inside its time
+budget. The exploratory run is required to reach no outcome in particular (a random path may miss any
+one): two scripted runs through the same model, ``test_scripted_protocol_outcomes`` and
+``test_scripted_rare_interleavings``, produce every outcome in ``REQUIRED_OUTCOMES`` deterministically.
 Mutants tried while writing this (attempt not refunded on release, best over init trials, lease not
 checked, max_attempts off by one, reaping at the lease's last instant) each fail one of the two.
 """
@@ -89,7 +90,7 @@ TRIAL_ARGS = {
     "delta": DELTA,
 }
 
-#: Legal status arrows (RELIABILITY.md "only legal transitions"); anything else fails the test.
+#: Legal status arrows (docs/reliability.md §3, only legal transitions); anything else fails the test.
 ROBOT_ARROWS = {
     ("awaiting_fabrication", "ready"),
     ("awaiting_fabrication", "defective"),
@@ -308,23 +309,29 @@ class LifecycleMachine(RuleBasedStateMachine):
         return epoch if epoch >= 1 else claim.epoch + 1
 
     def _after_robot_terminal(self, robot: MRobot) -> None:
-        """The wafer completes when all its robots are terminal; then the next wafer is planned."""
+        """The wafer completes when all its robots are terminal (the planner plans the next one)."""
         wafer = self.wafers[robot.wafer_id]
         if wafer.status in ("fabricated", "testing") and all(
             self.robots[r].status in TERMINAL_ROBOT for r in wafer.robots
         ):
             wafer.status = "complete"
-            self._plan(self.campaigns[wafer.campaign_id])
 
-    def _plan(self, campaign: MCampaign) -> None:
-        """What the server does after a wafer closes: complete the campaign or propose the next wafer."""
-        if campaign.status != "active" or any(self.wafers[w].status in OPEN_WAFER for w in campaign.wafers):
-            return
+    def _pending(self) -> list[MCampaign]:
+        """Active campaigns with no open wafer: the planner's work."""
+        return [
+            c
+            for c in self.campaigns.values()
+            if c.status == "active" and not any(self.wafers[w].status in OPEN_WAFER for w in c.wafers)
+        ]
+
+    def _plan(self, campaign: MCampaign) -> bool:
+        """What the planner does for a campaign with no open wafer: complete it once its budget is
+        spent, or propose the next wafer. Returns whether it proposed one."""
         complete = sum(self.wafers[w].status == "complete" for w in campaign.wafers)
         if complete >= campaign.budget:
             campaign.status = "complete"
             self._seen("campaign complete")
-            return
+            return False
         items = self._staff_get(f"/api/v1/campaigns/{campaign.id}/wafers")["items"]
         new = [w for w in items if w["id"] not in self.wafers]
         assert len(new) == 1, f"expected exactly one new wafer of campaign {campaign.id}, got {new}"
@@ -333,6 +340,7 @@ class LifecycleMachine(RuleBasedStateMachine):
         assert w["status"] == "fabricated" and len(w["robots"]) == campaign.capacity
         self._seen("next wafer proposed")
         self._add_wafer(campaign, w)
+        return True
 
     def _add_wafer(self, campaign: MCampaign, w: dict[str, Any]) -> None:
         robots = [r["id"] for r in w["robots"]]
@@ -643,8 +651,15 @@ class LifecycleMachine(RuleBasedStateMachine):
         wafer.status = "cancelled"
         assert r.json()["status"] == "cancelled"
         self._seen("cancel_wafer 200")
-        self._plan(campaign)
         return None
+
+    @rule()
+    def run_planner(self) -> None:
+        """One pass of the server's planner (no planner thread runs here): every active campaign with no
+        open wafer gets its next wafer, or completes."""
+        pending = self._pending()
+        proposed = self.api.plan()
+        assert proposed == sum(self._plan(c) for c in pending)
 
     @precondition(lambda self: self.claims)
     @rule(worker=st.sampled_from("AB"), go=st.integers(0, 7))
@@ -755,8 +770,9 @@ class LifecycleMachine(RuleBasedStateMachine):
         self.previous = current
 
 
-#: Outcomes the random run must produce at least once, or the machine is not exploring the protocol
-#: (each is seen 10+ times in the CI run). Rarer interleavings are pinned by the scripted run below.
+#: Every outcome of the protocol the model knows. The scripted runs below produce each of them
+#: deterministically; the exploratory run checks the invariants along whatever path it draws and is
+#: required to reach no outcome in particular (a random exploration may miss any given one).
 REQUIRED_OUTCOMES = {
     "claim 201",
     "claim 204",
@@ -784,7 +800,7 @@ REQUIRED_OUTCOMES = {
     "next wafer proposed",
     "campaign complete",
 }
-#: What the scripted run must produce (the rare interleavings).
+#: What the first scripted run must produce (the rare interleavings).
 SCRIPTED_OUTCOMES = {
     "heartbeat 409 lease_expired",
     "post_trial 409 lease_expired",
@@ -799,60 +815,112 @@ SCRIPTED_OUTCOMES = {
 
 
 def test_lifecycle_state_machine(api: Api) -> None:
+    """The exploratory run: every step of every drawn path keeps the database equal to the model and
+    takes only legal arrows. Which outcomes it reaches is left to the draw (the scripted runs pin each)."""
     LifecycleMachine.API = api
     LifecycleMachine.OUTCOMES = Counter()
     try:
         run_state_machine_as_test(LifecycleMachine, settings=PROFILES[PROFILE])
     finally:
         LifecycleMachine.API = None
-    # The rarest paths (SCRIPTED_OUTCOMES) are proven deterministically by the scripted run below; the
-    # exploratory run's path through them differed between a lone run and the full suite, so only the
-    # other outcomes are required here.
-    missing = REQUIRED_OUTCOMES - SCRIPTED_OUTCOMES - set(LifecycleMachine.OUTCOMES)
-    assert not missing, f"the run never produced {sorted(missing)}; seen: {dict(LifecycleMachine.OUTCOMES)}"
+    assert sum(LifecycleMachine.OUTCOMES.values()) > 0  # it ran steps
+
+
+#: What the second scripted run must produce (every common outcome of each protocol call).
+PROTOCOL_OUTCOMES = REQUIRED_OUTCOMES - SCRIPTED_OUTCOMES
+
+
+def test_scripted_runs_cover_every_outcome() -> None:
+    assert REQUIRED_OUTCOMES <= SCRIPTED_OUTCOMES | PROTOCOL_OUTCOMES
+
+
+def _run_script(api: Api, steps: list[tuple[str, dict[str, Any]]], expected: set[str]) -> None:
+    """Run ``steps`` (rule name, arguments) on a fresh machine, checking the invariants after each."""
+    LifecycleMachine.API = api
+    LifecycleMachine.OUTCOMES = Counter()
+    m = LifecycleMachine()
+    try:
+        m.fresh_database()
+        for name, kwargs in steps:
+            getattr(m, name)(**kwargs)
+            m.database_matches_the_model()
+    finally:
+        LifecycleMachine.API = None
+    missing = expected - set(LifecycleMachine.OUTCOMES)
+    assert not missing, (
+        f"the script never produced {sorted(missing)}; seen: {dict(LifecycleMachine.OUTCOMES)}"
+    )
+
+
+def test_scripted_protocol_outcomes(api: Api) -> None:
+    """A fixed run through each call's everyday answers: every fencing refusal, every trial-post
+    outcome, complete and release both ways, a reap, a wafer cancelled and cancelled again, and a
+    revoked token on a claim write."""
+    valid, ended = ("valid", 0), ("ended", 0)
+    steps: list[tuple[str, dict[str, Any]]] = [
+        ("create_campaign", {"capacity": 2, "budget": 2, "trials": 2, "max_attempts": 3, "lease_s": 3.0}),
+        ("claim", {"worker": "A", "only": 1, "stale": 1}),  # robot 1, claim 1
+        ("heartbeat", {"pick": valid, "who": "owner", "delta": 0}),
+        ("heartbeat", {"pick": valid, "who": "other", "delta": 0}),  # 403 not_claim_owner
+        ("heartbeat", {"pick": valid, "who": "owner", "delta": 1}),  # 409 stale_epoch
+        ("complete", {"pick": valid, "who": "owner", "delta": 0}),  # 409 no_trials
+        ("post_trial", _trial(valid, "new", reward=1.0, phase="init")),
+        ("post_trial", _trial(valid, "retry")),
+        ("post_trial", _trial(valid, "conflict")),
+        ("post_trial", _trial(valid, "index_taken")),
+        ("post_trial", _trial(valid, "new", who="other")),  # 403 not_claim_owner
+        ("claim", {"worker": "B", "only": 1, "stale": 1}),  # robot 2, claim 2
+        ("release", {"pick": ("valid", 1), "who": "owner", "failed": False, "delta": 0}),  # ready again
+        ("claim", {"worker": "B", "only": 1, "stale": 1}),  # robot 2, claim 3
+        ("release", {"pick": ("valid", 1), "who": "owner", "failed": True, "delta": 0}),  # failed
+        ("heartbeat", {"pick": ended, "who": "owner", "delta": 0}),  # 409 claim_not_active
+        ("complete", {"pick": ended, "who": "owner", "delta": 0}),  # 409 claim_not_active
+        ("post_trial", _trial(valid, "new", reward=2.0, phase="bo")),
+        ("complete", {"pick": valid, "who": "owner", "delta": 0}),  # the wafer's last robot: complete
+        ("claim", {"worker": "A", "only": 0, "stale": 1}),  # 204: the next wafer is not proposed yet
+        ("run_planner", {}),  # wafer 1
+        ("claim", {"worker": "A", "only": 1, "stale": 1}),  # robot 3, claim 4
+        ("advance_clock", {"seconds": 3.5}),
+        ("reap", {}),  # claim 4 expires, robot 3 is ready again
+        ("cancel_wafer", {"pick": 0, "go": 0, "among": "open"}),
+        ("cancel_wafer", {"pick": 0, "go": 0, "among": "closed_wafer"}),  # 409 invalid_transition
+        ("revoke_token", {"worker": "A", "go": 0}),
+        ("heartbeat", {"pick": ("any", 0), "who": "owner", "delta": 0}),  # 401 token_revoked
+        ("run_planner", {}),  # the cancelled wafer does not count: wafer 2
+    ]
+    _run_script(api, steps, PROTOCOL_OUTCOMES)
 
 
 def test_scripted_rare_interleavings(api: Api) -> None:
     """A fixed run of the same machine (model and invariants) through the rare paths: a lease that
     lapses exactly at the instant of a request (refused, but not yet reapable), a resumed robot, a
     retry on a reaped claim, a campaign that completes, needs_attention after max_attempts."""
-    LifecycleMachine.API = api
-    LifecycleMachine.OUTCOMES = Counter()
-    m = LifecycleMachine()
-    try:
-        m.fresh_database()
-        steps: list[tuple[str, dict[str, Any]]] = [
-            ("create_campaign", {"capacity": 1, "budget": 1, "trials": 2, "max_attempts": 2, "lease_s": 1.0}),
-            ("claim", {"worker": "A", "only": 1, "stale": 1}),
-            ("post_trial", _trial(("valid", 0), "new", reward=3.0, phase="init")),
-            ("advance_clock", {"seconds": 1.0}),  # now == lease end: refused, not yet reapable
-            ("heartbeat", {"pick": ("lapsed", 0), "who": "owner", "delta": 0}),
-            ("post_trial", _trial(("lapsed", 0), "new", reward=2.0, phase="bo")),
-            ("reap", {}),
-            ("advance_clock", {"seconds": 0.1}),
-            ("reap", {}),
-            ("claim", {"worker": "B", "only": 1, "stale": 1}),  # resumes the robot with its trial
-            ("post_trial", _trial(("ended", 0), "retry", who="owner")),  # A's retry on the reaped claim
-            ("post_trial", _trial(("valid", 0), "new", reward=0.5, phase="bo")),
-            # best_reward 0.5: the max over bo trials, not the better init trial (3.0); budget 1: done
-            ("complete", {"pick": ("valid", 0), "who": "owner", "delta": 0}),
-            ("cancel_wafer", {"pick": 0, "go": 0, "among": "closed_campaign"}),
-            ("create_campaign", {"capacity": 1, "budget": 2, "trials": 1, "max_attempts": 1, "lease_s": 1.0}),
-            ("claim", {"worker": "A", "only": 2, "stale": 1}),
-            ("advance_clock", {"seconds": 2.5}),
-            ("reap", {}),  # attempts == max_attempts: needs_attention, wafer complete, next wafer
-            ("revoke_token", {"worker": "A", "go": 0}),
-            ("claim", {"worker": "A", "only": 2, "stale": 0}),  # the revoked token: 401, nothing claimed
-        ]
-        for name, kwargs in steps:
-            getattr(m, name)(**kwargs)
-            m.database_matches_the_model()
-    finally:
-        LifecycleMachine.API = None
-    missing = SCRIPTED_OUTCOMES - set(LifecycleMachine.OUTCOMES)
-    assert not missing, (
-        f"the script never produced {sorted(missing)}; seen: {dict(LifecycleMachine.OUTCOMES)}"
-    )
+    steps: list[tuple[str, dict[str, Any]]] = [
+        ("create_campaign", {"capacity": 1, "budget": 1, "trials": 2, "max_attempts": 2, "lease_s": 1.0}),
+        ("claim", {"worker": "A", "only": 1, "stale": 1}),
+        ("post_trial", _trial(("valid", 0), "new", reward=3.0, phase="init")),
+        ("advance_clock", {"seconds": 1.0}),  # now == lease end: refused, not yet reapable
+        ("heartbeat", {"pick": ("lapsed", 0), "who": "owner", "delta": 0}),
+        ("post_trial", _trial(("lapsed", 0), "new", reward=2.0, phase="bo")),
+        ("reap", {}),
+        ("advance_clock", {"seconds": 0.1}),
+        ("reap", {}),
+        ("claim", {"worker": "B", "only": 1, "stale": 1}),  # resumes the robot with its trial
+        ("post_trial", _trial(("ended", 0), "retry", who="owner")),  # A's retry on the reaped claim
+        ("post_trial", _trial(("valid", 0), "new", reward=0.5, phase="bo")),
+        # best_reward 0.5: the max over bo trials, not the better init trial (3.0); budget 1: done
+        ("complete", {"pick": ("valid", 0), "who": "owner", "delta": 0}),
+        ("run_planner", {}),  # the wafer is complete, the budget spent: the campaign completes
+        ("cancel_wafer", {"pick": 0, "go": 0, "among": "closed_campaign"}),
+        ("create_campaign", {"capacity": 1, "budget": 2, "trials": 1, "max_attempts": 1, "lease_s": 1.0}),
+        ("claim", {"worker": "A", "only": 2, "stale": 1}),
+        ("advance_clock", {"seconds": 2.5}),
+        ("reap", {}),  # attempts == max_attempts: needs_attention, wafer complete
+        ("run_planner", {}),  # the next wafer
+        ("revoke_token", {"worker": "A", "go": 0}),
+        ("claim", {"worker": "A", "only": 2, "stale": 0}),  # the revoked token: 401, nothing claimed
+    ]
+    _run_script(api, steps, SCRIPTED_OUTCOMES)
 
 
 def _trial(

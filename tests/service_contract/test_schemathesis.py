@@ -18,22 +18,17 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import subprocess
 import sys
-import threading
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
-import uvicorn
 from contract_helpers import seed
 from service_helpers import Api
 from test_auth_matrix import ALLOWED, ROUTES
 
-#: Examples per operation (RELIABILITY.md S3 asks 100 in CI, the brief ~25-100 within ~2 min: on the
+from fabloop.local import serve_in_thread
+
+#: Examples per operation (docs/reliability.md S3: the contract asks 100 in CI, the brief ~25-100 within ~2 min: on the
 #: shared, loaded 2-core box 20 took 2.6 min for both backends, so 15; the coverage phase adds its
 #: deterministic boundary and negative cases on top, ~2,500 requests per role and backend in all).
 MAX_EXAMPLES = 15
@@ -50,34 +45,6 @@ CHECKS = ",".join(
 )
 #: The matrix caller whose token each run carries.
 CALLER = {"staff": "staff", "worker": "worker_a"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextmanager
-def serve(app: Any) -> Iterator[str]:
-    """Serve ``app`` with uvicorn in a thread on 127.0.0.1; yield its base URL."""
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(
-            app, host="127.0.0.1", port=port, log_level="warning", lifespan="off", access_log=False
-        )
-    )
-    thread = threading.Thread(target=server.run, name="schemathesis-target", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 15
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(15)
 
 
 def _operation_key(label: str) -> tuple[str, str]:
@@ -115,6 +82,13 @@ def _command(base: str, token: str, report: Path, config: Path) -> list[str]:
         str(MAX_EXAMPLES),
         "--seed",
         str(SEED),
+        # The run is I/O-bound against a server on a shared machine: Hypothesis's timing health checks
+        # measure the machine's load, not the schema, so they are off; no example database either, so
+        # every run replays the same seeded cases.
+        "--suppress-health-check",
+        "too_slow,filter_too_much,data_too_large,large_base_example",
+        "--generation-database",
+        "none",
         "--workers",
         "1",
         "--request-timeout",
@@ -161,7 +135,7 @@ def test_schemathesis_finds_nothing(api: Api, tmp_path: Path) -> None:
     config = tmp_path / "schemathesis.toml"
     config.write_text(CONFIG)
     roles = ("staff", "worker")
-    with serve(api.app) as base:
+    with serve_in_thread(api.app, lifespan="off") as base:
         procs = {
             role: subprocess.Popen(
                 _command(base, api.tokens[role], tmp_path / f"{role}.json", config),

@@ -1,11 +1,16 @@
-"""ServiceClient against the in-memory service: status codes become typed errors; pagination; retries."""
+"""ServiceClient against the in-memory fake *and* the real server (the same tests on both): status codes
+become typed errors; pagination; retries. Tests that need an answer no real server gives (a malformed
+body, a timeout) use a mock transport."""
 
 from __future__ import annotations
 
 import uuid
+from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
+from real_service import RealService
 from worker_fakes import FakeService
 
 from service.schemas import TrialPhase, TrialReport
@@ -22,6 +27,20 @@ from workers.retry import call_with_retry
 
 CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
 
+Service = FakeService | RealService
+
+
+@pytest.fixture(params=["fake", "real"])
+def service(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Service]:
+    """The in-memory fake, or the real app on a fresh SQLite database; robot 1 ready."""
+    svc: Service = FakeService() if request.param == "fake" else RealService(tmp_path)
+    try:
+        svc.add_robot(1, [1.0, 1.1, 0.9])
+        yield svc
+    finally:
+        if isinstance(svc, RealService):
+            svc.close()
+
 
 def _report(
     epoch: int, index: int = 0, reward: float = 0.5, trial_id: uuid.UUID | None = None
@@ -36,14 +55,14 @@ def _report(
     )
 
 
-def test_claim_grant_and_nothing_ready(service: FakeService, client: ServiceClient) -> None:
+def test_claim_grant_and_nothing_ready(service: Service, client: ServiceClient) -> None:
     grant = client.claim(worker_name="w")
     assert grant is not None and grant.robot.id == 1 and grant.epoch == 1
     assert grant.heartbeat_s == pytest.approx(service.lease_s / 3)
     assert client.claim(worker_name="w") is None  # 204
 
 
-def test_status_codes_become_typed_errors(service: FakeService, client: ServiceClient) -> None:
+def test_status_codes_become_typed_errors(service: Service, client: ServiceClient) -> None:
     grant = client.claim()
     assert grant is not None
     with pytest.raises(LeaseLost) as err:
@@ -86,7 +105,7 @@ def test_timeouts_are_server_unavailable() -> None:
         c.claim()
 
 
-def test_post_is_idempotent_across_a_lost_answer(service: FakeService, client: ServiceClient) -> None:
+def test_post_is_idempotent_across_a_lost_answer(service: Service, client: ServiceClient) -> None:
     grant = client.claim()
     assert grant is not None
     report = _report(grant.epoch)
@@ -97,14 +116,15 @@ def test_post_is_idempotent_across_a_lost_answer(service: FakeService, client: S
     assert stored.trial_id == report.trial_id
     assert len(service.trials) == 1  # three attempts, one row
     assert service.count("POST", "/trials") == 3
-    # The same key with a different payload is refused, never stored twice.
+    # The same key with a different payload is refused (409: the worker stops the robot), never stored.
     changed = report.model_copy(update={"reward": 9.0})
-    with pytest.raises(RequestRejected):
+    with pytest.raises(LeaseLost) as conflict:
         client.post_trial(grant.claim_id, changed)
+    assert conflict.value.status == 409 and conflict.value.code == "idempotency_conflict"
     assert len(service.trials) == 1
 
 
-def test_409_is_never_retried(service: FakeService, client: ServiceClient) -> None:
+def test_409_is_never_retried(service: Service, client: ServiceClient) -> None:
     grant = client.claim()
     assert grant is not None
     service.steal(1)
@@ -115,26 +135,26 @@ def test_409_is_never_retried(service: FakeService, client: ServiceClient) -> No
     assert service.count("POST", "/trials") == 1 and not service.trials
 
 
-def test_retry_carries_on_when_the_server_returns(service: FakeService, client: ServiceClient) -> None:
+def test_retry_carries_on_when_the_server_returns(service: Service, client: ServiceClient) -> None:
     service.go_down(0.6)
     grant = call_with_retry(lambda: client.claim(), what="claim", backoff_max_s=0.1)
     assert grant is not None
     assert service.count("POST", "/claims", 503) >= 2
 
 
-def test_retry_stops_at_its_deadline(service: FakeService, client: ServiceClient) -> None:
+def test_retry_stops_at_its_deadline(service: Service, client: ServiceClient) -> None:
     service.go_down(60)
     with pytest.raises(ServerUnavailable):
         call_with_retry(lambda: client.claim(), what="claim", backoff_max_s=0.05, deadline_s=0.3)
 
 
-def test_campaign_trials_follow_the_cursor(service: FakeService, client: ServiceClient) -> None:
+def test_campaign_trials_follow_the_cursor(service: Service, client: ServiceClient) -> None:
     service.add_robot(2)
     for i in range(7):
         service.add_trial(2, i, CTRL, float(i))
-    page = client.campaign_trials(1)
-    assert len(page.items) == service.page_size and page.next_cursor is not None
-    every = list(client.iter_campaign_trials(1))
+    page = client.campaign_trials(1, limit=3)
+    assert len(page.items) == 3 and page.next_cursor is not None
+    every = list(client.iter_campaign_trials(1, limit=3))
     assert [t.index for t in every] == list(range(7))
-    later = list(client.iter_campaign_trials(1, after=every[4].id))
+    later = list(client.iter_campaign_trials(1, after=every[4].id, limit=3))
     assert [t.index for t in later] == [5, 6]

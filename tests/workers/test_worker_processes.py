@@ -1,6 +1,6 @@
 """Real ``fabloop serve`` and ``fabloop worker`` processes over HTTP: campaigns, kill -9, SIGSTOP, restarts.
 
-Timers follow RELIABILITY.md's test values: lease L = 2 s, reaper S = 0.5 s, reclaim bound L + S + 1 s.
+Timers follow the test values of docs/reliability.md §1: lease L = 2 s, reaper S = 0.5 s, reclaim bound L + S + 1 s.
 Episodes are 40 control steps (``--sim-steps 40``) so a trial takes about 0.1 s of simulation.
 """
 
@@ -56,7 +56,7 @@ def _stop_all(workers: list[WorkerProc]) -> list[int | None]:
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str) -> None:
     from optimizer import Space, UcbSettings, propose_wafer
-    from service.campaigns import wafer_rng
+    from service.planning import wafer_rng
     from sim.config import SimConfig
 
     with Deployment(tmp_path, backend=backend, reaper_interval_s=REAPER_S) as d:

@@ -233,9 +233,10 @@ class FakeService:
             return self._claim(body)
         if method == "GET" and len(parts) == 3 and parts[0] == "campaigns" and parts[2] == "trials":
             after = int(request.url.params.get("after", 0))
+            limit = int(request.url.params.get("limit", self.page_size))
             rows = sorted((t for t in self.trials.values() if t["id"] > after), key=lambda t: t["id"])
-            page = rows[: self.page_size]
-            cursor = page[-1]["id"] if len(rows) > self.page_size else None
+            page = rows[:limit]
+            cursor = page[-1]["id"] if page else after  # as the server: the last id, ``after`` when empty
             return httpx.Response(200, json={"items": page, "next_cursor": cursor})
         if method == "POST" and len(parts) == 3 and parts[0] == "claims":
             claim_id, action = int(parts[1]), parts[2]
@@ -287,13 +288,13 @@ class FakeService:
         if key in self.trials:
             stored = self.trials[key]
             if stored["controller"] != report.controller or stored["reward"] != report.reward:
-                return _error(422, "idempotency_mismatch", "same trial_id, different payload")
+                return _error(409, "idempotency_conflict", "same trial_id, different payload")
             if self.lose_answers > 0:
                 self.lose_answers -= 1
                 return _error(503, "unavailable", "answer lost")
             return httpx.Response(200, json=stored)
         if any(t["index"] == report.index for t in self.robot_trials(claim.robot_id)):
-            return _error(409, "duplicate_index", f"trial index {report.index} exists")
+            return _error(409, "trial_index_taken", f"trial index {report.index} exists")
         row = self._row(
             claim.robot_id,
             key,

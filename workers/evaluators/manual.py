@@ -4,7 +4,7 @@ For each trial the operator sees the robot's morphology and the controller param
 units and bounds, runs the gait on the stand, measures how far the robot walked along its heading (and,
 optionally, how far it drifted sideways), and types the figures. Bad input is re-asked; ``q`` abandons
 the trial (the worker then releases the robot). The reward follows the simulator's ``forward`` mode,
-``dx - 0.1 |dy|`` (ALGORITHM.md §8.4), so real and simulated trials are on one scale.
+``dx - 0.1 |dy|`` (docs/algorithm.md §2), so real and simulated trials are on one scale.
 """
 
 from __future__ import annotations

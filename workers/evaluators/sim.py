@@ -6,11 +6,14 @@ import threading
 import time
 from typing import Any
 
-from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC, Provenance
+from service.schemas import Provenance
+from sim.cpg import CONTROLLER_PARAMS
+from sim.morphology import MORPHOLOGY_PARAMS
 from workers.evaluators.base import EvaluationFailed, TrialAborted, TrialOutcome, TrialSpec, finite_metrics
 
-_SIM_MORPHOLOGY = tuple(p.name for p in PAPER_MORPHOLOGY_SPEC)
-_SIM_CONTROLLER = tuple(p.name for p in PAPER_CONTROLLER_SPEC)
+#: The simulator's own parameter orders (a campaign's named values are put in this order).
+_SIM_MORPHOLOGY = tuple(p.name for p in MORPHOLOGY_PARAMS)
+_SIM_CONTROLLER = tuple(p.name for p in CONTROLLER_PARAMS)
 
 
 def _in_sim_order(values: dict[str, float], names: tuple[str, ...], what: str) -> list[float]:

@@ -1,0 +1,117 @@
+"""Use cases of robots outside the worker protocol: read a robot and its trials, and the staff's manual
+(real test stand) trials.
+
+A robot's claim-driven transitions (claim, release, finish, requeue) belong to ``service.claims``; its
+fabrication and cancellation to ``service.wafers``.
+"""
+
+from __future__ import annotations
+
+import uuid
+
+from sqlalchemy.orm import Session
+
+from service import repository, trials, views
+from service.auth import Principal
+from service.context import ServiceContext
+from service.errors import RobotNotTestable
+from service.models import Robot
+from service.schemas import ManualTrial, RobotPublic, RobotStatus, TrialPublic, TrialsPage
+
+
+def robot_public(session: Session, robot_id: int) -> RobotPublic:
+    """One robot.
+
+    Raises:
+        RobotNotFound: if there is no such robot.
+    """
+    return views.robot_public(repository.get(session, Robot, robot_id))
+
+
+def robot_trials(session: Session, robot_id: int) -> TrialsPage:
+    """Every trial of a robot, by index (a robot has at most a few thousand).
+
+    Raises:
+        RobotNotFound: if there is no such robot.
+    """
+    robot = repository.get(session, Robot, robot_id)
+    items = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot_id)]
+    return TrialsPage(items=items, next_cursor=None)
+
+
+def record_manual_trial(
+    ctx: ServiceContext, principal: Principal, robot_id: int, body: ManualTrial
+) -> tuple[TrialPublic, bool]:
+    """Store a trial that staff ran by hand on a real test stand (provenance ``real``).
+
+    It takes the robot's next index. On a done robot the best reward is recomputed (the wafer's
+    proposal, if already made, is not redone).
+
+    Returns:
+        ``(trial, created)``.
+
+    Raises:
+        RobotNotFound, RobotNotTestable, ControllerOutOfSpace, IdempotencyConflict.
+    """
+    trial_id = body.trial_id or uuid.uuid4()
+
+    def write(session: Session) -> tuple[TrialPublic, bool]:
+        now = ctx.clock.now()
+        robot = repository.get(session, Robot, robot_id, lock=True)
+        controller = trials.checked_controller(
+            trials.controller_space(ctx, session, robot.campaign_id), body.controller
+        )
+        provenance = {
+            "kind": "real",
+            "config_hash": None,
+            "station": body.station or None,
+            "operator": body.operator,
+        }
+        fields = {
+            "trial_id": trial_id,
+            "robot_id": robot.id,
+            "campaign_id": robot.campaign_id,
+            "claim_id": None,
+            "controller": controller,
+            "reward": float(body.reward),
+            "phase": body.phase.value,
+            "provenance_kind": "real",
+            "provenance": provenance,
+            "metrics": {k: float(v) for k, v in body.metrics.items()},
+            "wall_s": 0.0,
+            "worker": principal.name,
+            "notes": body.notes,
+            "created_at": now,
+        }
+        stored = repository.find_trial(session, trial_id)
+        if stored is not None:
+            fields["index"] = stored.index
+            row = trials.match_stored(stored, fields)
+            return views.trial_public(row, robot.morphology), False
+        if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.DEFECTIVE):
+            raise RobotNotTestable(f"robot {robot.id} is {robot.status}; it cannot be tested")
+        if robot.status == RobotStatus.CLAIMED:
+            raise RobotNotTestable(f"robot {robot.id} is claimed by {robot.claimed_by}; wait or release it")
+        fields["index"] = repository.next_trial_index(session, robot.id)
+        row, morphology = trials.insert_trial(session, fields)
+        created = morphology is not None
+        if created:
+            if robot.status == RobotStatus.DONE:
+                session.flush()
+                robot.best_reward, robot.best_trial_id, robot.best_reward_any = repository.best_of_trials(
+                    repository.robot_trials(session, robot.id)
+                )
+            repository.add_event(
+                session,
+                campaign_id=robot.campaign_id,
+                kind="trial_manual",
+                at=now,
+                actor=principal.actor,
+                robot_id=robot.id,
+                trial_id=str(trial_id),
+                reward=float(body.reward),
+            )
+        session.flush()
+        return views.trial_public(row, robot.morphology), created
+
+    return ctx.db.write(write)

@@ -1,0 +1,104 @@
+"""Storing a controller trial: the controller check and the idempotent insert, shared by the worker
+protocol (``claims.record_trial``) and the staff's manual trials (``robots.record_manual_trial``).
+
+Both callers hold the lock that serialises posts on the robot (the claim row, or the robot row), so a
+unique-key collision here is a retry, a conflict or a taken index, never a race.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from optimizer import Space
+from service import repository
+from service.context import ServiceContext
+from service.errors import ControllerOutOfSpace, IdempotencyConflict, TrialIndexTaken
+from service.models import ControllerTrial
+from service.schemas import check_controller, optimizer_space
+
+#: Fields a retry must repeat exactly (the idempotency payload).
+COMPARED = ("robot_id", "index", "controller", "reward", "phase", "provenance", "metrics", "wall_s")
+
+
+def controller_space(ctx: ServiceContext, session: Session, campaign_id: int) -> Space:
+    """The campaign's controller space, cached in the process (it is fixed when the campaign is made).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    key = ("controller_space", campaign_id)
+    space = ctx.cache.get(key)
+    if space is None:
+        space = ctx.cache[key] = optimizer_space(repository.controller_space(session, campaign_id))
+    return space
+
+
+def checked_controller(space: Space, controller: list[float]) -> list[float]:
+    """A controller checked against its campaign's space (length, finiteness, bounds).
+
+    Raises:
+        ControllerOutOfSpace: naming the first offending parameter (``detail``: its name, value and
+            bounds).
+    """
+    try:
+        return check_controller(space, controller)
+    except ValueError as exc:
+        detail = _offender(space, controller)
+        if detail is None:
+            raise ControllerOutOfSpace(str(exc)) from None
+        raise ControllerOutOfSpace(
+            f"controller parameter {detail['parameter']!r} is {detail['value']}, "
+            f"outside [{detail['low']}, {detail['high']}]",
+            detail=detail,
+        ) from None
+
+
+def _offender(space: Space, controller: list[float]) -> dict[str, Any] | None:
+    """The first parameter the optimizer's check refuses on its own (``None`` for a wrong length)."""
+    if len(controller) != space.dim:
+        return None
+    for value, p in zip(controller, space.params, strict=True):
+        try:
+            Space((p,)).validate([value])
+        except ValueError:
+            return {"parameter": p.name, "value": value, "low": p.low, "high": p.high}
+    return None  # pragma: no cover - the whole point failed, so one parameter does
+
+
+def match_stored(stored: ControllerTrial | None, fields: dict[str, Any]) -> ControllerTrial:
+    """The stored trial a post collided with, if the post repeats it exactly.
+
+    Raises:
+        IdempotencyConflict: same ``trial_id``, different payload.
+        TrialIndexTaken: no trial under this ``trial_id``, so the robot's index was taken.
+    """
+    if stored is None:
+        raise TrialIndexTaken(f"robot {fields['robot_id']} already has a trial at index {fields['index']}")
+    if all(getattr(stored, k) == fields[k] for k in COMPARED):
+        return stored
+    raise IdempotencyConflict(
+        f"trial {fields['trial_id']} was already stored with a different payload",
+        detail={"stored_id": stored.id},
+    )
+
+
+def insert_trial(session: Session, fields: dict[str, Any]) -> tuple[ControllerTrial, list[Any] | None]:
+    """Insert a trial idempotently and count it on its robot.
+
+    One conditional INSERT (``ON CONFLICT DO NOTHING``) and one UPDATE of the robot on the fast path; only
+    a collision reads the stored row.
+
+    Returns:
+        ``(row, morphology)``: ``morphology`` is the robot's when the trial is new, ``None`` when the
+        same trial was already stored (``row`` is then the stored one).
+
+    Raises:
+        IdempotencyConflict, TrialIndexTaken.
+    """
+    new_id = repository.insert_trial_if_new(session, fields)
+    if new_id is None:
+        return match_stored(repository.find_trial(session, fields["trial_id"]), fields), None
+    morphology = repository.count_trial(session, fields["robot_id"], fields["reward"])
+    return ControllerTrial(id=new_id, **fields), morphology

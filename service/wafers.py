@@ -1,0 +1,252 @@
+"""Use cases of wafers: read, order, record fabrication, cancel, the order sheet, and completion.
+
+This module is the one owner of a wafer's transitions after its proposal (``service.planning`` writes a
+proposed wafer): ``proposed → ordered → fabricated → testing → complete``, or ``cancelled``. A claim
+moves a fabricated wafer to ``testing`` through :meth:`Wafer.start_testing` in the claim's transaction;
+the use case that makes a wafer's last robot terminal (a completion, a failed release, the reaper's
+``needs_attention``, an all-defective fabrication) calls :func:`complete_if_finished` in its own
+transaction, and then wakes the planner, which proposes the next wafer off the request path.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from datetime import datetime
+
+from sqlalchemy.orm import Session
+
+from service import repository, views
+from service.auth import Principal
+from service.context import ServiceContext
+from service.errors import CampaignClosed, InvalidInput, SlotOutOfRange
+from service.models import Campaign, Wafer
+from service.schemas import (
+    CampaignStatus,
+    FabricationReport,
+    RobotStatus,
+    WaferCancel,
+    WaferOrder,
+    WaferPublic,
+    WafersPublic,
+    WaferStatus,
+)
+
+# ----------------------------------------------------------------------------- reads
+
+
+def wafer_public(session: Session, wafer_id: int) -> WaferPublic:
+    """The wafer with its robots.
+
+    Raises:
+        WaferNotFound: if there is no such wafer.
+    """
+    wafer = repository.get(session, Wafer, wafer_id)
+    return views.wafer_public(wafer, repository.robots_of_wafers(session, [wafer.id])[wafer.id])
+
+
+def list_wafers(session: Session, campaign_id: int) -> WafersPublic:
+    """Every wafer of the campaign, by index, with robots.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    repository.get(session, Campaign, campaign_id)
+    wafers = repository.list_wafers(session, campaign_id)
+    robots = repository.robots_of_wafers(session, [w.id for w in wafers])
+    return WafersPublic(items=[views.wafer_public(w, robots[w.id]) for w in wafers])
+
+
+def order_sheet(session: Session, wafer_id: int, fmt: str) -> tuple[str, str]:
+    """The order sheet of a wafer: one row per slot, morphology in physical units.
+
+    Returns:
+        ``(body, media_type)``: CSV (``text/csv``) or JSON.
+
+    Raises:
+        WaferNotFound, InvalidInput.
+    """
+    wafer = repository.get(session, Wafer, wafer_id)
+    campaign = repository.get(session, Campaign, wafer.campaign_id)
+    robots = repository.robots_of_wafers(session, [wafer.id])[wafer.id]
+    params = campaign.morphology_space
+    if fmt == "json":
+        doc = {
+            "campaign_id": campaign.id,
+            "campaign_name": campaign.name,
+            "wafer_id": wafer.id,
+            "wafer_index": wafer.index,
+            "status": wafer.status,
+            "parameters": params,
+            "robots": [
+                {
+                    "slot": r.slot,
+                    "robot_id": r.id,
+                    "status": r.status,
+                    "morphology": {p["name"]: float(v) for p, v in zip(params, r.morphology)},
+                }
+                for r in robots
+            ],
+        }
+        return json.dumps(doc, indent=2), "application/json"
+    if fmt != "csv":
+        raise InvalidInput(f"format must be csv or json, got {fmt!r}", code="invalid_format")
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    header = ["campaign_id", "wafer_index", "slot", "robot_id", "status"]
+    header += [f"{p['name']} [{p['unit']}]" if p.get("unit") else p["name"] for p in params]
+    writer.writerow(header)
+    for r in robots:
+        writer.writerow(
+            [campaign.id, wafer.index, r.slot, r.id, r.status, *(repr(float(v)) for v in r.morphology)]
+        )
+    return buf.getvalue(), "text/csv"
+
+
+# ----------------------------------------------------------------------------- transitions (caller's transaction)
+
+
+def lock_for_staff(session: Session, wafer_id: int) -> Wafer:
+    """Lock a wafer for a staff action: its campaign first (the planning lock), then the wafer.
+
+    Raises:
+        WaferNotFound, CampaignClosed: the wafer's campaign is not active.
+    """
+    campaign_id = repository.get(session, Wafer, wafer_id).campaign_id
+    campaign = repository.get(session, Campaign, campaign_id, lock=True)
+    if campaign.status != CampaignStatus.ACTIVE.value:
+        raise CampaignClosed(f"campaign {campaign_id} is {campaign.status}")
+    return repository.get(session, Wafer, wafer_id, lock=True)
+
+
+def complete_if_finished(session: Session, wafer_id: int, now: datetime, actor: str) -> bool:
+    """Complete the wafer if every robot of it is terminal (the caller's transaction).
+
+    Locks the campaign row first, so concurrent completions of a wafer's last robots serialise and
+    exactly one of them sees the wafer finished.
+
+    Returns:
+        Whether the wafer completed now (the caller then wakes the planner).
+    """
+    wafer = repository.get(session, Wafer, wafer_id)
+    repository.get(session, Campaign, wafer.campaign_id, lock=True)
+    session.refresh(wafer)
+    if wafer.status not in (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value):
+        return False
+    if repository.unfinished_robot_count(session, wafer_id):
+        return False
+    wafer.complete(now)
+    repository.add_event(
+        session, campaign_id=wafer.campaign_id, kind="wafer_completed", at=now, actor=actor, wafer_id=wafer.id
+    )
+    return True
+
+
+def cancel_rows(session: Session, wafer: Wafer, now: datetime, reason: str, actor: str) -> None:
+    """Cancel a locked wafer: end its active claims, fail its unfinished robots (caller's transaction)."""
+    for claim in repository.active_claims_of_wafer(session, wafer.id):
+        claim.release(now, f"wafer cancelled: {reason}" if reason else "wafer cancelled")
+    for robot in repository.robots_of_wafers(session, [wafer.id])[wafer.id]:
+        if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.READY, RobotStatus.CLAIMED):
+            robot.fail(now)
+    wafer.cancel(now, reason)
+    repository.add_event(
+        session,
+        campaign_id=wafer.campaign_id,
+        kind="wafer_cancelled",
+        at=now,
+        actor=actor,
+        wafer_id=wafer.id,
+        reason=reason,
+    )
+
+
+# ----------------------------------------------------------------------------- staff actions
+
+
+def order_wafer(ctx: ServiceContext, wafer_id: int, body: WaferOrder, principal: Principal) -> WaferPublic:
+    """Staff place the order of a proposed wafer.
+
+    Raises:
+        WaferNotFound, CampaignClosed, InvalidTransition.
+    """
+
+    def write(session: Session) -> WaferPublic:
+        now = ctx.clock.now()
+        wafer = lock_for_staff(session, wafer_id)
+        wafer.order(now, body.notes)
+        repository.add_event(
+            session,
+            campaign_id=wafer.campaign_id,
+            kind="wafer_ordered",
+            at=now,
+            actor=principal.actor,
+            wafer_id=wafer.id,
+            notes=body.notes,
+        )
+        return wafer_public(session, wafer_id)
+
+    return ctx.db.write(write)
+
+
+def record_fabrication(
+    ctx: ServiceContext, wafer_id: int, body: FabricationReport, principal: Principal
+) -> WaferPublic:
+    """Staff record an ordered wafer's arrival; defective slots are left out of the model.
+
+    A wafer whose every slot is defective completes at once (the planner then proposes the next).
+
+    Raises:
+        WaferNotFound, CampaignClosed, InvalidTransition, SlotOutOfRange.
+    """
+
+    def write(session: Session) -> tuple[WaferPublic, bool]:
+        now = ctx.clock.now()
+        wafer = lock_for_staff(session, wafer_id)
+        robots = repository.robots_of_wafers(session, [wafer.id])[wafer.id]
+        slots = {r.slot for r in robots}
+        unknown = sorted(set(body.defective_slots) - slots)
+        if unknown:
+            raise SlotOutOfRange(
+                f"wafer {wafer_id} has slots {sorted(slots)}; {unknown} are not among them",
+                detail={"unknown_slots": unknown},
+            )
+        wafer.fabricate(now, body.notes)
+        for robot in robots:
+            robot.fabricate(now, defective=robot.slot in body.defective_slots)
+        repository.add_event(
+            session,
+            campaign_id=wafer.campaign_id,
+            kind="wafer_fabricated",
+            at=now,
+            actor=principal.actor,
+            wafer_id=wafer.id,
+            defective_slots=body.defective_slots,
+        )
+        session.flush()
+        ended = complete_if_finished(session, wafer.id, now, principal.actor)
+        return wafer_public(session, wafer_id), ended
+
+    wafer, ended = ctx.db.write(write)
+    if ended:
+        ctx.wake_planner()
+    return wafer
+
+
+def cancel_wafer(ctx: ServiceContext, wafer_id: int, body: WaferCancel, principal: Principal) -> WaferPublic:
+    """Staff cancel a wafer that is not complete; its unfinished robots fail, and the planner proposes
+    the next wafer from the data so far (a cancelled wafer does not count against the budget).
+
+    Raises:
+        WaferNotFound, CampaignClosed, InvalidTransition.
+    """
+
+    def write(session: Session) -> WaferPublic:
+        wafer = lock_for_staff(session, wafer_id)
+        cancel_rows(session, wafer, ctx.clock.now(), body.reason, principal.actor)
+        return wafer_public(session, wafer_id)
+
+    wafer = ctx.db.write(write)
+    ctx.wake_planner()
+    return wafer
