@@ -51,7 +51,7 @@ services:
   # One-shot: bring the schema to head, then exit (an advisory lock guards a concurrent run).
   migrate:
     <<: *fabloop-image
-    command: ["db", "upgrade"]
+    command: ["db", "upgrade", "--yes"]  # back the database up first (runbook §9)
     environment: *server-env
     restart: "no"
     depends_on:
