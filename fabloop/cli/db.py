@@ -82,6 +82,23 @@ def backup_sqlite(path: Path, revision: str, now: datetime) -> Path:
     return target
 
 
+def backup_sqlite_before_upgrade(url: str, say: Any, revision: str = "head") -> Path | None:
+    """``fabloop serve``'s migration: back a populated SQLite database up first when revisions are
+    pending (PostgreSQL: the operator's ``pg_dump``, runbook section 9). Returns the backup's path."""
+    path = sqlite_path(url)
+    if path is None or not path.exists():
+        return None
+    try:
+        current, steps = pending_revisions(url, revision)
+    except LookupError:
+        return None  # a revision these migrations do not know: the upgrade itself refuses it
+    if current is None or not steps:
+        return None
+    backup = backup_sqlite(path, current, datetime.now(UTC))
+    say(f"applying {', '.join(rev for rev, _ in steps)}; backup written: {backup}")
+    return backup
+
+
 def pg_is_local(url: str) -> bool:
     """Whether a PostgreSQL URL names a server on this machine (loopback, or a Unix socket)."""
     parts = urlsplit(url)

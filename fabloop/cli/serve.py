@@ -99,6 +99,7 @@ def register(app: typer.Typer) -> None:
                 _fail("refusing --processes > 1 on SQLite: it admits one server process (use PostgreSQL)", 2)
             lock = _lock_sqlite(url)
         if not no_migrate:
+            db_cli.backup_sqlite_before_upgrade(url, lambda m: typer.echo(m, err=True))
             migrate.upgrade(url)
         typer.echo(f"fabloop server on http://{host}:{port} (database: {url.split('://', 1)[0]})", err=True)
         try:

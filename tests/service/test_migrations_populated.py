@@ -287,11 +287,8 @@ def test_upgraded_lab_means_the_same_and_goes_on(
         claims = {c["id"]: c for c in _rows(fixture, "claim")}
         live, lapsed = claims[meta["claims"]["live"]], claims[meta["claims"]["lapsed"]]
         assert live["status"] == lapsed["status"] == "active"
-        assert (
-            _iso(live["lease_expires_at"])
-            > _iso(meta["now"][:26].replace("+00:00", ""))
-            > _iso(lapsed["lease_expires_at"])
-        )
+        now = datetime.fromisoformat(meta["now"]).replace(tzinfo=None)  # rows hold naive UTC
+        assert _iso(live["lease_expires_at"]) > now > _iso(lapsed["lease_expires_at"])
         r = api.post(f"/api/v1/claims/{live['id']}/heartbeat", {"epoch": live["epoch"]}, role="worker")
         assert r.status_code == 200, r.text
         assert app.state.reaper.run_once() == 1
@@ -424,6 +421,19 @@ def test_local_and_remote_postgres_urls() -> None:
     assert (
         "secret" not in dump and "postgresql://fabloop@db-host:5433/lab" in dump and "0002_dashboard" in dump
     )
+
+
+def test_serve_backs_a_populated_sqlite_database_up_before_migrating(
+    tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    url, fixture = _loaded(FIXTURED[0], "sqlite", tmp_path, request)
+    said: list[str] = []
+    backup = db_cli.backup_sqlite_before_upgrade(url, said.append)  # what `fabloop serve` runs first
+    assert backup is not None and backup.parent == tmp_path and FIXTURED[0] in backup.name
+    assert uf.rows_of(uf.read_tables(f"sqlite:///{backup}")) == uf.rows_of(fixture["tables"])
+    assert said and str(backup) in said[0]
+    migrate.upgrade(url)
+    assert db_cli.backup_sqlite_before_upgrade(url, said.append) is None  # at head: nothing to keep
 
 
 def test_sqlite_at_head_or_unknown_revision(tmp_path: Path) -> None:
