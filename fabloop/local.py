@@ -2,6 +2,7 @@
 and the tests.
 
 * :func:`free_port`: a TCP port to listen on;
+* :func:`server_argv`: the command line of a server process (``fabloop serve``);
 * :func:`create_tokens`: API tokens written straight into a (migrated) database, before any server runs;
 * :func:`wait_for_health`: block until a starting server answers ``GET /health``;
 * :func:`serve_in_thread`: an app served by uvicorn in a thread of this process (tests, benchmarks).
@@ -13,11 +14,14 @@ Server processes with their workers, each in its own process group and all stopp
 from __future__ import annotations
 
 import contextlib
+import shutil
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from datetime import datetime
+from pathlib import Path
 from typing import Any, Literal
 
 
@@ -26,6 +30,32 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def fabloop_executable() -> str:
+    """The ``fabloop`` console script of this interpreter's environment."""
+    here = Path(sys.executable).parent / "fabloop"
+    return str(here) if here.exists() else (shutil.which("fabloop") or "fabloop")
+
+
+def server_argv(
+    host: str, port: int, *, migrate: bool = False, log_level: str | None = "warning"
+) -> list[str]:
+    """``fabloop serve`` on ``host:port``; the database comes from ``FABLOOP_DATABASE_URL``.
+
+    Args:
+        host: Interface to listen on.
+        port: Port to listen on.
+        migrate: Let the server migrate the database first (default: the caller migrated it already, as
+            it must to create tokens).
+        log_level: The server's log level (``None``: its default).
+    """
+    argv = [fabloop_executable(), "serve", "--host", host, "--port", str(port)]
+    if not migrate:
+        argv.append("--no-migrate")
+    if log_level is not None:
+        argv += ["--log-level", log_level]
+    return argv
 
 
 def create_tokens(

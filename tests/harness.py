@@ -32,7 +32,7 @@ from typing import Any, TypeVar
 
 import httpx
 
-from fabloop.local import create_tokens, free_port, wait_for_health
+from fabloop.local import create_tokens, free_port, server_argv, wait_for_health
 
 T = TypeVar("T")
 
@@ -180,7 +180,7 @@ class ServerProc(Proc):
     """``fabloop serve`` (or uvicorn on ``service.main:create_app``) on 127.0.0.1:``port``."""
 
     def __init__(self, port: int, log_path: Path, *, env: dict[str, str]) -> None:
-        super().__init__(server_command(port), log_path, env=env)
+        super().__init__(server_argv("127.0.0.1", port, migrate=True, log_level=None), log_path, env=env)
         self.port = port
         self.url = f"http://127.0.0.1:{port}"
 
@@ -198,41 +198,6 @@ class ServerProc(Proc):
             )
         except RuntimeError as exc:
             raise AssertionError(str(exc)) from None
-
-
-def _serve_available() -> bool:
-    try:
-        out = subprocess.run(
-            [FABLOOP, "serve", "--help"], capture_output=True, timeout=60, env={**os.environ, **BASE_ENV}
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return out.returncode == 0 and b"--port" in out.stdout
-
-
-_SERVE: bool | None = None
-
-
-def server_command(port: int) -> list[str]:
-    """The server command line: ``fabloop serve`` when the CLI has it, else uvicorn on the app factory."""
-    global _SERVE
-    if _SERVE is None:
-        _SERVE = _serve_available()
-    if _SERVE:
-        return [FABLOOP, "serve", "--host", "127.0.0.1", "--port", str(port)]
-    return [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "--factory",
-        "service.main:create_app",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-    ]
 
 
 @dataclass

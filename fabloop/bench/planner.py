@@ -6,8 +6,12 @@ trials (a synthetic reward of morphology and controller, so the morphology GP ha
 completes all but the last robot, and then measures
 
 * ``complete_ms``: the latency of the last robot's ``POST /complete`` (the request that ends the wafer);
-* ``proposal_ms``: the time from sending that request until the next wafer is visible (polled every
-  5 ms), i.e. how soon after the wafer's last robot the next wafer is proposed.
+* ``next_wafer_ms``: how soon after the wafer's last robot the next wafer is proposed, from the
+  server's own timestamps (the next wafer's ``proposed_at`` minus this wafer's ``completed_at``, both
+  taken by the server's clock), so the client's polling (every 50 ms) does not compete with the planner
+  for the server's CPU and its period does not round the figure;
+* ``next_wafer_seen_ms``: the same as the client sees it (from sending the last ``POST /complete``
+  until a poll shows the next wafer; includes up to one polling period).
 
 ``--server-tree`` serves from another checkout (its cwd, first on ``PYTHONPATH``), so the
 same client measures an older server: how docs/results/benchmarks compares planning inside the request
@@ -22,6 +26,7 @@ import statistics
 import tempfile
 import time
 import uuid
+from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -78,6 +83,7 @@ def run(*, db: str, wafers: int, trials: int, server_tree: Path | None) -> dict[
 
     complete_ms: list[float] = []
     proposal_ms: list[float] = []
+    seen_ms: list[float] = []
     with fresh_database(db) as database, tempfile.TemporaryDirectory(prefix="fabloop-bench-") as tmp:
         staff, (worker,) = bench_tokens(database.url, 1)
         with server_process(database.url, Path(tmp) / "server.log", tree=server_tree) as (base, _pid):
@@ -124,8 +130,12 @@ def run(*, db: str, wafers: int, trials: int, server_tree: Path | None) -> dict[
                 while s.get(f"/api/v1/campaigns/{cid}").json()["counts"]["wafers"] < index + 2:
                     if time.perf_counter() - t0 > 120:
                         raise RuntimeError(f"wafer {index + 1} was not proposed within 120 s")
-                    time.sleep(0.005)
-                proposal_ms.append((time.perf_counter() - t0) * 1000)
+                    time.sleep(0.05)
+                seen_ms.append((time.perf_counter() - t0) * 1000)
+                items = s.get(f"/api/v1/campaigns/{cid}/wafers").json()["items"]
+                ended = datetime.fromisoformat(items[index]["completed_at"])
+                proposed = datetime.fromisoformat(items[index + 1]["proposed_at"])
+                proposal_ms.append((proposed - ended).total_seconds() * 1000)
             s.close()
             w.close()
     return {
@@ -136,6 +146,7 @@ def run(*, db: str, wafers: int, trials: int, server_tree: Path | None) -> dict[
         "trials_per_robot": trials,
         "last_complete_ms": _summary(complete_ms),
         "next_wafer_ms": _summary(proposal_ms),
+        "next_wafer_seen_ms": _summary(seen_ms),
         "last_complete_ms_by_wafer": [round(v, 1) for v in complete_ms],
         "next_wafer_ms_by_wafer": [round(v, 1) for v in proposal_ms],
     }
@@ -146,7 +157,11 @@ def _print_report(r: dict[str, Any]) -> None:
         f"{r['wafers']} wafers x {r['wafer_capacity']} robots x {r['trials_per_robot']} trials on {r['db']}"
         + (f" (server from {r['server_tree']})" if r["server_tree"] else "")
     )
-    for key, label in (("last_complete_ms", "last robot's POST /complete"), ("next_wafer_ms", "next wafer")):
+    for key, label in (
+        ("last_complete_ms", "last robot's POST /complete"),
+        ("next_wafer_ms", "next wafer (server clock)"),
+        ("next_wafer_seen_ms", "next wafer (client sees it)"),
+    ):
         s = r[key]
         typer.echo(
             f"  {label:28s} median {s['median']} ms, p90 {s['p90']} ms, max {s['max']} ms (n={s['n']})"

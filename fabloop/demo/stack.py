@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,54 +16,7 @@ from typing import Any
 import httpx
 
 from fabloop.demo.procs import Child, Children
-from fabloop.local import create_tokens, free_port, wait_for_health
-
-
-def fabloop_executable() -> str:
-    """The ``fabloop`` console script of this interpreter's environment."""
-    here = Path(sys.executable).parent / "fabloop"
-    return str(here) if here.exists() else (shutil.which("fabloop") or "fabloop")
-
-
-def serve_command_available() -> bool:
-    """Whether this fabloop has the ``serve`` command (else the server runs as plain uvicorn)."""
-    import typer.main
-
-    from fabloop.cli import app
-
-    group = typer.main.get_command(app)
-    return "serve" in getattr(group, "commands", {})
-
-
-def server_argv(host: str, port: int) -> list[str]:
-    """``fabloop serve`` on ``host:port``, or uvicorn on the app factory if ``serve`` is absent."""
-    if serve_command_available():
-        # The stack migrated already (it needs the schema to create tokens).
-        return [
-            fabloop_executable(),
-            "serve",
-            "--host",
-            host,
-            "--port",
-            str(port),
-            "--no-migrate",
-            "--log-level",
-            "warning",
-        ]
-    return [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "--factory",
-        "service.main:create_app",
-        "--host",
-        host,
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-        "--no-access-log",
-    ]
+from fabloop.local import create_tokens, fabloop_executable, free_port, server_argv, wait_for_health
 
 
 @dataclass

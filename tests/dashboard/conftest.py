@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from fabloop.local import create_tokens, free_port, wait_for_health
+from fabloop.local import create_tokens, free_port, server_argv, wait_for_health
 from service.clock import FakeClock
 from service.config import Settings
 from service.dashboard.gp_slices import SLICES
@@ -129,19 +128,7 @@ def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
     log_path = tmp_path / "uvicorn.log"
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "service.main:create_app",
-                "--factory",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--log-level",
-                "warning",
-            ],
+            server_argv("127.0.0.1", port),
             cwd=ROOT,
             env=env,
             stdout=log,
