@@ -66,8 +66,9 @@ class RobotOutcome(StrEnum):
     COMPLETED = "completed"
     #: Given back to the server (shutdown, aborted trial).
     RELEASED = "released"
-    #: Given back after an evaluation failure (the robot is offered again, up to ``max_attempts``).
-    FAILED = "failed"
+    #: Given back after an evaluation failure: the robot is ready again at once, its attempt refunded
+    #: (not the server's ``RobotStatus.FAILED``, a robot given up).
+    EVALUATION_FAILED = "evaluation_failed"
     #: The lease was lost (409); the robot stopped without further writes.
     LEASE_LOST = "lease_lost"
     #: The worker stopped with the claim still held (e.g. server down during shutdown); the reaper frees it.
@@ -255,8 +256,9 @@ class RobotRun:
                 self.slot, status=status, done=tuner.n_done, total=tuner.budget, best=tuner.best_reward
             )
 
-    def _release(self, reason: str, *, failed: bool = False) -> RobotOutcome:
-        """Give the robot back; returns RELEASED/FAILED, or ABANDONED if the server could not be told.
+    def _release(self, reason: str) -> RobotOutcome:
+        """Give the robot back (ready again); returns RELEASED, LEASE_LOST, or ABANDONED if the server could
+        not be told.
 
         Retried for at most ``shutdown_grace_s`` (2 s when aborting); after that the reaper frees the robot
         once its lease lapses.
@@ -273,7 +275,7 @@ class RobotRun:
                     self.claim.claim_id,
                     self.claim.epoch,
                     reason=reason[:1000],
-                    failed=failed,
+                    failed=False,
                     timeout_s=self.timeout_s,
                 ),
                 what="release",
@@ -287,8 +289,8 @@ class RobotRun:
         except ClientError as exc:
             emit(logging.ERROR, "release_failed", **self._fields(), error=str(exc)[:300])
             return RobotOutcome.ABANDONED
-        emit(logging.INFO, "released", **self._fields(), reason=reason[:300], failed=failed)
-        return RobotOutcome.FAILED if failed else RobotOutcome.RELEASED
+        emit(logging.INFO, "released", **self._fields(), reason=reason[:300], failed=False)
+        return RobotOutcome.RELEASED
 
     # ------------------------------------------------------------------------------------------ the run
 
@@ -349,7 +351,7 @@ class RobotRun:
         except EvaluationFailed as exc:
             emit(logging.ERROR, "evaluation_failed", **self._fields(), error=str(exc)[:500])
             released = self._release(f"evaluation failed: {exc}")
-            return RobotOutcome.FAILED if released is RobotOutcome.RELEASED else released
+            return RobotOutcome.EVALUATION_FAILED if released is RobotOutcome.RELEASED else released
         except ServerUnavailable as exc:
             # Only raised when a retry loop was interrupted (abort or lease lost).
             if self.lease.lost.is_set():
@@ -536,7 +538,7 @@ class Worker:
                 stats.robots[outcome.value] += 1
                 if self.settings.once:
                     break
-                if outcome in (RobotOutcome.FAILED, RobotOutcome.RELEASED):
+                if outcome in (RobotOutcome.EVALUATION_FAILED, RobotOutcome.RELEASED):
                     self._idle(self.settings.idle_s)  # do not hot-loop on a robot that keeps failing
         finally:
             try:

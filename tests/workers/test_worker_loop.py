@@ -218,7 +218,7 @@ def test_a_failed_evaluation_releases_the_robot(service: FakeService, client: Se
             raise EvaluationFailed("driver crashed")
 
     outcome, _ = _run_one(service, client, FakeEvaluator(before=before))
-    assert outcome is RobotOutcome.FAILED
+    assert outcome is RobotOutcome.EVALUATION_FAILED
     assert service.robots[1].status == "ready" and len(service.robot_trials(1)) == 1
 
 
