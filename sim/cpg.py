@@ -277,11 +277,10 @@ def stroke_to_angles(
 
     - ``"power_stroke"`` (default): a larger stroke pushes the foot down and back,
       lift = ``lift_max * (1 - s)``, swing = ``swing_max * (1 - 2 s)``. The encoding's slow ramp of the
-      command is then the leg's stance (power) stroke and its instant drop to ``min`` is a spring-like
-      release that lifts the foot and returns it forward.
+      command is then the leg's stance (power) stroke and its quick drop to ``min`` (a steep ramp, see
+      :meth:`Cpg.encode`) is a release that lifts the foot and returns it forward.
     - ``"literal"``: §8.3 as written, lift = ``lift_max * s``, swing = ``swing_max * (2 s - 1)``. Then the
-      instant drop slams the lifted legs down under load and throws the body up every half cycle; gaits
-      are chaotic (a 1e-6 change of one parameter moves the distance by metres).
+      drop slams the lifted legs down under load every half cycle.
 
     Lift 0 is the foot's lowest position (positive raises it); positive swing moves it forward.
 
