@@ -87,7 +87,10 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
         )
 
         # Wafer 1 came from the batch BO: it is exactly what propose_wafer gives on wafer 0's results
-        # (morphology, best reward), and not the data-free initial design.
+        # (morphology, best reward). Where the morphology model sees signal in them that is not the
+        # data-free initial design; where it sees none (short episodes barely move the robots), the
+        # optimizer proposes a space-filling batch on purpose (docs/robust-search.md), which is then the
+        # same as the data-free draw of that wafer's stream, and must not repeat wafer 0.
         wafers = d.wafers(campaign["id"])
         assert [w["index"] for w in wafers] == [0, 1]
         space = Space.from_dicts(
@@ -103,7 +106,10 @@ def test_small_campaign_completes_with_two_workers(tmp_path: Path, backend: str)
         blind = propose_wafer(X_done=None, y_done=None, rng=wafer_rng(campaign["seed"], 1), **common)
         got = np.array([r["morphology"] for r in sorted(wafers[1]["robots"], key=lambda r: r["slot"])])
         np.testing.assert_allclose(got, bo, atol=1e-6)
-        assert not np.allclose(got, blind, atol=1e-3)
+        if np.allclose(bo, blind, atol=1e-9):  # the no-signal fallback
+            assert np.min(np.abs(got[:, None, :] - X_done[None, :, :]).max(axis=2)) > 1e-3
+        else:
+            assert not np.allclose(got, blind, atol=1e-3)
         events = d.sql(
             "SELECT kind, wafer_id FROM event WHERE campaign_id = :c ORDER BY id", c=campaign["id"]
         )
