@@ -291,7 +291,7 @@ class ControllerSearch:
             n_polish=s.n_polish,
             x_seeds=seeds,
             f_grad=acq.value_and_grad,
-            box=self._trust_box(model, seeds) if s.trust_region else None,
+            box=self._search_box(model, seeds),
         )
         u = self._not_a_duplicate(model, points)
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
@@ -299,11 +299,8 @@ class ControllerSearch:
     def _thompson_ranked(self, model: GaussianProcess, seeds: FloatArray | None) -> FloatArray:
         """Candidates ``(m, d)`` (Sobol in the trust region, plus the seeds) ranked by one posterior draw."""
         s = self.settings
-        d_c, d = self.controller_space.dim, model.X_train_.shape[1]
-        if s.trust_region:
-            lower, upper = self._trust_box(model, seeds)
-        else:
-            lower, upper = np.zeros(d), np.ones(d)
+        d_c = self.controller_space.dim
+        lower, upper = self._search_box(model, seeds)
         U = lower[:d_c] + (upper[:d_c] - lower[:d_c]) * sobol_points(s.n_thompson_candidates, d_c, self._rng)
         P = self._inputs(U, None)
         if seeds is not None and seeds.shape[0]:
@@ -350,6 +347,13 @@ class ControllerSearch:
             cands[:, self.controller_space.dim :] = self._u_morph
         return cands[int(np.argmax(model.predict_mean(cands)))]
 
+    def _search_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+        """Where proposals are sought: the trust region if it is on, else the whole unit cube."""
+        if self.settings.trust_region:
+            return self._trust_box(model, seeds)
+        d = model.X_train_.shape[1]
+        return np.zeros(d), np.ones(d)
+
     def _trust_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The acquisition's search box: the trust region on the controller dims, the cube elsewhere."""
         d_c = self.controller_space.dim
@@ -385,11 +389,7 @@ class ControllerSearch:
         far = np.flatnonzero(dist >= r)
         if far.size:
             return points[int(far[0])]
-        lower, upper = (
-            self._trust_box(model, None) if self.settings.trust_region else (np.zeros(points.shape[1]),) * 2
-        )
-        if not self.settings.trust_region:
-            upper = np.ones(points.shape[1])
+        lower, upper = self._search_box(model, None)
         u = points[0].copy()
         u[:d_c] = lower[:d_c] + (upper[:d_c] - lower[:d_c]) * self._rng.random(d_c)
         return u
