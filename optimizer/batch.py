@@ -107,6 +107,7 @@ def propose_batch(
         mu = m.predict_mean(P)
         if not settings.paper_compat:
             return m.condition_on(P, mu)
+        assert m.X_train_ is not None and m.y_train_ is not None  # predict_mean above needs a fit
         X_all = np.vstack([m.X_train_, P])
         y_all = np.concatenate([m.y_train_, mu])
         return GaussianProcess(m.hyperparameters, settings=m.settings).fit(X_all, y_all, rng=rng)

@@ -26,7 +26,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -149,6 +149,17 @@ def cholesky_with_jitter(K: FloatArray) -> tuple[FloatArray, float]:
         f"kernel matrix ({K.shape[0]}x{K.shape[0]}) is not positive definite even with jitter "
         f"{JITTER_LEVELS[-1]:g} x mean(diag K)"
     )
+
+
+class _Fitted(NamedTuple):
+    """What a successful :meth:`GaussianProcess.fit` leaves, none of it ``None``."""
+
+    X: FloatArray
+    y: FloatArray
+    L: FloatArray
+    alpha: FloatArray
+    kernel: Matern52
+    hyperparameters: GpHyperparameters
 
 
 class GaussianProcess:
@@ -344,22 +355,25 @@ class GaussianProcess:
         Args:
             hyperparameters: Defaults to the fitted ones.
         """
-        self._require_fitted()
-        h = hyperparameters or self._hyper
-        assert h is not None and self.X_train_ is not None and self.y_train_ is not None
-        z = (self.y_train_ - self.y_mean_) / self.y_std_
-        value, _ = _log_marginal_likelihood(h.theta, self.X_train_, z)
+        fitted = self._fitted()
+        h = hyperparameters or fitted.hyperparameters
+        z = (fitted.y - self.y_mean_) / self.y_std_
+        value, _ = _log_marginal_likelihood(h.theta, fitted.X, z)
         return value
 
     # -- prediction -------------------------------------------------------------------------------------
-    def _require_fitted(self) -> None:
+    def _fitted(self) -> _Fitted:
+        """The fitted state; raises ``RuntimeError`` before a fit."""
         if self.L_ is None:
             raise RuntimeError("GaussianProcess is not fitted: call fit(X, y) first")
+        assert self.X_train_ is not None and self.y_train_ is not None and self.alpha_ is not None
+        assert self._kernel is not None and self._hyper is not None
+        return _Fitted(self.X_train_, self.y_train_, self.L_, self.alpha_, self._kernel, self._hyper)
 
-    def _check_query(self, X: FloatArray) -> FloatArray:
-        self._require_fitted()
-        assert self.X_train_ is not None
-        d = self.X_train_.shape[1]
+    def _check_query(self, X: FloatArray) -> tuple[FloatArray, _Fitted]:
+        """``X`` as an ``(m, d)`` float array (a ``(d,)`` point becomes one row), and the fitted state."""
+        fitted = self._fitted()
+        d = fitted.X.shape[1]
         X = np.asarray(X, dtype=float)
         if X.ndim == 1 and X.size == d:
             X = X[None, :]
@@ -367,7 +381,7 @@ class GaussianProcess:
             raise ValueError(f"query points must have shape (m, {d}), got {X.shape}")
         if not np.all(np.isfinite(X)):
             raise ValueError("query points must be finite")
-        return X
+        return X, fitted
 
     def predict(self, X: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Posterior mean and latent (noise-free) standard deviation, original output units.
@@ -378,12 +392,11 @@ class GaussianProcess:
         Returns:
             ``mean`` ``(m,)`` and ``std`` ``(m,)``.
         """
-        X = self._check_query(X)
-        assert self._kernel is not None
-        Ks = self._kernel(self.X_train_, X)
-        mean = self.y_mean_ + self.y_std_ * (Ks.T @ self.alpha_)
-        V = scipy.linalg.solve_triangular(self.L_, Ks, lower=True, check_finite=False)
-        var = self._kernel.signal_variance - np.einsum("ij,ij->j", V, V)
+        X, f = self._check_query(X)
+        Ks = f.kernel(f.X, X)
+        mean = self.y_mean_ + self.y_std_ * (Ks.T @ f.alpha)
+        V = scipy.linalg.solve_triangular(f.L, Ks, lower=True, check_finite=False)
+        var = f.kernel.signal_variance - np.einsum("ij,ij->j", V, V)
         return mean, self.y_std_ * np.sqrt(np.maximum(var, 0.0))
 
     def predict_with_grad(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -396,20 +409,19 @@ class GaussianProcess:
             ``mean`` ``(m,)``, ``std`` ``(m,)``, ``dmean`` ``(m, d)``, ``dstd`` ``(m, d)`` (``dstd`` is 0
             where the std vanishes).
         """
-        X = self._check_query(X)
-        assert self._kernel is not None and self.X_train_ is not None
-        Xt, ls2 = self.X_train_, self._kernel.lengthscales**2
-        Ks, G = self._kernel.cross_with_grad(Xt, X)
-        mean = self.y_mean_ + self.y_std_ * (Ks.T @ self.alpha_)
-        V = scipy.linalg.solve_triangular(self.L_, Ks, lower=True, check_finite=False)
-        var = np.maximum(self._kernel.signal_variance - np.einsum("ij,ij->j", V, V), 0.0)
-        Wk = scipy.linalg.solve_triangular(self.L_, V, lower=True, trans="T", check_finite=False)  # K^-1 k
+        X, f = self._check_query(X)
+        Xt, ls2 = f.X, f.kernel.lengthscales**2
+        Ks, G = f.kernel.cross_with_grad(Xt, X)
+        mean = self.y_mean_ + self.y_std_ * (Ks.T @ f.alpha)
+        V = scipy.linalg.solve_triangular(f.L, Ks, lower=True, check_finite=False)
+        var = np.maximum(f.kernel.signal_variance - np.einsum("ij,ij->j", V, V), 0.0)
+        Wk = scipy.linalg.solve_triangular(f.L, V, lower=True, trans="T", check_finite=False)  # K^-1 k
 
         def contract(C: FloatArray) -> FloatArray:
             # sum_i C_ia (X_aj - Xt_ij) / l_j^2, for every query a and dimension j: (m, d)
             return (X * C.sum(axis=0)[:, None] - C.T @ Xt) / ls2
 
-        dmean = self.y_std_ * contract(G * self.alpha_[:, None])
+        dmean = self.y_std_ * contract(G * f.alpha[:, None])
         dvar = -2.0 * contract(G * Wk)
         sd = np.sqrt(var)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -418,9 +430,8 @@ class GaussianProcess:
 
     def predict_mean(self, X: FloatArray) -> FloatArray:
         """Posterior mean only, ``(m,)``, original units (skips the O(n^2 m) variance)."""
-        X = self._check_query(X)
-        assert self._kernel is not None
-        return self.y_mean_ + self.y_std_ * (self._kernel(self.X_train_, X).T @ self.alpha_)
+        X, f = self._check_query(X)
+        return self.y_mean_ + self.y_std_ * (f.kernel(f.X, X).T @ f.alpha)
 
     def sample_posterior(self, X: FloatArray, rng: np.random.Generator, n_samples: int = 1) -> FloatArray:
         """Joint draws of the latent function at ``X`` from the posterior (Thompson sampling).
@@ -434,12 +445,11 @@ class GaussianProcess:
         Returns:
             ``(n_samples, m)`` function values, original output units.
         """
-        X = self._check_query(X)
-        assert self._kernel is not None
-        Ks = self._kernel(self.X_train_, X)
-        mean = self.y_mean_ + self.y_std_ * (Ks.T @ self.alpha_)
-        V = scipy.linalg.solve_triangular(self.L_, Ks, lower=True, check_finite=False)
-        cov = self._kernel(X) - V.T @ V
+        X, f = self._check_query(X)
+        Ks = f.kernel(f.X, X)
+        mean = self.y_mean_ + self.y_std_ * (Ks.T @ f.alpha)
+        V = scipy.linalg.solve_triangular(f.L, Ks, lower=True, check_finite=False)
+        cov = f.kernel(X) - V.T @ V
         C, _ = cholesky_with_jitter(0.5 * (cov + cov.T))
         draws = rng.standard_normal((X.shape[0], int(n_samples)))
         return (mean[:, None] + self.y_std_ * (C @ draws)).T
@@ -459,36 +469,34 @@ class GaussianProcess:
         Returns:
             A new fitted :class:`GaussianProcess` (``self`` is unchanged).
         """
-        self._require_fitted()
-        assert self.X_train_ is not None and self.y_train_ is not None and self._kernel is not None
-        assert self.L_ is not None and self._hyper is not None
+        f = self._fitted()
         X_new = np.asarray(X_new, dtype=float)
         if X_new.ndim == 1:
             X_new = X_new[None, :]
         X_new, y_new = _check_xy(X_new, np.atleast_1d(np.asarray(y_new, dtype=float)))
-        if X_new.shape[1] != self.X_train_.shape[1]:
-            raise ValueError(f"X_new must have {self.X_train_.shape[1]} columns, got {X_new.shape[1]}")
-        k = self._kernel
+        if X_new.shape[1] != f.X.shape[1]:
+            raise ValueError(f"X_new must have {f.X.shape[1]} columns, got {X_new.shape[1]}")
+        k = f.kernel
         n, m = self.n_train, X_new.shape[0]
-        B = scipy.linalg.solve_triangular(self.L_, k(self.X_train_, X_new), lower=True, check_finite=False)
+        B = scipy.linalg.solve_triangular(f.L, k(f.X, X_new), lower=True, check_finite=False)
         S = k(X_new) - B.T @ B
-        S[np.diag_indices_from(S)] += self._hyper.noise_variance + self.jitter_
-        X_all = np.vstack([self.X_train_, X_new])
-        y_all = np.concatenate([self.y_train_, y_new])
+        S[np.diag_indices_from(S)] += f.hyperparameters.noise_variance + self.jitter_
+        X_all = np.vstack([f.X, X_new])
+        y_all = np.concatenate([f.y, y_new])
         try:
             C = scipy.linalg.cholesky(S, lower=True, check_finite=False)
             if not np.all(np.isfinite(np.diag(C))):
                 raise np.linalg.LinAlgError("non-finite Schur complement factor")
             L = np.zeros((n + m, n + m))
-            L[:n, :n] = self.L_
+            L[:n, :n] = f.L
             L[n:, :n] = B.T
             L[n:, n:] = C
             jitter = self.jitter_
         except np.linalg.LinAlgError:
             # The new block is numerically singular (e.g. a repeated point with tiny noise):
             # refactor everything, letting the jitter escalate.
-            L, jitter = self._factor(X_all, self._hyper)
-        out = GaussianProcess(self._hyper, settings=self.settings)
+            L, jitter = self._factor(X_all, f.hyperparameters)
+        out = GaussianProcess(f.hyperparameters, settings=self.settings)
         out._last_good = self._last_good
         out._kernel = k
         out.X_train_, out.y_train_ = X_all, y_all

@@ -106,8 +106,7 @@ def select_training_set(
     else:
         k_own = min(own.size, fit_max_points)
         others = np.arange(own.size, n_sel)
-        pick = (
-            rng.choice(others, size=fit_max_points - k_own, replace=False) if fit_max_points > k_own else []
-        )
-        fit = np.sort(np.concatenate([np.arange(k_own), np.asarray(pick, dtype=int)]))
+        n_pick = fit_max_points - k_own
+        pick = rng.choice(others, size=n_pick, replace=False) if n_pick > 0 else np.zeros(0, dtype=int)
+        fit = np.sort(np.concatenate([np.arange(k_own), pick.astype(int)]))
     return TrainingSelection(own=own, shared=shared, fit_subset=fit.astype(int))

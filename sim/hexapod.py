@@ -9,7 +9,6 @@ a positive lift angle raises it, on both sides.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -153,7 +152,7 @@ class Hexapod:
             )
         return body
 
-    def place(self, lift_rad: Sequence[float], swing_rad: Sequence[float], clearance_m: float = 1e-3) -> None:
+    def place(self, lift_rad: FloatArray, swing_rad: FloatArray, clearance_m: float = 1e-3) -> None:
         """Put the joints at the given angles and the body level at x = y = 0, feet just above ground.
 
         Args:

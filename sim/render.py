@@ -50,8 +50,8 @@ class Camera:
             width: Image width, px.
             height: Image height, px.
         """
-        target, _ = robot.pose()
-        target = [float(target[0]), float(target[1]), 0.15]
+        body, _ = robot.pose()
+        target = [float(body[0]), float(body[1]), 0.15]
         view = p.computeViewMatrixFromYawPitchRoll(
             cameraTargetPosition=target,
             distance=self.distance_m,

@@ -20,10 +20,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
-
 from sim.config import SimConfig
-from sim.cpg import Cpg, CpgParams, stroke_to_angles
+from sim.cpg import BoolArray, Cpg, CpgParams, FloatArray, stroke_to_angles
 from sim.credibility import CredibilityCollector, CredibilityFigures
 from sim.hexapod import Hexapod
 from sim.morphology import Morphology
@@ -201,7 +199,7 @@ class SimEvaluator:
         robot = Hexapod(world.client, morphology, cfg, visual=visual)
         cpg = Cpg(controller)
 
-        def targets() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def targets() -> tuple[FloatArray, FloatArray, BoolArray]:
             t_v, t_h = cpg.motor_targets()
             return stroke_to_angles(
                 t_v,

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Any, NoReturn, cast
 import typer
 
 if TYPE_CHECKING:
+    from rich.console import JustifyMethod
+
     from sim.config import RewardMode
     from sim.cpg import CpgParams
     from sim.morphology import Morphology
@@ -246,7 +248,7 @@ def _print_audit(summary: dict[str, Any]) -> None:
         f"({summary['kind']}: {summary['source']})",
         title_justify="left",
     )
-    for name, justify in (
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
         ("#", "right"),
         ("leg scales", "left"),
         ("logged m", "right"),
@@ -260,8 +262,9 @@ def _print_audit(summary: dict[str, Any]) -> None:
         ("pitch/roll deg", "right"),
         ("flags", "left"),
         ("from", "left"),
-    ):
-        table.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+    )
+    for name, justify in columns:
+        table.add_column(name, justify=justify, no_wrap=True)
     for r in summary["robots"]:
         f, rw, ch = r["figures"], r["rewards"], r["change_pct"]
         logged = "" if r["logged_reward"] is None else f"{r['logged_reward']:.2f}"
