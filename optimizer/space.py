@@ -17,8 +17,11 @@ import numpy as np
 
 from optimizer.types import FloatArray
 
-#: Slack allowed when checking bounds, relative to the parameter's range (round trips through the unit
-#: cube and JSON must not turn a point on the boundary into an out-of-bounds one).
+#: Slack allowed outside a bound, relative to the parameter's range: a value within it is clipped onto
+#: the bound, a value beyond it is refused (docs/algorithm.md §1). Round trips through the unit cube
+#: (``low + u * (high - low)``) and JSON may overshoot a bound by an ulp. The service and the workers
+#: check through :meth:`Space.validate`; ``sim.params.BOUNDS_RTOL`` is the same value (sim imports
+#: nothing of ours), and tests/optimizer/test_bounds_tolerance.py holds the two checks to the same answers.
 BOUNDS_RTOL = 1e-9
 
 

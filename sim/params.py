@@ -11,9 +11,11 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
-#: Slack allowed outside a bound, relative to the parameter's range. A point produced by a unit-cube
-#: round trip (``low + u * (high - low)``) may overshoot a bound by an ulp; such values are clipped onto
-#: the bound instead of being rejected. Matches the optimizer's tolerance.
+#: Slack allowed outside a bound, relative to the parameter's range: a value within it is clipped onto
+#: the bound, a value beyond it is refused (docs/algorithm.md §1). Round trips through the unit cube
+#: (``low + u * (high - low)``) and JSON may overshoot a bound by an ulp. The same value as
+#: ``optimizer.space.BOUNDS_RTOL``, which sim may not import; tests/optimizer/test_bounds_tolerance.py
+#: holds the two checks to the same answers.
 BOUNDS_RTOL = 1e-9
 
 
