@@ -6,7 +6,8 @@ Reusable by any test that kills, pauses or restarts processes (the worker tests,
   per role; a server process on a free 127.0.0.1 port; any number of worker processes; an HTTP client
   for the staff API; teardown that kills every process group it started.
 * :class:`ServerProc` / :class:`WorkerProc`: one process each, in its own process group, output to a log
-  file; ``kill(signal)``, ``stop()`` (SIGTERM, then SIGKILL), restart on the same port.
+  file (:class:`fabloop.local.ProcessGroup`: ``signal(sig)``, ``kill()``, ``stop()`` (SIGTERM, then
+  SIGKILL), ``start()`` again to restart, a server on the same port).
 * :class:`Ledger`: the Jepsen-style check of docs/reliability.md §4: from the workers' JSON logs, the trials the
   server acknowledged (``trial_posted``) and those in flight (``trial_posting``), compared with the rows
   in the database: ``lost``, ``duplicated``, ``unexpected`` and the per-robot index repeats.
@@ -17,11 +18,7 @@ Every wait is bounded (:func:`wait_for`) and every process is killed in ``Deploy
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import signal
 import subprocess
-import sys
 import time
 import uuid
 from collections import Counter
@@ -32,19 +29,12 @@ from typing import Any, TypeVar
 
 import httpx
 
-from fabloop.local import create_tokens, free_port, server_argv, wait_for_health
+from fabloop.local import ProcessGroup, create_tokens, free_port, server_argv, wait_for_health, worker_argv
 
 T = TypeVar("T")
 
-BIN = Path(sys.executable).parent
-FABLOOP = str(BIN / "fabloop") if (BIN / "fabloop").exists() else shutil.which("fabloop") or "fabloop"
-#: Environment every child gets: one BLAS thread (the box has 2 cores shared by everyone).
-BASE_ENV = {
-    "OPENBLAS_NUM_THREADS": "1",
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "PYTHONUNBUFFERED": "1",
-}
+#: Where the test processes run: the repository root.
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def wait_for(
@@ -70,117 +60,12 @@ def wait_for(
 # ------------------------------------------------------------------------------------------------ processes
 
 
-class Proc:
-    """A child process in its own process group, output to ``log_path``.
-
-    Args:
-        argv: Command line.
-        log_path: File receiving stdout and stderr (stderr only if ``stdout_path`` is given).
-        env: Extra environment variables.
-        stdin: ``subprocess.PIPE`` to drive the process's stdin.
-        stdout_path: Separate file for stdout.
-    """
-
-    def __init__(
-        self,
-        argv: list[str],
-        log_path: Path,
-        *,
-        env: dict[str, str] | None = None,
-        stdin: int | None = subprocess.DEVNULL,
-        stdout_path: Path | None = None,
-    ) -> None:
-        self.argv = argv
-        self.log_path = log_path
-        self.stdout_path = stdout_path
-        self.env = {**os.environ, **BASE_ENV, **(env or {})}
-        self.stdin_mode = stdin
-        self.popen: subprocess.Popen[bytes] | None = None
-        self.started_at = 0.0
-
-    def start(self) -> Proc:
-        """Start (or restart) the process."""
-        log = open(self.log_path, "ab")
-        out = open(self.stdout_path, "ab") if self.stdout_path else log
-        try:
-            self.popen = subprocess.Popen(
-                self.argv,
-                stdout=out,
-                stderr=log,
-                stdin=self.stdin_mode,
-                env=self.env,
-                start_new_session=True,
-                cwd=Path(__file__).resolve().parent.parent,
-            )
-        finally:
-            log.close()
-            if out is not log:
-                out.close()
-        self.started_at = time.time()
-        return self
-
-    @property
-    def pid(self) -> int:
-        """The process id (also its process-group id)."""
-        assert self.popen is not None
-        return self.popen.pid
-
-    def alive(self) -> bool:
-        """Whether the process is running (a stopped process counts as running)."""
-        return self.popen is not None and self.popen.poll() is None
-
-    def signal(self, sig: int) -> float:
-        """Send ``sig`` to the whole process group; returns the wall-clock time it was sent."""
-        assert self.popen is not None
-        sent = time.time()
-        try:
-            os.killpg(self.pid, sig)
-        except ProcessLookupError:
-            pass
-        return sent
-
-    def kill(self) -> float:
-        """SIGKILL the process group and reap it; returns the kill time."""
-        sent = self.signal(signal.SIGKILL)
-        if self.popen is not None:
-            try:
-                self.popen.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                pass
-        return sent
-
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM (resuming it first if stopped), wait, then SIGKILL; returns the exit code."""
-        if self.popen is None:
-            return None
-        if self.popen.poll() is None:
-            self.signal(signal.SIGCONT)
-            self.signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.popen.poll()
-
-    def wait(self, timeout_s: float) -> int:
-        """Wait for the process to exit; raise ``TimeoutError`` (after killing it) past ``timeout_s``."""
-        assert self.popen is not None
-        try:
-            return self.popen.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise TimeoutError(f"{self.argv[:3]} did not exit within {timeout_s:g} s; killed") from None
-
-    def log_text(self) -> str:
-        """Everything the process wrote to its log so far."""
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-
-class ServerProc(Proc):
-    """``fabloop serve`` (or uvicorn on ``service.main:create_app``) on 127.0.0.1:``port``."""
+class ServerProc(ProcessGroup):
+    """``fabloop serve`` on 127.0.0.1:``port``."""
 
     def __init__(self, port: int, log_path: Path, *, env: dict[str, str]) -> None:
-        super().__init__(server_argv("127.0.0.1", port, migrate=True, log_level=None), log_path, env=env)
+        argv = server_argv("127.0.0.1", port, migrate=True, log_level=None)
+        super().__init__(argv, log_path, env=env, cwd=ROOT)
         self.port = port
         self.url = f"http://127.0.0.1:{port}"
 
@@ -209,7 +94,7 @@ class Event:
     data: dict[str, Any]
 
 
-class WorkerProc(Proc):
+class WorkerProc(ProcessGroup):
     """``fabloop worker`` with JSON logs (parsed by :meth:`events`)."""
 
     def events(self, name: str | None = None) -> list[Event]:
@@ -325,6 +210,9 @@ class Deployment:
         server_env: Extra ``FABLOOP_*`` settings of the server.
     """
 
+    #: How long :meth:`sql` retries a query the database refuses (a subclass whose database restarts).
+    sql_retry_s = 0.0
+
     def __init__(
         self,
         workdir: Path,
@@ -338,7 +226,7 @@ class Deployment:
         self.reaper_interval_s = reaper_interval_s
         self.server_env = server_env or {}
         self.workers: list[WorkerProc] = []
-        self.procs: list[Proc] = []
+        self.procs: list[ProcessGroup] = []
         self.server: ServerProc | None = None
         self.tokens: dict[str, str] = {}
         self._pg_name: str | None = None
@@ -375,9 +263,8 @@ class Deployment:
             raise ValueError(f"unknown backend {self.backend!r}")
         upgrade(self.db_url)
         self.tokens = self._create_tokens()
-        self.server = ServerProc(
-            free_port(),
-            self.workdir / "server.log",
+        self.server = self.start_server(
+            "server.log",
             env={
                 "FABLOOP_DATABASE_URL": self.db_url,
                 "FABLOOP_REAPER_ENABLED": "true",
@@ -385,8 +272,6 @@ class Deployment:
                 **self.server_env,
             },
         )
-        self.procs.append(self.server)
-        self.server.start()
         self.http = httpx.Client(
             base_url=self.server.url,
             timeout=10.0,
@@ -400,9 +285,7 @@ class Deployment:
         """Kill every process group started, close clients, drop the PostgreSQL database."""
         for proc in self.procs:
             try:
-                if proc.alive():
-                    proc.signal(signal.SIGCONT)
-                    proc.kill()
+                proc.kill()
             except Exception:
                 pass
         if self.http is not None:
@@ -419,6 +302,12 @@ class Deployment:
 
     # -- processes -----------------------------------------------------------------------------------
 
+    def start_server(self, log_name: str, *, env: dict[str, str]) -> ServerProc:
+        """Start a server process on a free port (logs to ``log_name``) and wait until it answers."""
+        server = ServerProc(free_port(), self.workdir / log_name, env=env)
+        self.procs.append(server)
+        return server.start()
+
     def start_worker(
         self,
         name: str,
@@ -428,29 +317,17 @@ class Deployment:
         env: dict[str, str] | None = None,
         stdin: int | None = subprocess.DEVNULL,
         token: str | None = None,
+        server: ServerProc | None = None,
     ) -> WorkerProc:
-        """Start ``fabloop worker`` against the server with JSON logs to ``<name>.log``."""
-        assert self.server is not None
-        argv = [
-            FABLOOP,
-            "worker",
-            "--server",
-            self.server.url,
-            "--name",
-            name,
-            "--log-json",
-            "--no-progress",
-            "--sim-steps",
-            str(sim_steps),
-            "--idle",
-            str(idle_s),
-            *args,
-        ]
+        """Start ``fabloop worker`` against ``server`` (default: the first) with JSON logs to ``<name>.log``."""
+        server = server or self.server
+        assert server is not None
         worker = WorkerProc(
-            argv,
+            worker_argv(server.url, name, *args, sim_steps=sim_steps, idle_s=idle_s),
             self.workdir / f"{name}.log",
             stdin=stdin,
             stdout_path=self.workdir / f"{name}.out",
+            cwd=ROOT,
             env={
                 "FABLOOP_WORKER_TOKEN": token or self.tokens["worker"],
                 "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0",
@@ -462,13 +339,18 @@ class Deployment:
         self.procs.append(worker)
         return worker
 
-    def restart_server(self, *, down_s: float = 0.0) -> float:
-        """kill -9 the server, wait ``down_s``, start it again on the same port; returns the downtime."""
-        assert self.server is not None
-        killed = self.server.kill()
+    def restart_server(self, server: ServerProc | None = None, *, down_s: float = 0.0) -> tuple[float, float]:
+        """kill -9 ``server`` (default: the first), wait ``down_s``, start it again on the same port.
+
+        Returns:
+            The time it was killed and the time it answered ``/health`` again.
+        """
+        server = server or self.server
+        assert server is not None
+        killed = server.kill()
         time.sleep(down_s)
-        self.server.start()
-        return time.time() - killed
+        server.start()
+        return killed, time.time()
 
     # -- the API ---------------------------------------------------------------------------------------
 
@@ -514,13 +396,24 @@ class Deployment:
     # -- the database, read directly -------------------------------------------------------------------
 
     def sql(self, query: str, **params: Any) -> list[dict[str, Any]]:
-        """Run a read-only SQL query on the deployment's database; rows as dicts."""
+        """Run a read-only SQL query on the deployment's database; rows as dicts.
+
+        A query the database refuses is retried for :attr:`sql_retry_s` (pre-pinged connections).
+        """
         from sqlalchemy import create_engine, text
+        from sqlalchemy.exc import OperationalError
 
         if self._engine is None:
-            self._engine = create_engine(self.db_url)
-        with self._engine.connect() as conn:
-            return [dict(r._mapping) for r in conn.execute(text(query), params)]
+            self._engine = create_engine(self.db_url, pool_pre_ping=True)
+        deadline = time.monotonic() + self.sql_retry_s
+        while True:
+            try:
+                with self._engine.connect() as conn:
+                    return [dict(r._mapping) for r in conn.execute(text(query), params)]
+            except OperationalError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
 
     def trial_rows(self, campaign_id: int | None = None) -> list[dict[str, Any]]:
         """Every stored trial row (``trial_id``, ``robot_id``, ``index``, ``claim_id``, ``worker``, ...)."""

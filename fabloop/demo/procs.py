@@ -2,8 +2,9 @@
 
 Three layers make sure nothing outlives the demo:
 
-1. :meth:`Children.stop_all` (SIGTERM to each process group, wait, then SIGKILL), called from a
-   ``finally`` block of the demo and registered with :mod:`atexit`;
+1. :meth:`Children.stop_all` (SIGTERM to each process group, wait, then SIGKILL:
+   :meth:`fabloop.local.ProcessGroup.stop`), called from a ``finally`` block of the demo and registered
+   with :mod:`atexit`;
 2. SIGINT/SIGTERM/SIGHUP handlers that turn the signal into :class:`Interrupted`, so the ``finally``
    block runs (the children are in their own sessions, so a terminal's Ctrl-C reaches only the demo);
 3. on Linux, ``PR_SET_PDEATHSIG``: the kernel SIGKILLs a child whose parent died (even by ``kill -9``),
@@ -14,25 +15,13 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import ctypes
-import os
 import signal
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import FrameType
 
-#: Environment of every child: one BLAS thread each (the demo machine may have 2 cores).
-THREAD_ENV = {
-    "OPENBLAS_NUM_THREADS": "1",
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "PYTHONUNBUFFERED": "1",
-}
-
-_PR_SET_PDEATHSIG = 1
+from fabloop.local import ProcessGroup
 
 
 class Interrupted(Exception):
@@ -43,23 +32,16 @@ class Interrupted(Exception):
         self.signum = signum
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the forked child
-    """``preexec_fn``: ask the kernel to SIGKILL this child when the demo process dies."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
-
-
-class Child:
-    """One child process in its own session (process group), output appended to ``log_path``.
+class Child(ProcessGroup):
+    """One named child process of the demo, which the kernel kills if the demo dies (Linux).
 
     Args:
-        name: Short name for messages.
+        name: Short name for messages (``server...`` for servers, which :meth:`Children.stop_all` stops
+            after the workers).
         argv: Command line.
         log_path: File receiving stdout and stderr.
-        env: Extra environment variables (added to the demo's environment and :data:`THREAD_ENV`).
+        env: Extra environment variables (added to the demo's environment and
+            :data:`fabloop.local.THREAD_ENV`).
         stop_timeout_s: How long :meth:`stop` waits after SIGTERM before SIGKILL.
     """
 
@@ -69,81 +51,11 @@ class Child:
         argv: list[str],
         log_path: Path,
         *,
-        env: dict[str, str] | None = None,
+        env: Mapping[str, str] | None = None,
         stop_timeout_s: float = 10.0,
     ) -> None:
+        super().__init__(argv, log_path, env=env, die_with_parent=True, stop_timeout_s=stop_timeout_s)
         self.name = name
-        self.argv = argv
-        self.log_path = log_path
-        self.env = {**os.environ, **THREAD_ENV, **(env or {})}
-        self.stop_timeout_s = stop_timeout_s
-        self.popen: subprocess.Popen[bytes] | None = None
-        self._reaped = False
-
-    def start(self) -> Child:
-        """Start the process."""
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.log_path, "ab") as log:
-            self.popen = subprocess.Popen(
-                self.argv,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=self.env,
-                start_new_session=True,
-                preexec_fn=_die_with_parent if sys.platform == "linux" else None,
-            )
-        return self
-
-    @property
-    def pid(self) -> int | None:
-        """Process id (also the process-group id), or ``None`` before :meth:`start`."""
-        return self.popen.pid if self.popen is not None else None
-
-    def alive(self) -> bool:
-        """Whether the process is still running."""
-        return self.popen is not None and self.popen.poll() is None
-
-    def returncode(self) -> int | None:
-        """Exit status once it ended."""
-        return self.popen.poll() if self.popen is not None else None
-
-    def _signal_group(self, sig: int) -> None:
-        if self.popen is None:
-            return
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.popen.pid, sig)
-
-    def terminate(self) -> None:
-        """Send SIGTERM to the process group (no wait)."""
-        if self.alive() and not self._reaped:
-            self._signal_group(signal.SIGTERM)
-
-    def stop(self, timeout_s: float | None = None) -> int | None:
-        """SIGTERM the group, wait up to ``timeout_s``, then SIGKILL it; always reaps the process."""
-        if self.popen is None:
-            return None
-        if self._reaped:  # never signal a process group id that may have been reused since
-            return self.popen.poll()
-        if self.popen.poll() is None:
-            self._signal_group(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=self.stop_timeout_s if timeout_s is None else timeout_s)
-            except subprocess.TimeoutExpired:
-                pass
-        # Whatever is left of the group (the leader may have exited first) goes too.
-        self._signal_group(signal.SIGKILL)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self.popen.wait(timeout=5)
-        self._reaped = self.popen.poll() is not None
-        return self.popen.poll()
-
-    def log_tail(self, n_chars: int = 2000) -> str:
-        """The end of the process's log."""
-        try:
-            return self.log_path.read_text(errors="replace")[-n_chars:]
-        except OSError:
-            return ""
 
 
 class Children:

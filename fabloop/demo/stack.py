@@ -16,7 +16,7 @@ from typing import Any
 import httpx
 
 from fabloop.demo.procs import Child, Children
-from fabloop.local import create_tokens, fabloop_executable, free_port, server_argv, wait_for_health
+from fabloop.local import create_tokens, free_port, server_argv, wait_for_health, worker_argv
 
 
 @dataclass
@@ -105,24 +105,14 @@ class LocalStack:
         idle_s: float = 1.0,
     ) -> Child:
         """Start a sim worker (JSON logs in ``logs/<name>.log``); its token travels in the environment."""
-        argv = [
-            fabloop_executable(),
-            "worker",
-            "--server",
+        argv = worker_argv(
             self.url,
-            "--name",
             name,
-            "--log-json",
-            "--no-progress",
-            "--concurrency",
-            str(concurrency),
-            "--idle",
-            str(idle_s),
-        ]
-        if campaign_id is not None:
-            argv += ["--campaign", str(campaign_id)]
-        if sim_steps is not None:
-            argv += ["--sim-steps", str(sim_steps)]
+            sim_steps=sim_steps,
+            idle_s=idle_s,
+            concurrency=concurrency,
+            campaign_id=campaign_id,
+        )
         env = {"FABLOOP_WORKER_TOKEN": self.tokens["worker"], "FABLOOP_WORKER_BACKOFF_MAX_S": "5"}
         worker = self.children.start(
             Child(name, argv, self.run_dir / "logs" / f"{name}.log", env=env, stop_timeout_s=20.0)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import subprocess
 import time
 import uuid
 from dataclasses import dataclass
@@ -18,9 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from harness import FABLOOP, Deployment, ServerProc, WorkerProc, as_epoch_s
-
-from fabloop.local import free_port
+from harness import Deployment, ServerProc, WorkerProc, as_epoch_s
 
 
 class Cluster(Deployment):
@@ -33,6 +30,8 @@ class Cluster(Deployment):
         reaper_interval_s: Reaper period S of every replica.
         server_env: Extra ``FABLOOP_*`` settings of every replica.
     """
+
+    sql_retry_s = 20.0  # the chaos test restarts the database under the checks
 
     def __init__(
         self,
@@ -51,67 +50,18 @@ class Cluster(Deployment):
         """Database, tokens and replica 0 (the harness), then the other replicas on their own ports."""
         super().setup()
         assert self.server is not None
-        self.servers = [self.server]
-        for i in range(1, self.n_replicas):
-            server = ServerProc(free_port(), self.workdir / f"server{i}.log", env=self.server.env)
-            self.procs.append(server)
-            server.start()
-            self.servers.append(server)
-        for i, s in enumerate(self.servers):
-            s.log_path.touch()
-            s.replica = i  # type: ignore[attr-defined]
+        env = self.server.env
+        self.servers = [self.server] + [
+            self.start_server(f"server{i}.log", env=env) for i in range(1, self.n_replicas)
+        ]
 
     # -- processes -----------------------------------------------------------------------------------
 
     def start_worker_on(
-        self,
-        replica: int,
-        name: str,
-        *args: str,
-        sim_steps: int = 20,
-        idle_s: float = 0.3,
-        env: dict[str, str] | None = None,
+        self, replica: int, name: str, *args: str, sim_steps: int = 20, **kw: Any
     ) -> WorkerProc:
-        """Start ``fabloop worker`` against replica ``replica`` (JSON logs to ``<name>.log``)."""
-        server = self.servers[replica]
-        argv = [
-            FABLOOP,
-            "worker",
-            "--server",
-            server.url,
-            "--name",
-            name,
-            "--log-json",
-            "--no-progress",
-            "--sim-steps",
-            str(sim_steps),
-            "--idle",
-            str(idle_s),
-            *args,
-        ]
-        worker = WorkerProc(
-            argv,
-            self.workdir / f"{name}.log",
-            stdin=subprocess.DEVNULL,
-            stdout_path=self.workdir / f"{name}.out",
-            env={
-                "FABLOOP_WORKER_TOKEN": self.tokens["worker"],
-                "FABLOOP_WORKER_BACKOFF_MAX_S": "1.0",
-                **(env or {}),
-            },
-        )
-        worker.start()
-        self.workers.append(worker)
-        self.procs.append(worker)
-        return worker
-
-    def restart_replica(self, replica: int, *, down_s: float = 0.0) -> tuple[float, float]:
-        """kill -9 a replica, wait ``down_s``, start it on the same port; returns (kill time, healthy time)."""
-        server = self.servers[replica]
-        killed = server.kill()
-        time.sleep(down_s)
-        server.start()
-        return killed, time.time()
+        """Start ``fabloop worker`` against replica ``replica`` (:meth:`harness.Deployment.start_worker`)."""
+        return self.start_worker(name, *args, sim_steps=sim_steps, server=self.servers[replica], **kw)
 
     # -- the API through any live replica -----------------------------------------------------------------
 
@@ -154,23 +104,6 @@ class Cluster(Deployment):
         )
 
     # -- the database, read directly --------------------------------------------------------------------
-
-    def sql(self, query: str, **params: Any) -> list[dict[str, Any]]:
-        """A read-only query; survives a database restart (pre-ping, and retries for up to 20 s)."""
-        from sqlalchemy import create_engine, text
-        from sqlalchemy.exc import OperationalError
-
-        if self._engine is None:
-            self._engine = create_engine(self.db_url, pool_pre_ping=True)
-        deadline = time.monotonic() + 20.0
-        while True:
-            try:
-                with self._engine.connect() as conn:
-                    return [dict(r._mapping) for r in conn.execute(text(query), params)]
-            except OperationalError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
 
     def events(self, kind: str, campaign_id: int | None = None) -> list[dict[str, Any]]:
         """Audit-log rows of one kind, with ``data`` parsed."""

@@ -102,7 +102,9 @@ class Chaos:
 
     def kill_server(self) -> None:
         replica = self.rng.randrange(len(self.cluster.servers))
-        killed, healthy = self.cluster.restart_replica(replica, down_s=self.rng.uniform(0.0, 1.0))
+        killed, healthy = self.cluster.restart_server(
+            self.cluster.servers[replica], down_s=self.rng.uniform(0.0, 1.0)
+        )
         self.server_kills += 1
         self.server_downtime_s.append(healthy - killed)
 

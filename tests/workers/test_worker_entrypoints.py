@@ -6,12 +6,14 @@ import os
 import subprocess
 import sys
 
-from harness import BASE_ENV, FABLOOP
+from fabloop.local import THREAD_ENV, fabloop_executable
 
 
 def _run(argv: list[str], **env: str) -> subprocess.CompletedProcess[str]:
     clean = {k: v for k, v in os.environ.items() if not k.startswith("FABLOOP_WORKER_")}
-    return subprocess.run(argv, capture_output=True, text=True, timeout=120, env={**clean, **BASE_ENV, **env})
+    return subprocess.run(
+        argv, capture_output=True, text=True, timeout=120, env={**clean, **THREAD_ENV, **env}
+    )
 
 
 def test_python_m_workers_rejects_missing_settings() -> None:
@@ -22,7 +24,7 @@ def test_python_m_workers_rejects_missing_settings() -> None:
 
 def test_fabloop_worker_rejects_a_command_evaluator_without_a_command() -> None:
     out = _run(
-        [FABLOOP, "worker", "--server", "http://127.0.0.1:9", "--evaluator", "command"],
+        [fabloop_executable(), "worker", "--server", "http://127.0.0.1:9", "--evaluator", "command"],
         FABLOOP_WORKER_TOKEN="x",
     )
     assert out.returncode == 2 and "--command" in out.stderr

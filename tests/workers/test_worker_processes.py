@@ -235,7 +235,8 @@ def test_server_restart_mid_run_workers_reconnect(tmp_path: Path) -> None:
         workers = [d.start_worker("w1"), d.start_worker("w2")]
         wait_for(lambda: len(d.trial_rows()) >= 4, timeout_s=60, what="trials before the restart")
         restart_started = time.time()
-        downtime = d.restart_server(down_s=1.0)
+        killed_at, healthy_at = d.restart_server(down_s=1.0)
+        downtime = healthy_at - killed_at
         back_at = time.time()
         d.wait_campaign_complete(campaign["id"], timeout_s=90)
         codes = _stop_all(workers)
