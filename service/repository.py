@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any, NamedTuple, TypeVar
 
-from sqlalchemy import CursorResult, bindparam, case, func, select, update
+from sqlalchemy import CursorResult, bindparam, case, func, select, text, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -75,6 +75,11 @@ def get(session: Session, model: type[_M], row_id: int, *, lock: bool = False) -
         error, noun = _NOT_FOUND[model]
         raise error(f"{noun} {row_id} does not exist")
     return row
+
+
+def ping(session: Session) -> None:
+    """Have the database answer ``SELECT 1``; raises whatever the driver raises when it cannot."""
+    session.execute(text("SELECT 1")).scalar_one()
 
 
 def find_token_by_hash(session: Session, token_hash: str) -> ApiToken | None:
