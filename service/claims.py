@@ -128,14 +128,12 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             wafer.start_testing()  # its first claim
         repository.touch_worker(session, name=worker, token_id=principal.token_id, now=now)
         session.flush()
-        repository.add_event(
+        repository.add_robot_event(
             session,
-            campaign_id=robot.campaign_id,
-            kind="robot_claimed",
+            robot,
+            "robot_claimed",
             at=now,
             actor=principal.actor,
-            robot_id=robot.id,
-            wafer_id=robot.wafer_id,
             claim_id=claim.id,
             epoch=epoch,
             worker=worker,
@@ -252,14 +250,12 @@ def complete_claim(
         robot.best_reward, robot.best_trial_id, robot.best_reward_any = repository.best_of_trials(rows)
         robot.finish(now)
         claim.complete(now)
-        repository.add_event(
+        repository.add_robot_event(
             session,
-            campaign_id=robot.campaign_id,
-            kind="robot_done",
+            robot,
+            "robot_done",
             at=now,
             actor=principal.actor,
-            robot_id=robot.id,
-            wafer_id=robot.wafer_id,
             claim_id=claim.id,
             best_reward=robot.best_reward,
             n_trials=len(rows),
@@ -292,14 +288,12 @@ def release_claim(
             ended = wafers.complete_if_finished(session, robot.wafer_id, now, principal.actor)
         else:
             robot.release(now)
-        repository.add_event(
+        repository.add_robot_event(
             session,
-            campaign_id=robot.campaign_id,
-            kind="robot_failed" if body.failed else "robot_released",
+            robot,
+            "robot_failed" if body.failed else "robot_released",
             at=now,
             actor=principal.actor,
-            robot_id=robot.id,
-            wafer_id=robot.wafer_id,
             claim_id=claim.id,
             reason=body.reason,
         )
@@ -321,14 +315,12 @@ def _reap_one(ctx: ServiceContext, session: Session, *, claim_id: int) -> tuple[
     robot = repository.get(session, Robot, claim.robot_id, lock=True)
     campaign = repository.get(session, Campaign, claim.campaign_id)
     target = robot.requeue(now, max_attempts=campaign.max_attempts)
-    repository.add_event(
+    repository.add_robot_event(
         session,
-        campaign_id=robot.campaign_id,
-        kind="claim_expired",
+        robot,
+        "claim_expired",
         at=now,
         actor=SYSTEM_ACTOR,
-        robot_id=robot.id,
-        wafer_id=robot.wafer_id,
         claim_id=claim_id,
         epoch=claim.epoch,
         attempts=robot.attempts,

@@ -104,17 +104,22 @@ def propose_morphologies(plan: PlanInput) -> list[list[float]]:
 
 def first_wafer_plan(campaign: Campaign) -> PlanInput:
     """The plan of a new campaign's wafer 0 (no data yet)."""
+    return _plan_of(campaign, index=0, X_done=[], y_done=[])
+
+
+def _plan_of(campaign: Campaign, *, index: int, X_done: list[list[float]], y_done: list[float]) -> PlanInput:
+    """The plan of wafer ``index`` of ``campaign`` given the done robots' morphologies and rewards."""
     return PlanInput(
-        campaign_id=campaign.id or 0,
-        index=0,
+        campaign_id=campaign.id or 0,  # 0: a campaign not yet flushed (its wafer 0 is planned first)
+        index=index,
         strategy=campaign.strategy,
         morphology_space=list(campaign.morphology_space),
         ucb=dict(campaign.ucb),
         init_design=campaign.init_design,
         wafer_capacity=campaign.wafer_capacity,
         seed=campaign.seed,
-        X_done=[],
-        y_done=[],
+        X_done=X_done,
+        y_done=y_done,
     )
 
 
@@ -148,29 +153,14 @@ def insert_wafer(
     ]
     session.add_all(robots)
     session.flush()
-    repository.add_event(
-        session,
-        campaign_id=campaign.id,
-        kind="wafer_proposed",
-        at=now,
-        actor=actor,
-        wafer_id=wafer.id,
-        index=index,
-    )
+    repository.add_wafer_event(session, wafer, "wafer_proposed", at=now, actor=actor, index=index)
     if campaign.auto_fabricate:
         wafer.order(now, "auto-fabricated")
         for robot in robots:
             robot.fabricate(now, defective=False)
         wafer.fabricate(now)
-        repository.add_event(
-            session,
-            campaign_id=campaign.id,
-            kind="wafer_fabricated",
-            at=now,
-            actor=SYSTEM_ACTOR,
-            wafer_id=wafer.id,
-            defective_slots=[],
-            auto=True,
+        repository.add_wafer_event(
+            session, wafer, "wafer_fabricated", at=now, actor=SYSTEM_ACTOR, defective_slots=[], auto=True
         )
     return wafer
 
@@ -183,18 +173,7 @@ def _plan_input(session: Session, campaign_id: int) -> PlanInput | bool | None:
     if repository.complete_wafer_count(session, campaign_id) >= campaign.wafer_budget:
         return True
     X, y = repository.done_observations(session, campaign_id)
-    return PlanInput(
-        campaign_id=campaign.id,
-        index=repository.next_wafer_index(session, campaign_id),
-        strategy=campaign.strategy,
-        morphology_space=list(campaign.morphology_space),
-        ucb=dict(campaign.ucb),
-        init_design=campaign.init_design,
-        wafer_capacity=campaign.wafer_capacity,
-        seed=campaign.seed,
-        X_done=X,
-        y_done=y,
-    )
+    return _plan_of(campaign, index=repository.next_wafer_index(session, campaign_id), X_done=X, y_done=y)
 
 
 def plan_next_wafer(ctx: ServiceContext, campaign_id: int) -> int | None:

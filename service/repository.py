@@ -478,3 +478,28 @@ def add_event(
     )
     session.add(row)
     return row
+
+
+def add_wafer_event(
+    session: Session, wafer: Wafer, kind: str, *, at: datetime, actor: str, **data: Any
+) -> Event:
+    """:func:`add_event` about ``wafer`` (its campaign and id filled in)."""
+    return add_event(
+        session, campaign_id=wafer.campaign_id, kind=kind, at=at, actor=actor, wafer_id=wafer.id, **data
+    )
+
+
+def add_robot_event(
+    session: Session, robot: Robot, kind: str, *, at: datetime, actor: str, **data: Any
+) -> Event:
+    """:func:`add_event` about ``robot`` (its campaign, wafer and id filled in)."""
+    return add_event(
+        session,
+        campaign_id=robot.campaign_id,
+        kind=kind,
+        at=at,
+        actor=actor,
+        wafer_id=robot.wafer_id,
+        robot_id=robot.id,
+        **data,
+    )

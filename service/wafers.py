@@ -137,9 +137,7 @@ def complete_if_finished(session: Session, wafer_id: int, now: datetime, actor: 
     if repository.unfinished_robot_count(session, wafer_id):
         return False
     wafer.complete(now)
-    repository.add_event(
-        session, campaign_id=wafer.campaign_id, kind="wafer_completed", at=now, actor=actor, wafer_id=wafer.id
-    )
+    repository.add_wafer_event(session, wafer, "wafer_completed", at=now, actor=actor)
     return True
 
 
@@ -151,15 +149,7 @@ def cancel_rows(session: Session, wafer: Wafer, now: datetime, reason: str, acto
         if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.READY, RobotStatus.CLAIMED):
             robot.fail(now)
     wafer.cancel(now, reason)
-    repository.add_event(
-        session,
-        campaign_id=wafer.campaign_id,
-        kind="wafer_cancelled",
-        at=now,
-        actor=actor,
-        wafer_id=wafer.id,
-        reason=reason,
-    )
+    repository.add_wafer_event(session, wafer, "wafer_cancelled", at=now, actor=actor, reason=reason)
 
 
 # ----------------------------------------------------------------------------- staff actions
@@ -176,14 +166,8 @@ def order_wafer(ctx: ServiceContext, wafer_id: int, body: WaferOrder, principal:
         now = ctx.clock.now()
         wafer = lock_for_staff(session, wafer_id)
         wafer.order(now, body.notes)
-        repository.add_event(
-            session,
-            campaign_id=wafer.campaign_id,
-            kind="wafer_ordered",
-            at=now,
-            actor=principal.actor,
-            wafer_id=wafer.id,
-            notes=body.notes,
+        repository.add_wafer_event(
+            session, wafer, "wafer_ordered", at=now, actor=principal.actor, notes=body.notes
         )
         return wafer_public(session, wafer_id)
 
@@ -215,13 +199,12 @@ def record_fabrication(
         wafer.fabricate(now, body.notes)
         for robot in robots:
             robot.fabricate(now, defective=robot.slot in body.defective_slots)
-        repository.add_event(
+        repository.add_wafer_event(
             session,
-            campaign_id=wafer.campaign_id,
-            kind="wafer_fabricated",
+            wafer,
+            "wafer_fabricated",
             at=now,
             actor=principal.actor,
-            wafer_id=wafer.id,
             defective_slots=body.defective_slots,
         )
         session.flush()

@@ -113,14 +113,12 @@ def store_gait(ctx: ServiceContext, robot_id: int, body: GaitUpload, principal: 
         row.media_type, row.data, row.size_bytes = body.media_type, data, len(data)
         row.width, row.height, row.sha256 = width, height, digest
         row.uploaded_by, row.uploaded_at = principal.actor, now
-        repository.add_event(
+        repository.add_robot_event(
             session,
-            campaign_id=robot.campaign_id,
-            kind="gait_uploaded",
+            robot,
+            "gait_uploaded",
             at=now,
             actor=principal.actor,
-            robot_id=robot.id,
-            wafer_id=robot.wafer_id,
             media_type=body.media_type,
             size_bytes=len(data),
         )
@@ -154,15 +152,7 @@ def delete_gait(ctx: ServiceContext, robot_id: int, principal: Principal) -> Non
         row = load_gait(session, robot_id)
         robot = repository.get(session, Robot, robot_id)
         session.delete(row)
-        repository.add_event(
-            session,
-            campaign_id=robot.campaign_id,
-            kind="gait_deleted",
-            at=ctx.clock.now(),
-            actor=principal.actor,
-            robot_id=robot.id,
-            wafer_id=robot.wafer_id,
-        )
+        repository.add_robot_event(session, robot, "gait_deleted", at=ctx.clock.now(), actor=principal.actor)
 
     ctx.db.write(write)
 
