@@ -17,7 +17,7 @@ from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.gp import GaussianProcess
 from optimizer.maximize import ranked_maxima
 from optimizer.settings import GpFitSettings, UcbSettings
-from optimizer.signal import NOISE_VARIANCE_MAX, sees_signal
+from optimizer.signal import NOISE_VARIANCE_MAX, can_judge, sees_signal
 from optimizer.space import sobol_points
 from optimizer.types import FloatArray
 
@@ -46,7 +46,8 @@ def propose_batch(
     When the fitted model sees no signal (:func:`optimizer.signal.sees_signal`), and
     ``no_signal_fallback`` is on, the batch is instead the first ``q`` points of a scrambled Sobol
     sequence (skipping pending points' near-copies): a flat model's upper confidence bound would only
-    send the batch to the corners of the box.
+    send the batch to the corners of the box. With fewer points than that test needs
+    (:func:`optimizer.signal.can_judge`: after a single wafer of 5) the paper's model is used as is.
 
     Args:
         X: ``(n, d)`` observed points, physical units, inside ``bounds`` (``n >= 1``).
@@ -92,10 +93,16 @@ def propose_batch(
         raise ValueError(f"y[{i}] is {y[i]}; rewards must be finite")
     U_pend = np.zeros((0, d)) if pending is None else _to_unit(pending, lo, span, "pending")
 
-    fit_settings = gp.settings if gp else GpFitSettings(noise_variance_bounds=(1e-6, NOISE_VARIANCE_MAX))
+    # Too few points to tell signal from noise (optimizer.signal.can_judge, fewer than 6): the paper's
+    # model, whose noise explains at most half of the variance, and no fallback.
+    judge = no_signal_fallback and can_judge(int(U.shape[0]))
+    default_fit = (
+        GpFitSettings(noise_variance_bounds=(1e-6, NOISE_VARIANCE_MAX)) if judge else GpFitSettings()
+    )
+    fit_settings = gp.settings if gp else default_fit
     model = GaussianProcess(gp.hyperparameters if gp is not None else None, settings=fit_settings)
     model.fit(U, y, rng=rng)
-    if no_signal_fallback and not sees_signal(model):
+    if judge and not sees_signal(model):
         fill = [p for p in sobol_points(max(64, 4 * q), d, rng) if not _near_any(p, [*U_pend])]
         return np.clip(lo + np.array(fill[:q]) * span, lo, lo + span)
     beta_t = beta(int(U.shape[0]), d, settings)

@@ -19,6 +19,8 @@ noise variance the robust fits use (standardised units, 1 = all of the rewards' 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from optimizer.gp import GaussianProcess
@@ -27,6 +29,17 @@ from optimizer.gp import GaussianProcess
 NO_SIGNAL_TAIL = 0.1
 #: Upper bound of the fitted noise variance in the robust fits, standardised output units.
 NOISE_VARIANCE_MAX = 1.5
+
+
+def can_judge(n: int) -> bool:
+    """Whether ``n`` observations can ever pass the outlier test of :func:`sees_signal`.
+
+    Standardised by their own mean and (population) standard deviation, ``n`` values are never more
+    than ``sqrt(n - 1)`` above their mean, which stays below the ``1 - NO_SIGNAL_TAIL / n`` quantile up
+    to ``n = 5`` (2.00 against 2.05). With so few points a "no signal" verdict is the MAP's prior
+    talking, not the data: the wafer level then keeps the paper's model (``propose_batch``).
+    """
+    return n >= 2 and math.sqrt(n - 1) > _normal_quantile(1.0 - NO_SIGNAL_TAIL / n)
 
 
 def sees_signal(model: GaussianProcess) -> bool:

@@ -1,7 +1,7 @@
 """From evaluation rows to the paper's curves and tables (docs/algorithm.md §6). Pure numpy, no I/O.
 
 Per run, the score of a robot (morphology) is ``R*``: the best of its scored trials (HPC-BBO: its
-GP-UCB trials, the random initial controllers excluded, §8.4; a baseline evaluation is a robot with a
+model-based trials, the random initial controllers excluded (docs/algorithm.md §4); a baseline evaluation is a robot with a
 single trial). The three best-so-far curves of Fig. 3 are
 
 * per fabrication cycle ``c``: the best ``R*`` of the robots of cycles ``1..c``;
@@ -242,7 +242,7 @@ def summarise(groups: dict[str, list[RunCurves]], methods: Sequence[str]) -> dic
         tcycle = min(TARGET_CYCLE, len(tb))
         out["cycles_to_target"] = _cycles_to_target(groups, bands, methods, float(tb[tcycle - 1]), tcycle)
         out["cycles_to_target_first_wafer"] = _cycles_to_target(groups, bands, methods, float(tb[0]), 1)
-    # Improvement over standard BO at matched cycles (medians), §7.
+    # Improvement over standard BO at matched cycles (medians), docs/algorithm.md §6.
     if REFERENCE_METHOD in bands:
         ref = bands[REFERENCE_METHOD]["cycle"]["median"]
         hpc_last = max((len(bands[m]["cycle"]["median"]) for m in methods if m.startswith("hpc")), default=0)

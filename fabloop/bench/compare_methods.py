@@ -1,4 +1,4 @@
-"""The methods of the paper comparison, driven in-process on the optimizer engine (ALGORITHM.md §8.5, §8.7).
+"""The methods of the paper comparison, driven in-process on the optimizer engine (docs/algorithm.md §3, §4, §6).
 
 Every method is a loop over the *same* engine the service and the workers use (one implementation of
 each algorithm): :func:`optimizer.propose_wafer` for the morphology batch BO, :class:`optimizer.ControllerSearch`
@@ -9,20 +9,21 @@ for a robot's controller BO, and the joint-space baselines :class:`optimizer.Sta
     Algorithm 1 of the paper: wafer 1 is an initial design of ``K`` morphologies; each robot of a wafer
     is tuned in turn (k = 1..K) with one controller GP over ``[theta_c, theta_m]`` shared by the whole
     campaign, so robot k starts from every earlier robot's trials; ``n_ctrl_init`` random controllers are
-    run once, by the first robot. ``R*`` of a robot is the best of its GP-UCB trials; the morphology GP
+    run once, by the first robot. ``R*`` of a robot is the best of its model-based trials (the controller search of
+    docs/robust-search.md: Thompson sampling in a trust region by default); the morphology GP
     is fitted on ``(theta_m, R*)`` and proposes the next wafer by GP-UCB with hallucinated observations.
 ``hpc-bbo``
     The non-contextual variant: a fresh controller GP per robot (``n_ctrl_init`` random controllers,
-    then ``n_ctrl_iters`` GP-UCB iterations each).
+    then ``n_ctrl_iters`` model-based trials each).
 ``hpc-bbo-contextual-parallel``
     The workers' schedule: the ``K`` robots of a wafer are tuned at the same time, trials interleaved
     round-robin, and every ``share_every`` rounds each robot's search is told its siblings' new trials
     (as a worker polls ``GET /campaigns/{id}/trials?after=``). Earlier wafers' trials are all known.
 ``standard-bo`` / ``cma-es`` / ``random``
     One optimiser over the joint 11-d box ``[theta_c (8), theta_m (3)]``; each evaluation is a new
-    robot: one cycle = one morphology = one experiment (§7).
+    robot: one cycle = one morphology = one experiment (docs/algorithm.md §6).
 
-Every evaluation is reported to a ``record`` callback as one row (§8.8). Seeds: the morphology stream
+Every evaluation is reported to a ``record`` callback as one row (:class:`RunLog`). Seeds: the morphology stream
 ``[seed, 0]`` and the per-robot controller streams ``[seed, 1, robot]`` are shared by the three HPC-BBO
 variants (the same first wafer, the same random controllers), the baselines draw from ``[seed, 2]``.
 """
@@ -84,7 +85,7 @@ class _Trial:
 
 
 class RunLog:
-    """Numbers the evaluations of one run and turns them into §8.8 rows.
+    """Numbers the evaluations of one run and turns them into rows (one per evaluation, the fields of :meth:`add`).
 
     Args:
         method: Method name.
@@ -122,8 +123,8 @@ class RunLog:
             trial: Trial index on that robot, 0-based.
             theta_m: ``(3,)`` morphology, physical units.
             theta_c: ``(8,)`` controller, physical units.
-            phase: ``init`` (random design), ``bo`` (GP-UCB), ``es`` (CMA-ES) or ``random``.
-            scored: Whether the trial counts towards the robot's ``R*`` (HPC-BBO: BO phase only, §8.4).
+            phase: ``init`` (random design), ``bo`` (model-based), ``es`` (CMA-ES) or ``random``.
+            scored: Whether the trial counts towards the robot's ``R*`` (HPC-BBO: model-based phase only, docs/algorithm.md §4).
             result: The evaluator's outcome (its :data:`ROW_FIGURES`, when present, go into the row).
             ask_s: Wall time the optimiser took to propose this trial, s.
         """
@@ -352,7 +353,7 @@ def _tune_robot(
     robot: int,
     slot: int,
 ) -> tuple[float, list[_Trial]]:
-    """Tune one robot to ``n_ctrl_iters`` GP-UCB trials; returns ``(R*, its trials)``."""
+    """Tune one robot to ``n_ctrl_iters`` model-based trials; returns ``(R*, its trials)``."""
     trials: list[_Trial] = []
     best = -np.inf
     n_bo = 0

@@ -2,7 +2,7 @@
 
 A preset fixes everything a run's numbers depend on except the method and the seed: the wafer budget
 of HPC-BBO, the controller budget per robot, the evaluation budget of the joint-space baselines and the
-episode length. Accounting (§7): for HPC-BBO one fabrication cycle is one wafer of ``wafer_size``
+episode length. Accounting (docs/algorithm.md §6): for HPC-BBO one fabrication cycle is one wafer of ``wafer_size``
 morphologies; for the baselines one evaluation is one cycle, one morphology and one experiment.
 """
 
@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-#: The paper's methods (§8.7) plus the workers' parallel contextual schedule, in report order.
+#: The paper's methods (docs/algorithm.md §6) plus the workers' parallel contextual schedule, in report order.
 METHODS: tuple[str, ...] = (
     "hpc-bbo-contextual",
     "hpc-bbo",
@@ -35,7 +35,7 @@ class Preset:
         name: ``quick``, ``reduced`` or ``paper``.
         n_wafers: Fabrication cycles of HPC-BBO (the first wafer is the initial design).
         wafer_size: Robots per wafer, ``K``.
-        n_ctrl_iters: GP-UCB controller iterations per robot (the BO phase whose maximum is ``R*``).
+        n_ctrl_iters: Model-based controller trials per robot (the BO phase whose maximum is ``R*``).
         n_ctrl_init: Random controllers that start a controller GP (contextual: once per campaign,
             i.e. only the first robot; non-contextual: every robot), as in the authors' code.
         baseline_evals: Evaluations (= cycles = morphologies = experiments) of each joint-space baseline.

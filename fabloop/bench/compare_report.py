@@ -431,8 +431,8 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
     L.append(summary.get("report_command") or f"fabloop bench report --run {run_dir}")
     L.append("```\n")
     L.append(
-        f"Budget: HPC-BBO {p['n_wafers']} wafers × {p['wafer_size']} robots × {p['n_ctrl_iters']} GP-UCB controller "
-        f"iterations per robot ({p['n_ctrl_init']} random initial controllers: contextual once per campaign, "
+        f"Budget: HPC-BBO {p['n_wafers']} wafers × {p['wafer_size']} robots × {p['n_ctrl_iters']} model-based "
+        f"controller trials per robot (the controller search of docs/robust-search.md) ({p['n_ctrl_init']} random initial controllers: contextual once per campaign, "
         f"non-contextual per robot); baselines {p['baseline_evals']} evaluations over the joint 11-d box "
         f"(standard BO starts with {p['standard_bo_init']} random points); episodes of {p['n_control_steps']} control "
         f"steps ({p['n_control_steps'] * 0.05:.2f} s); parallel contextual shares sibling trials every "
@@ -448,9 +448,9 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
             + ". The tables give the number of runs behind each value.\n"
         )
     L.append(
-        "Accounting (§7): one HPC-BBO fabrication cycle is one wafer of "
+        "Accounting (docs/algorithm.md §6): one HPC-BBO fabrication cycle is one wafer of "
         f"{p['wafer_size']} morphologies; one baseline evaluation is one cycle, one morphology and one experiment. "
-        "A robot's score R* is the best of its GP-UCB trials (random initial controllers excluded, §8.4); a "
+        "A robot's score R* is the best of its model-based trials (random initial controllers excluded, docs/algorithm.md §4); a "
         f"baseline evaluation is a robot with one trial. Rewards are metres walked along +x in "
         f"{p['n_control_steps'] * 0.05:.2f} s minus 0.1·|Δy| (`reward_mode=forward`).\n"
     )
@@ -616,7 +616,7 @@ def render_markdown(summary: dict[str, Any], manifest: dict[str, Any], run_dir: 
     L.append(
         "Files: `summary.json` (every number above, and the curves' data), "
         + (
-            "`rows.jsonl.gz` (every evaluation, §8.8 rows)"
+            "`rows.jsonl.gz` (every evaluation, one row each)"
             if summary.get("rows_file")
             else "raw rows left in the run directory (too large to commit)"
         )

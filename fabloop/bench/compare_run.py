@@ -3,7 +3,7 @@
 Layout of a run directory ``runs/<name>/``::
 
     manifest.json                    preset, methods, seeds, SimConfig (+ hash), the command, git revision
-    rows/<method>__seed<k>.jsonl     a finished run: one §8.8 row per evaluation, in experiment order,
+    rows/<method>__seed<k>.jsonl     a finished run: one row per evaluation, in experiment order,
                                      with the episode's credibility figures (``ROW_FIGURES``)
     rows/<method>__seed<k>.jsonl.part  a run in progress (or interrupted)
 

@@ -193,3 +193,100 @@ def test_maximiser_stays_inside_a_box():
 def test_bad_boxes_raise(box, match):
     with pytest.raises(ValueError, match=match):
         ranked_maxima(lambda P: P.sum(axis=1), 2, np.random.default_rng(0), box=box)
+
+
+def _rising_run(settings, n=30, seed=0):
+    """Proposals ``(n, 6)`` of one robot on an objective that rises towards the face ``c0 = 1``."""
+    search = _search(settings, seed=seed)
+    for _ in range(n):
+        x = search.ask()
+        search.tell(x, float(x[0] - 0.3 * ((x[1:] - 0.5) ** 2).sum()))
+    return np.array([search.own_trials()[0]])[0], search
+
+
+def test_face_candidates_let_the_search_reach_an_optimum_on_a_bound():
+    """Sobol points of the trust region never lie on a face; the face candidates do, and only where
+    the region touches it, so an optimum on a bound is reached exactly and nothing else is snapped."""
+    with_faces, _ = _rising_run(FAST)
+    without, _ = _rising_run(
+        ControllerSearchSettings(n_candidates=512, n_restarts_start=1, face_share=0.0, face_moves=False)
+    )
+    assert (with_faces[5:, 0] == 1.0).sum() >= 3
+    assert (without[5:, 0] == 1.0).sum() == 0
+    assert with_faces[5:, 0].max() == 1.0 and without[5:, 0].max() < 1.0
+    # the interior coordinates keep to the inside on most proposals
+    assert _bound_share(with_faces[5:, 1:]) <= 0.10
+
+
+def test_face_candidates_only_near_faces_the_region_touches():
+    search = _search(seed=2)
+    base = np.random.default_rng(3).random((400, 6))
+    lower = np.array([0.0, 0.2, 0.2, 0.2, 0.0, 0.2])
+    upper = np.array([0.8, 0.8, 1.0, 0.8, 1.0, 0.8])
+    F = search._face_candidates(base, lower, upper)
+    kept = base[: FAST.n_thompson_candidates // 4]
+    assert 0 < F.shape[0] <= kept.shape[0]
+    # only dims 0 (lower face), 2 (upper face) and 4 (both faces) move, by at most face_snap_distance
+    for row in F:
+        origin = kept[int(np.argmax((kept == row).sum(axis=1)))]
+        diff = np.flatnonzero(row != origin)
+        assert diff.size and set(diff) <= {0, 2, 4}
+        assert np.all(np.abs(row[diff] - origin[diff]) <= FAST.face_snap_distance)
+        assert np.all(row[diff] == np.where(origin[diff] < 0.5, 0.0, 1.0))
+    assert search._face_candidates(base, np.full(6, 0.1), np.full(6, 0.9)).shape[0] == 0
+    with pytest.raises(ValueError, match="face_share"):
+        ControllerSearchSettings(face_snap_prob=1.5)
+
+
+def test_global_candidates_are_spread_over_the_whole_box():
+    settings = ControllerSearchSettings(n_candidates=256, n_restarts_start=1, global_share=0.5)
+    search = _search(settings, seed=13)
+    rng = np.random.default_rng(14)
+    X = 0.45 + 0.1 * rng.random((12, 6))  # every trial in a small corner-free patch
+    search.tell(X, np.exp(-((X - 0.5) ** 2).sum(axis=1)))
+    search.ask()
+    ranked = search._thompson_ranked(search.model, search._seeds(search.model))
+    lo, hi = search._trust_box(search.model, None)
+    outside = np.any((ranked[:, :6] < lo[:6] - 1e-12) | (ranked[:, :6] > hi[:6] + 1e-12), axis=1)
+    assert 0 < outside.sum() <= 256
+
+
+def test_face_moves_follow_the_model_trend_to_a_face_and_nowhere_else():
+    search = _search(seed=21)
+    rng = np.random.default_rng(22)
+    X = 0.3 + 0.4 * rng.random((25, 6))
+    search.tell(X, X[:, 0] - ((X[:, 1:] - 0.5) ** 2).sum(axis=1))  # rises along c0, a hill elsewhere
+    search.ask()
+    model = search.model
+    start = np.full((1, 6), 0.5)
+    moves = search._face_moves(model, start)
+    mu = model.predict_mean(search._inputs(moves, None))
+    assert np.all(mu >= model.predict_mean(search._inputs(start, None))[0] - 1e-12)
+    to_c0_hi = np.array([1.0, 0.5, 0.5, 0.5, 0.5, 0.5])
+    assert any(np.array_equal(m, to_c0_hi) for m in moves)
+    assert not any(m[0] == 0.0 for m in moves)
+    # the coordinates with their hill at 0.5 stay there: the model expects a loss at their faces
+    assert np.all(moves[:, 1:] == 0.5)
+
+
+def test_the_wafer_level_falls_back_to_a_space_filling_batch_only_when_the_data_can_tell():
+    from optimizer import propose_batch
+    from optimizer.signal import can_judge
+
+    assert [n for n in range(1, 12) if can_judge(n)][0] == 6
+    bounds = np.array([[0.7, 1.4]] * 3)
+    rng = np.random.default_rng(31)
+    # one wafer of 5: too few points for the no-signal test, so the paper's model decides
+    X5 = 0.7 + 0.7 * rng.random((5, 3))
+    y5 = np.array([10.6, 8.3, 24.2, 22.5, 17.9])
+    a = propose_batch(X5, y5, bounds, 5, np.random.default_rng(1), no_signal_fallback=True)
+    b = propose_batch(X5, y5, bounds, 5, np.random.default_rng(1), no_signal_fallback=False)
+    np.testing.assert_array_equal(a, b)
+    # three wafers of pure noise: a Sobol batch, none of it on a face of the box
+    X15 = 0.7 + 0.7 * rng.random((15, 3))
+    y15 = 0.01 * rng.standard_normal(15)
+    c = propose_batch(X15, y15, bounds, 5, np.random.default_rng(2), no_signal_fallback=True)
+    d = propose_batch(X15, y15, bounds, 5, np.random.default_rng(2), no_signal_fallback=False)
+    assert not np.array_equal(c, d)
+    U = (c - 0.7) / 0.7
+    assert _bound_share(U) == 0.0
