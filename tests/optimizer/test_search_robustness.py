@@ -273,7 +273,7 @@ def test_the_wafer_level_falls_back_to_a_space_filling_batch_only_when_the_data_
     from optimizer import propose_batch
     from optimizer.signal import can_judge
 
-    assert [n for n in range(1, 12) if can_judge(n)][0] == 6
+    assert next(n for n in range(1, 12) if can_judge(n)) == 6
     bounds = np.array([[0.7, 1.4]] * 3)
     rng = np.random.default_rng(31)
     # one wafer of 5: too few points for the no-signal test, so the paper's model decides
