@@ -11,7 +11,7 @@
 #   docker compose run --rm api token create --role admin --name lab-admin
 #   docker compose run --rm api token create --role worker --name compose-workers   # put it in .env
 #   docker compose up -d --scale worker=4
-# Migrations run once, in `migrate`, before any replica starts (RELIABILITY.md, "Migrations").
+# Migrations run once, in `migrate`, before any replica starts (docs/runbook.md §3, §9).
 
 name: fabloop
 

@@ -1,4 +1,4 @@
-"""GP-UCB acquisition and its exploration schedule (ALGORITHM.md §1.4, §3.3, §8.6).
+"""GP-UCB acquisition and its exploration schedule (docs/algorithm.md §5).
 
 Pure functions of posterior moments: the model lives in ``gp.py`` and the inner optimiser in
 ``maximize.py``.
@@ -14,7 +14,7 @@ import numpy as np
 from optimizer.settings import UcbSettings
 from optimizer.types import FloatArray
 
-#: The authors' ``nu`` (ALGORITHM.md §1.4), used when ``UcbSettings.paper_compat`` is set.
+#: The authors' ``nu`` (docs/algorithm.md §5), used when ``UcbSettings.paper_compat`` is set.
 PAPER_NU = 0.01
 
 

@@ -1,4 +1,4 @@
-"""Joint-space baselines of the paper (ALGORITHM.md §1.4, §8.7), all with one ask/tell shape.
+"""Joint-space baselines of the paper (docs/algorithm.md §6), all with one ask/tell shape.
 
 Each optimises over one space (for the paper: ``PAPER_CONTROLLER_SPACE.concat(PAPER_MORPHOLOGY_SPACE)``,
 11 dims); one evaluation = one fabrication cycle = one morphology = one experiment.
@@ -94,8 +94,8 @@ class CmaEs(_AskTell):
         sigma0: Initial step size in unit-cube coordinates (the default search runs on ``[0, 1]^d``
             from ``x0 = 0.5``).
         popsize: Population size; ``None`` for pycma's ``4 + floor(3 ln d)``.
-        paper_compat: The authors' setting (§1.4): variables on ``[0, 100]``, ``sigma0 = 0.6`` and a
-            uniform random ``x0`` (``sigma0`` is then ignored).
+        paper_compat: The authors' setting (docs/algorithm.md §6): variables on ``[0, 100]``,
+            ``sigma0 = 0.6`` and a uniform random ``x0`` (``sigma0`` is then ignored).
     """
 
     def __init__(

@@ -1,10 +1,10 @@
-"""One batch (a wafer) of distinct points by GP-UCB with hallucinated observations (ALGORITHM.md §3.2, §8.5).
+"""One batch (a wafer) of distinct points by GP-UCB with hallucinated observations (docs/algorithm.md §3).
 
 GP-BUCB (Desautels et al. 2014): points are chosen one at a time; after each pick the GP is conditioned
 on the pick with its own posterior mean as the "observation". The mean is unchanged, the std shrinks
 around the pick, so the next pick goes elsewhere. Hyperparameters stay fixed within the batch
 (``condition_on``, O(n^2) per pick). ``UcbSettings.paper_compat`` instead refits the hyperparameters on
-real + hallucinated data after every pick, as the authors' code does (§1.4).
+real + hallucinated data after every pick, as the authors' code does (docs/algorithm.md §3).
 """
 
 from __future__ import annotations

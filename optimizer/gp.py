@@ -1,4 +1,4 @@
-"""Exact Gaussian-process regression with a Matern-5/2 ARD kernel, MAP hyperparameters (ALGORITHM.md §8.6).
+"""Exact Gaussian-process regression with a Matern-5/2 ARD kernel, MAP hyperparameters (docs/algorithm.md §5).
 
 Notation (shapes in brackets):
     n               number of training points; m number of query points; d input dimension

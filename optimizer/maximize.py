@@ -1,4 +1,4 @@
-"""Inner optimiser of the acquisition: quasi-random screening, then a gradient polish (ALGORITHM.md §8.6).
+"""Inner optimiser of the acquisition: quasi-random screening, then a gradient polish (docs/algorithm.md §5).
 
 ``f`` is vectorised: it maps ``(m, d)`` unit-cube points to ``(m,)`` values (higher is better). The
 polish runs L-BFGS-B on all starts at once, on the sum of their values (the starts are independent,

@@ -1,7 +1,7 @@
 """Named box search spaces with units, unit-cube scaling and initial designs.
 
 The optimizer works in the unit cube ``[0, 1]^d``; a :class:`Space` maps physical parameter vectors
-(the units of its :class:`Param` entries) to and from it. The paper's two spaces (ALGORITHM.md §8.1)
+(the units of its :class:`Param` entries) to and from it. The paper's two spaces (docs/algorithm.md §1)
 are :data:`PAPER_MORPHOLOGY_SPACE` and :data:`PAPER_CONTROLLER_SPACE`.
 """
 
@@ -275,7 +275,7 @@ def _check_rng(rng: Any) -> np.random.Generator:
     return rng
 
 
-#: Morphology: the three leg-pair length scales of the hexapod (ALGORITHM.md §8.1).
+#: Morphology: the three leg-pair length scales of the hexapod (docs/algorithm.md §1).
 PAPER_MORPHOLOGY_SPACE = Space(
     (
         Param("leg_scale_front", 0.7, 1.4, "ratio"),
@@ -284,7 +284,7 @@ PAPER_MORPHOLOGY_SPACE = Space(
     )
 )
 
-#: Controller: the eight CPG parameters, in the order of the authors' code (ALGORITHM.md §8.1).
+#: Controller: the eight CPG parameters, in the order of the authors' code (docs/algorithm.md §1).
 PAPER_CONTROLLER_SPACE = Space(
     (
         Param("cpg_freq", 1.0, 45.0, "rad/s"),

@@ -1,4 +1,4 @@
-"""Bounded training set of the contextual controller GP (ALGORITHM.md §8.5, ``ControllerSearchSettings``).
+"""Bounded training set of the contextual controller GP (docs/algorithm.md §4, ``ControllerSearchSettings``).
 
 A campaign accumulates up to ~5,000 controller trials; an exact GP on all of them is too slow to refit
 between trials, so each robot's model uses at most ``max_points`` of them, picked by relevance to the

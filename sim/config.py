@@ -24,22 +24,22 @@ REWARD_MODES: tuple[str, ...] = ("forward", "paper_code")
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Settings of one simulated episode (ALGORITHM.md §8.3, §8.4). SI units in the field names.
+    """Settings of one simulated episode (docs/algorithm.md §2, §7). SI units in the field names.
 
     Timing follows the source: the CPG and the motor targets change once per 50 ms control step, the
     physics advances ``substeps = control_period_s / time_step_s`` (12) fixed steps in between, and an
     episode is 401 control steps (20.05 s) after a short settle.
 
-    Actuation (§8.3). A raw CPG target ``-gain * cmd`` is a position of the scene's prismatic actuator,
-    whose stroke is [-0.1, 0] m; it is clipped to the stroke, ``s = clip(gain * cmd, 0, stroke_m) /
-    stroke_m``, and mapped linearly onto the two revolute joints of the leg (lift range
+    Actuation (docs/algorithm.md §7). A raw CPG target ``-gain * cmd`` is a position of the scene's
+    prismatic actuator, whose stroke is [-0.1, 0] m; it is clipped to the stroke, ``s = clip(gain * cmd,
+    0, stroke_m) / stroke_m``, and mapped linearly onto the two revolute joints of the leg (lift range
     ``lift_max_rad``, swing range ``±swing_max_rad``). The direction of that map was not decoded from the
     scene. ``stroke_polarity = "power_stroke"`` (our choice) makes a larger stroke push the foot down and
     back: the encoding's slow ramp of the command is then the stance (power) stroke and its quick drop
     to ``min`` (a steep ramp, :meth:`sim.cpg.Cpg.encode`) a release that lifts the foot and returns it
-    forward, so the body stays at standing height. ``"literal"`` is §8.3 as written (a larger stroke
-    raises the foot and swings it forward): the drop then slams the supporting tripod down every half
-    cycle. How much a tiny change of the controller moves the distance is measured by ``fabloop bench
+    forward, so the body stays at standing height. ``"literal"`` is the map read literally (a larger
+    stroke raises the foot and swings it forward): the drop then slams the supporting tripod down every
+    half cycle. How much a tiny change of the controller moves the distance is measured by ``fabloop bench
     sim --landscape``, not stated here.
 
     Actuators. Each joint is a servo of the class a 2 kg robot with 0.37 m legs would carry (a

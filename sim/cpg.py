@@ -1,4 +1,4 @@
-"""The authors' central pattern generator (ALGORITHM.md §1.2, §8.2), pure numpy.
+"""The authors' central pattern generator (docs/algorithm.md §2), pure numpy.
 
 Notation (one oscillator per motor, 12 in all):
 
@@ -37,7 +37,7 @@ LEG_NAMES: tuple[str, ...] = ("front_left", "mid_left", "rear_left", "rear_right
 N_LEGS = 6
 N_OSCILLATORS = 12
 
-#: The 8 controller parameters in the source order (ALGORITHM.md §8.1). Amplitudes and offsets are in
+#: The 8 controller parameters in the source order (docs/algorithm.md §1). Amplitudes and offsets are in
 #: actuator-stroke metres (the V-REP prismatic stroke is 0.1 m) and dimensionless in the optimizer.
 CONTROLLER_PARAMS: tuple[Param, ...] = (
     Param("cpg_freq", 1.0, 45.0, "rad/s"),
@@ -69,7 +69,7 @@ TRIPOD_GROUPS: tuple[float, ...] = (0.0, math.pi, 0.0, math.pi, 0.0, math.pi)
 
 @dataclass(frozen=True)
 class CpgParams:
-    """The 8 controller parameters (ALGORITHM.md §8.1), validated on construction.
+    """The 8 controller parameters (docs/algorithm.md §1), validated on construction.
 
     Attributes:
         cpg_freq: Oscillator angular rate ω, rad/s (phase advances ``cpg_freq * 0.05`` rad per step).
@@ -269,7 +269,7 @@ def stroke_to_angles(
     swing_max_rad: float,
     polarity: str = "power_stroke",
 ) -> tuple[FloatArray, FloatArray, BoolArray]:
-    """Map prismatic motor targets onto the revolute lift and swing angles (ALGORITHM.md §8.3).
+    """Map prismatic motor targets onto the revolute lift and swing angles (docs/algorithm.md §7).
 
     The V-REP actuators are prismatic joints with range [-stroke, 0]; a target ``-d`` is reached only
     inside that range, so the stroke used is ``s = clip(d, 0, stroke) / stroke`` in [0, 1]. Which way
@@ -279,8 +279,8 @@ def stroke_to_angles(
       lift = ``lift_max * (1 - s)``, swing = ``swing_max * (1 - 2 s)``. The encoding's slow ramp of the
       command is then the leg's stance (power) stroke and its quick drop to ``min`` (a steep ramp, see
       :meth:`Cpg.encode`) is a release that lifts the foot and returns it forward.
-    - ``"literal"``: §8.3 as written, lift = ``lift_max * s``, swing = ``swing_max * (2 s - 1)``. Then the
-      drop slams the lifted legs down under load every half cycle.
+    - ``"literal"``: the map read literally, lift = ``lift_max * s``, swing = ``swing_max * (2 s - 1)``.
+      Then the drop slams the lifted legs down under load every half cycle.
 
     Lift 0 is the foot's lowest position (positive raises it); positive swing moves it forward.
 

@@ -3,7 +3,7 @@
 :class:`~sim.rollout.SimEvaluator` is the simulated implementation. The workers add real-robot
 evaluators (an operator at a test stand, a driver program) that satisfy the same protocol, so the
 controller search never knows which one it is talking to. Rewards are on one scale: the ``forward``
-distance ``dx - 0.1 |dy|`` in metres (ALGORITHM.md §8.4).
+distance ``dx - 0.1 |dy|`` in metres (docs/algorithm.md §2).
 """
 
 from __future__ import annotations

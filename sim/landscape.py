@@ -1,6 +1,6 @@
 """The controller landscape: random controllers on a few morphologies, and what transplanting costs.
 
-HPC-BBO relies on two properties of the reward (ALGORITHM.md §2, Table I of the paper):
+HPC-BBO relies on two properties of the reward (docs/algorithm.md §8, Table I of the paper):
 
 1. the controller space is searchable: rewards spread (not all near zero, not all saturated), and the
    good controllers clearly beat the median;

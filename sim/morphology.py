@@ -1,12 +1,12 @@
 """Hexapod morphology: the 3 leg-scale parameters and the robot's geometry (no simulator import).
 
 The paper's morphology is the length of the front, middle and rear leg pairs relative to a nominal leg
-(ALGORITHM.md §1.1, §8.1); each factor scales both legs of its pair. The nominal robot follows the
-proportions decoded from the authors' V-REP scene (§1.5, §8.3), scaled like the scene (×100 of the
-microrobot): a 0.9 × 0.9 × 0.1 m body of 1.84 kg with six 0.37 m legs.
+(docs/algorithm.md §1); each factor scales both legs of its pair. The nominal robot follows the
+proportions decoded from the authors' V-REP scene (docs/algorithm.md §7), scaled like the scene (×100 of
+the microrobot): a 0.9 × 0.9 × 0.1 m body of 1.84 kg with six 0.37 m legs.
 
 Each leg is two links on two actuated revolute joints that stand in for the scene's prismatic-driven
-linkage (§8.3)::
+linkage (docs/algorithm.md §7)::
 
     body --swing (about the body z axis)--> hip link --lift (about the yawed x axis)--> leg link
 
@@ -22,7 +22,7 @@ from dataclasses import astuple, dataclass
 from sim.cpg import LEG_NAMES
 from sim.params import Param, validate_vector
 
-#: The 3 morphology parameters (ALGORITHM.md §8.1): leg-length ratios of the front, middle and rear pairs.
+#: The 3 morphology parameters (docs/algorithm.md §1): leg-length ratios of the front, middle and rear pairs.
 MORPHOLOGY_PARAMS: tuple[Param, ...] = (
     Param("leg_scale_front", 0.7, 1.4, "ratio"),
     Param("leg_scale_mid", 0.7, 1.4, "ratio"),
@@ -76,7 +76,7 @@ class Morphology:
 
 @dataclass(frozen=True)
 class HexapodGeometry:
-    """Nominal geometry and masses of the hexapod (ALGORITHM.md §1.5, §8.3), SI units.
+    """Nominal geometry and masses of the hexapod (docs/algorithm.md §7), SI units.
 
     The body holds about 90 % of the mass, as in the scene (its inertia, partly non-physical in the
     scene file, is recomputed from the shapes here). Leg mass scales with leg length (a uniform rod), so

@@ -1,6 +1,6 @@
 """One episode: a (morphology, controller) pair walks for 401 control steps; the reward is distance.
 
-Episode (ALGORITHM.md §1.2, §1.3, §8.3, §8.4):
+Episode (docs/algorithm.md §7; the reward §2):
 
 1. reset the world, build the robot, run the CPG's 1000 warm-up updates;
 2. put the joints on the first commanded targets, stand the robot just above the ground and let it
@@ -92,7 +92,7 @@ class RolloutResult:
 
 
 def episode_reward(dx: float, dy: float, mode: str, lateral_penalty: float) -> float:
-    """Reward of a displacement (ALGORITHM.md §8.4).
+    """Reward of a displacement (docs/algorithm.md §2).
 
     Args:
         dx: ``x_end - x_start``, m.

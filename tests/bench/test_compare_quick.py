@@ -1,8 +1,9 @@
 """Smoke test of the paper comparison: ``bench compare --preset quick`` then ``bench report``.
 
-Checks that the pipeline runs end to end and writes its files with the right shapes (one §8.8 row
-per evaluation, the accounting of every method, the figures, the summary and the README), that an
-interrupted run resumes to the same rows, and the pure table helpers. It does not check the ratios.
+Checks that the pipeline runs end to end and writes its files with the right shapes (one row per
+evaluation, docs/algorithm.md §6; the accounting of every method, the figures, the summary and the
+README), that an interrupted run resumes to the same rows, and the pure table helpers. It does not check
+the ratios.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""GP-UCB: the beta schedules (ALGORITHM.md §3.3 numbers) and the acquisition's gradient."""
+"""GP-UCB: the beta schedules (the numbers of docs/algorithm.md §5) and the acquisition's gradient."""
 
 import math
 
@@ -10,7 +10,7 @@ from optimizer.acquisition import PAPER_NU, UcbAcquisition
 
 
 def test_brochu_schedule_reproduces_the_spec_numbers():
-    # ALGORITHM.md §3.3: d = 3, t = 10 gives tau = 23.1, sqrt(beta) = 1.5 at nu = 0.1;
+    # docs/algorithm.md §5: d = 3, t = 10 gives tau = 23.1, sqrt(beta) = 1.5 at nu = 0.1;
     # d = 8, t = 50 gives tau = 53.9, sqrt(beta) = 2.3 at nu = 0.1.
     tau = beta(10, 3, UcbSettings(nu=1.0))
     assert tau == pytest.approx(23.1, abs=0.05)
@@ -24,7 +24,7 @@ def test_constant_and_paper_compat_schedules():
     assert beta(7, 3, UcbSettings(beta_schedule="constant", sqrt_beta=2.0)) == pytest.approx(4.0)
     paper = UcbSettings(nu=0.5, beta_schedule="constant", paper_compat=True)  # nu and schedule ignored
     assert beta(50, 8, paper) == pytest.approx(PAPER_NU * beta(50, 8, UcbSettings(nu=1.0)))
-    assert math.sqrt(beta(50, 8, paper)) == pytest.approx(0.73, abs=0.01)  # §3.3
+    assert math.sqrt(beta(50, 8, paper)) == pytest.approx(0.73, abs=0.01)  # paper_compat, §5
 
 
 def test_ucb_multiplies_std_or_variance():

@@ -1,4 +1,4 @@
-"""Settings records: defaults of ALGORITHM.md §8, round trips, and bad values."""
+"""Settings records: the defaults docs/algorithm.md §3-§5 describe, round trips, and bad values."""
 
 import json
 

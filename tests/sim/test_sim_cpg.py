@@ -1,4 +1,4 @@
-"""The CPG (ALGORITHM.md §1.2, §8.2): phase locking, the phase offset, the encoding table, the stroke map."""
+"""The CPG (docs/algorithm.md §2): phase locking, the phase offset, the encoding table, the stroke map."""
 
 import math
 import sys
