@@ -1,4 +1,4 @@
-"""The HPC-BBO ask/tell engine (ALGORITHM.md §8.5): the next wafer, and the next controller of one robot.
+"""The HPC-BBO ask/tell engine (docs/algorithm.md §3, §4): the next wafer, and the next controller of one robot.
 
 No I/O and no state beyond the objects themselves: the service calls :func:`propose_wafer` with the
 campaign's (morphology, best reward) pairs; a worker builds one :class:`ControllerSearch` per robot
@@ -92,7 +92,7 @@ def _done_data(space: Space, X_done: Any, y_done: Any) -> tuple[FloatArray, Floa
 
 
 class ControllerSearch:
-    """Per-robot controller BO, optionally contextual over the campaign's morphologies (§8.5).
+    """Per-robot controller BO, optionally contextual over the campaign's morphologies (docs/algorithm.md §4).
 
     Non-contextual: a GP over the robot's own trials (controller, 8 dims). Contextual: one GP over
     ``[controller (unit), morphology (unit)]`` (11 dims) with the campaign's other trials, the
@@ -271,7 +271,7 @@ class ControllerSearch:
             return self.controller_space.from_unit(self._rng.random(d_c))
         self._update_model()
         model = self._model
-        assert model is not None
+        assert model is not None and model.X_train_ is not None
         if self.settings.no_signal_fallback and not self.model_sees_signal():
             return self.controller_space.from_unit(self._space_filling_point())
         s = self.settings
@@ -399,12 +399,14 @@ class ControllerSearch:
         """Where proposals are sought: the trust region if it is on, else the whole unit cube."""
         if self.settings.trust_region:
             return self._trust_box(model, seeds)
+        assert model.X_train_ is not None
         d = model.X_train_.shape[1]
         return np.zeros(d), np.ones(d)
 
     def _trust_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The acquisition's search box: the trust region on the controller dims, the cube elsewhere."""
         d_c = self.controller_space.dim
+        assert model.X_train_ is not None and model.y_train_ is not None and model.hyperparameters is not None
         d = model.X_train_.shape[1]
         if seeds is None or seeds.shape[0] == 0:
             seeds = model.X_train_[np.argsort(-model.y_train_, kind="stable")[:1]]
@@ -431,6 +433,7 @@ class ControllerSearch:
             return points[0]
         incumbent = self._incumbent(model, None)
         gain = model.predict_mean(points[:1])[0] - model.predict_mean(incumbent[None, :])[0]
+        assert model.hyperparameters is not None
         noise_sd = float(np.sqrt(model.hyperparameters.noise_variance)) * float(model.y_std_)
         if gain > noise_sd:
             return points[0]
@@ -473,6 +476,7 @@ class ControllerSearch:
         if self.n_own > self._own_in_model:
             # Between refits: extend the Cholesky factor by the new own trials (no refit, O(n^2)).
             new = slice(self._own_in_model, self.n_own)
+            assert self._model is not None  # refit_due holds while there is no model
             self._model = self._model.condition_on(self._inputs(self._own_X[new], None), self._own_y[new])
             self._own_in_model = self.n_own
 

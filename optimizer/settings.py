@@ -1,4 +1,4 @@
-"""Frozen settings records of the optimizer (all defaults of ALGORITHM.md §8 live here).
+"""Frozen settings records of the optimizer (all defaults docs/algorithm.md §3-§5 describe live here).
 
 Each record validates itself on construction and round-trips through ``to_dict``/``from_dict``
 (JSON-ready, unknown keys rejected), so a run is reproducible from ``(settings, seed)``.
@@ -10,15 +10,18 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
-_T = TypeVar("_T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_T = TypeVar("_T", bound="DataclassInstance")
 
 
 def _from_dict(cls: type[_T], data: Mapping[str, Any]) -> _T:
     if not isinstance(data, Mapping):
         raise ValueError(f"{cls.__name__}.from_dict expects a mapping, got {type(data).__name__}")
-    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - fields)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys {unknown}; known keys are {sorted(fields)}")
@@ -37,7 +40,7 @@ def _positive(name: str, value: Any, *, integer: bool = False, allow_zero: bool 
 
 @dataclass(frozen=True)
 class UcbSettings:
-    """GP-UCB exploration schedule (ALGORITHM.md §3.3, §8.6).
+    """GP-UCB exploration schedule (docs/algorithm.md §5).
 
     Attributes:
         beta_schedule: ``"brochu"``: ``beta_t = nu * 2 log(t^(d/2+2) pi^2 / (3 delta))``;
@@ -45,7 +48,7 @@ class UcbSettings:
         nu: Scale of the Brochu schedule (0.1 gives sqrt(beta) of about 1.5-3).
         delta: Confidence parameter of the Brochu schedule, in (0, 1).
         sqrt_beta: The constant ``sqrt(beta)`` of the ``"constant"`` schedule.
-        paper_compat: Reproduce the authors' code (§1.4): Brochu schedule with ``nu = 0.01`` (the
+        paper_compat: Reproduce the authors' code (docs/algorithm.md §5): Brochu schedule with ``nu = 0.01`` (the
             ``nu`` and ``beta_schedule`` fields are then ignored), the *variance* multiplied instead of
             the standard deviation, and hyperparameters refitted after every hallucinated point.
             (The authors' GPy variance also included the noise: with a variance multiplier that only
@@ -82,7 +85,7 @@ class UcbSettings:
 
 @dataclass(frozen=True)
 class GpFitSettings:
-    """Hyperparameter fit of :class:`optimizer.gp.GaussianProcess` (ALGORITHM.md §8.6).
+    """Hyperparameter fit of :class:`optimizer.gp.GaussianProcess` (docs/algorithm.md §5).
 
     Bounds are on the *values* (the optimiser works on their logs); the signal and noise variances are
     in standardised output units, lengthscales in unit-cube input units.
