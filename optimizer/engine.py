@@ -306,10 +306,7 @@ class ControllerSearch:
         if seeds is not None and seeds.shape[0]:
             S = np.clip(seeds[:, :d_c], lower[:d_c], upper[:d_c])
         F = self._face_candidates(np.vstack([S, U]), lower[:d_c], upper[:d_c])
-        n_global = round(s.global_share * s.n_thompson_candidates)
-        G = sobol_points(n_global, d_c, self._rng) if n_global else np.zeros((0, d_c))
-        A = self._face_moves(model, S[: s.n_seed_points]) if s.face_moves else np.zeros((0, d_c))
-        P = self._inputs(np.vstack([U, S, F, G, A]), None)
+        P = self._inputs(np.vstack([U, S, F]), None)
         draw = model.sample_posterior(P, self._rng)[0]
         return P[np.argsort(-draw, kind="stable")]
 
@@ -329,36 +326,6 @@ class ControllerSearch:
         F[snap & to_hi] = 1.0
         moved = (snap & (to_lo | to_hi)).any(axis=1)
         return F[moved]
-
-    def _face_moves(self, model: GaussianProcess, starts: FloatArray) -> FloatArray:
-        """``(m, d_c)`` the ``starts`` with one coordinate set to 0 or to 1 (every coordinate, both
-        faces), plus each start with all those moves at once, kept where the posterior mean is at
-        least the start's (``face_moves``)."""
-        d_c = self.controller_space.dim
-        if starts.shape[0] == 0:
-            return np.zeros((0, d_c))
-        k = starts.shape[0]
-        moves = np.repeat(starts, 2 * d_c, axis=0).reshape(k, 2 * d_c, d_c)
-        for j in range(d_c):
-            moves[:, 2 * j, j] = 0.0
-            moves[:, 2 * j + 1, j] = 1.0
-        mu_start = model.predict_mean(self._inputs(starts, None))
-        mu = model.predict_mean(self._inputs(moves.reshape(-1, d_c), None)).reshape(k, 2 * d_c)
-        gain = mu >= mu_start[:, None]
-        changed = np.any(moves != starts[:, None, :], axis=2)
-        keep = gain & changed
-        together = starts.copy()
-        for i in range(k):
-            for j in range(d_c):
-                # where both faces pay, the better one
-                up, down = keep[i, 2 * j + 1], keep[i, 2 * j]
-                if up and (not down or mu[i, 2 * j + 1] >= mu[i, 2 * j]):
-                    together[i, j] = 1.0
-                elif down:
-                    together[i, j] = 0.0
-        out = moves[keep]
-        multi = keep.sum(axis=1) > 1
-        return np.vstack([out, together[multi]])
 
     def model_sees_signal(self) -> bool:
         """Whether the current model can tell controllers apart (:func:`optimizer.signal.sees_signal`)."""

@@ -178,15 +178,6 @@ class ControllerSearchSettings:
             and the draw prefers it only where the model's trend points at the face.
         face_snap_distance: Coordinates at most this far from a face (unit cube) may be set onto it.
         face_snap_prob: Probability that such a coordinate of a face candidate is set onto its face.
-        face_moves: Extra Thompson candidates that move one of the best known points along one
-            controller coordinate all the way to a face of the box (each coordinate, both faces), and
-            one that makes all such moves at once, each kept only where the posterior mean there is at
-            least the mean at the point it came from: the search can follow a trend to a bound that
-            lies outside the trust region (good gaits sit at a gain's limit) without proposing faces the
-            model does not expect to pay.
-        global_share: Extra Thompson candidates, as a share of ``n_thompson_candidates``, drawn by
-            scrambled Sobol over the whole controller box rather than the trust region: the draw may
-            leave the incumbent's basin where the model expects a better one (none lies on a face).
         trust_region: Maximise the acquisition inside a trust region around the robot's incumbent
             (:mod:`optimizer.trust_region`) instead of the whole box.
         tr_length_init: Starting side length of the trust region, unit-cube units.
@@ -220,8 +211,6 @@ class ControllerSearchSettings:
     face_share: float = 0.25
     face_snap_distance: float = 0.1
     face_snap_prob: float = 0.5
-    face_moves: bool = True
-    global_share: float = 0.0
     trust_region: bool = True
     tr_length_init: float = 0.8
     tr_length_min: float = 2.0**-7
@@ -260,13 +249,10 @@ class ControllerSearchSettings:
         _positive("face_share", self.face_share, allow_zero=True)
         _positive("face_snap_prob", self.face_snap_prob, allow_zero=True)
         _positive("face_snap_distance", self.face_snap_distance, allow_zero=True)
-        _positive("global_share", self.global_share, allow_zero=True)
-        if not isinstance(self.face_moves, bool):
-            raise ValueError(f"face_moves must be a bool, got {self.face_moves!r}")
-        if self.face_share > 4 or self.global_share > 4 or self.face_snap_prob > 1:
+        if self.face_share > 4 or self.face_snap_prob > 1:
             raise ValueError(
-                f"face_share and global_share must be in [0, 4] and face_snap_prob in [0, 1], got "
-                f"{self.face_share}, {self.global_share}, {self.face_snap_prob}"
+                f"face_share must be in [0, 4] and face_snap_prob in [0, 1], got {self.face_share}, "
+                f"{self.face_snap_prob}"
             )
         if not isinstance(self.trust_region, bool):
             raise ValueError(f"trust_region must be a bool, got {self.trust_region!r}")

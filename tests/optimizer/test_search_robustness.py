@@ -208,9 +208,7 @@ def test_face_candidates_let_the_search_reach_an_optimum_on_a_bound():
     """Sobol points of the trust region never lie on a face; the face candidates do, and only where
     the region touches it, so an optimum on a bound is reached exactly and nothing else is snapped."""
     with_faces, _ = _rising_run(FAST)
-    without, _ = _rising_run(
-        ControllerSearchSettings(n_candidates=512, n_restarts_start=1, face_share=0.0, face_moves=False)
-    )
+    without, _ = _rising_run(ControllerSearchSettings(n_candidates=512, n_restarts_start=1, face_share=0.0))
     assert (with_faces[5:, 0] == 1.0).sum() >= 3
     assert (without[5:, 0] == 1.0).sum() == 0
     assert with_faces[5:, 0].max() == 1.0 and without[5:, 0].max() < 1.0
@@ -236,37 +234,6 @@ def test_face_candidates_only_near_faces_the_region_touches():
     assert search._face_candidates(base, np.full(6, 0.1), np.full(6, 0.9)).shape[0] == 0
     with pytest.raises(ValueError, match="face_share"):
         ControllerSearchSettings(face_snap_prob=1.5)
-
-
-def test_global_candidates_are_spread_over_the_whole_box():
-    settings = ControllerSearchSettings(n_candidates=256, n_restarts_start=1, global_share=0.5)
-    search = _search(settings, seed=13)
-    rng = np.random.default_rng(14)
-    X = 0.45 + 0.1 * rng.random((12, 6))  # every trial in a small corner-free patch
-    search.tell(X, np.exp(-((X - 0.5) ** 2).sum(axis=1)))
-    search.ask()
-    ranked = search._thompson_ranked(search.model, search._seeds(search.model))
-    lo, hi = search._trust_box(search.model, None)
-    outside = np.any((ranked[:, :6] < lo[:6] - 1e-12) | (ranked[:, :6] > hi[:6] + 1e-12), axis=1)
-    assert 0 < outside.sum() <= 256
-
-
-def test_face_moves_follow_the_model_trend_to_a_face_and_nowhere_else():
-    search = _search(seed=21)
-    rng = np.random.default_rng(22)
-    X = 0.3 + 0.4 * rng.random((25, 6))
-    search.tell(X, X[:, 0] - ((X[:, 1:] - 0.5) ** 2).sum(axis=1))  # rises along c0, a hill elsewhere
-    search.ask()
-    model = search.model
-    start = np.full((1, 6), 0.5)
-    moves = search._face_moves(model, start)
-    mu = model.predict_mean(search._inputs(moves, None))
-    assert np.all(mu >= model.predict_mean(search._inputs(start, None))[0] - 1e-12)
-    to_c0_hi = np.array([1.0, 0.5, 0.5, 0.5, 0.5, 0.5])
-    assert any(np.array_equal(m, to_c0_hi) for m in moves)
-    assert not any(m[0] == 0.0 for m in moves)
-    # the coordinates with their hill at 0.5 stay there: the model expects a loss at their faces
-    assert np.all(moves[:, 1:] == 0.5)
 
 
 def test_the_wafer_level_falls_back_to_a_space_filling_batch_only_when_the_data_can_tell():
