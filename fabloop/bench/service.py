@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,7 +39,7 @@ from typing import Any
 
 import typer
 
-from fabloop.local import create_tokens, free_port, wait_for_health
+from fabloop.local import ProcessGroup, create_tokens, free_port, wait_for_health
 
 TARGET_POSTS_PER_S = 250.0
 TARGET_P99_MS = 100.0
@@ -178,33 +177,23 @@ def server_process(
         "--processes",
         str(processes),
     ]
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            cmd,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=_server_env(url, tree),
-            cwd=tree,
-        )
+    log_path.unlink(missing_ok=True)
+    server = ProcessGroup(cmd, log_path, env=_server_env(url, tree), cwd=tree, stop_timeout_s=15.0).start()
     base = f"http://127.0.0.1:{port}"
     try:
-        wait_for_health(
-            base, timeout_s=90, alive=lambda: proc.poll() is None, log_tail=lambda: _tail(log_path)
-        )
-        yield base, proc.pid
+        wait_for_health(base, timeout_s=90, alive=server.alive, log_tail=server.log_tail)
+        assert server.pid is not None
+        yield base, server.pid
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        server.stop()
 
 
 def _server_env(url: str, tree: Path | None) -> dict[str, str]:
-    env = dict(os.environ, FABLOOP_DATABASE_URL=url)
+    env = {"FABLOOP_DATABASE_URL": url}
     if tree is not None:
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(tree.resolve()), env.get("PYTHONPATH")) if p)
+        env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (str(tree.resolve()), os.environ.get("PYTHONPATH")) if p
+        )
     return env
 
 

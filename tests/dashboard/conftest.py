@@ -20,7 +20,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from fabloop.local import create_tokens, free_port, server_argv, wait_for_health
+from fabloop.local import ProcessGroup, create_tokens, free_port, server_argv, wait_for_health
 from service.clock import FakeClock
 from service.config import Settings
 from service.dashboard.gp_slices import SLICES
@@ -104,7 +104,7 @@ class LiveServer:
 
     url: str
     tokens: dict[str, str]
-    process: subprocess.Popen[bytes]
+    process: ProcessGroup
     log_path: Path
 
     def client(self) -> httpx.Client:
@@ -117,39 +117,15 @@ def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
     """``uvicorn service.main:create_app --factory`` on a free port, stopped (and waited for) afterwards."""
     tokens = role_tokens(dash_db_url)
     port = free_port()
-    env = {
-        **os.environ,
-        "FABLOOP_DATABASE_URL": dash_db_url,
-        "FABLOOP_REAPER_INTERVAL_S": "1.0",
-        "OPENBLAS_NUM_THREADS": "1",
-        "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-    }
+    env = {"FABLOOP_DATABASE_URL": dash_db_url, "FABLOOP_REAPER_INTERVAL_S": "1.0"}
     log_path = tmp_path / "uvicorn.log"
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(
-            server_argv("127.0.0.1", port),
-            cwd=ROOT,
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
+    server = ProcessGroup(server_argv("127.0.0.1", port), log_path, env=env, cwd=ROOT).start()
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_for_health(
-            url,
-            timeout_s=30,
-            alive=lambda: process.poll() is None,
-            log_tail=lambda: log_path.read_text()[-3000:],
-        )
-        yield LiveServer(url=url, tokens=tokens, process=process, log_path=log_path)
+        wait_for_health(url, timeout_s=30, alive=server.alive, log_tail=server.log_tail)
+        yield LiveServer(url=url, tokens=tokens, process=server, log_path=log_path)
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=5)
+        server.stop()
 
 
 # ----------------------------------------------------------------------------- the browser
