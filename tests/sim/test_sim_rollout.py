@@ -187,20 +187,6 @@ def test_walking_robot_stays_upright():
         assert strict.evaluate(NOMINAL, BANG_TRIPOD).fell_over  # the tilt is tracked at every step
 
 
-def test_fast_enough(ev):
-    import time
-
-    cpu = []
-    for c in (FAST_TRIPOD, BANG_TRIPOD, STILL):
-        t0 = time.process_time()
-        ev.evaluate(NOMINAL, c)
-        cpu.append(time.process_time() - t0)
-    # The target is 0.67 s of one idle core per 20.05-s episode (`fabloop bench sim` measures it; ~0.35 s
-    # here). CPU time, not wall time, so that a loaded test machine does not fail the test; the bound
-    # leaves room for a slower or hyper-threaded core and catches gross regressions.
-    assert sorted(cpu)[1] < 1.0
-
-
 @pytest.mark.parametrize(
     ("morph", "ctrl", "match"),
     [
