@@ -14,9 +14,11 @@ transaction (``wafers.complete_if_finished``) and returns; the planner proposes 
 from __future__ import annotations
 
 import functools
+import logging
 from datetime import datetime, timedelta
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session
 
 from service import repository, trials, views, wafers
@@ -24,6 +26,7 @@ from service.auth import SYSTEM_ACTOR, Principal
 from service.context import ServiceContext
 from service.errors import (
     ClaimNotActive,
+    FabloopError,
     LeaseExpired,
     NotClaimOwner,
     NoTrials,
@@ -46,6 +49,8 @@ from service.schemas import (
     TrialReport,
     WaferStatus,
 )
+
+log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -305,6 +310,15 @@ def release_claim(
 # ----------------------------------------------------------------------------- the reaper
 
 
+def _reaper_event(
+    session: Session, robot: Robot, claim: Claim, kind: str, now: datetime, **data: object
+) -> None:
+    """Record what the reaper did to ``claim`` in its robot's event log."""
+    repository.add_robot_event(
+        session, robot, kind, at=now, actor=SYSTEM_ACTOR, claim_id=claim.id, epoch=claim.epoch, **data
+    )
+
+
 def _reap_one(ctx: ServiceContext, session: Session, *, claim_id: int) -> tuple[bool, bool]:
     """Expire one lapsed claim and re-queue its robot; returns ``(reaped, wafer_ended)``."""
     now = ctx.clock.now()
@@ -315,16 +329,8 @@ def _reap_one(ctx: ServiceContext, session: Session, *, claim_id: int) -> tuple[
     robot = repository.get(session, Robot, claim.robot_id, lock=True)
     campaign = repository.get(session, Campaign, claim.campaign_id)
     target = robot.requeue(now, max_attempts=campaign.max_attempts)
-    repository.add_robot_event(
-        session,
-        robot,
-        "claim_expired",
-        at=now,
-        actor=SYSTEM_ACTOR,
-        claim_id=claim_id,
-        epoch=claim.epoch,
-        attempts=robot.attempts,
-        requeued_as=target.value,
+    _reaper_event(
+        session, robot, claim, "claim_expired", now, attempts=robot.attempts, requeued_as=target.value
     )
     if target != RobotStatus.NEEDS_ATTENTION:
         return True, False
@@ -332,21 +338,101 @@ def _reap_one(ctx: ServiceContext, session: Session, *, claim_id: int) -> tuple[
     return True, wafers.complete_if_finished(session, robot.wafer_id, now, SYSTEM_ACTOR)
 
 
-def reap_expired(ctx: ServiceContext, *, limit: int = 500) -> int:
+#: Longest quarantine reason kept (the claim's ``end_reason`` and the event's ``reason``).
+_REASON_MAX = 500
+
+
+class ReapPass(NamedTuple):
+    """What one reaper pass did."""
+
+    #: Claims expired and their robots re-queued.
+    reaped: int
+    #: Claims whose reap raised (each logged); the pass went on with the next one.
+    failed: int
+    #: Of those, the claims ended by a ``claim_quarantined`` event (never tried again).
+    quarantined: int
+
+
+def _failure_reason(exc: Exception) -> str:
+    """A one-line reason for a failed reap: the domain message, or the driver's (never the SQL)."""
+    if isinstance(exc, FabloopError):
+        text = exc.message
+    elif isinstance(exc, DBAPIError):
+        text = f"{type(exc.orig).__name__}: {exc.orig}"
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " ".join(text.split())[:_REASON_MAX]
+
+
+def _quarantine_one(ctx: ServiceContext, session: Session, *, claim_id: int, reason: str) -> bool:
+    """End a lapsed claim the reaper cannot reap, leaving its robot as it is, with its reason as an event.
+
+    Returns:
+        Whether this call ended it (False if it is no longer active and lapsed).
+    """
+    now = ctx.clock.now()
+    if not repository.expire_claim_if_lapsed(
+        session, claim_id=claim_id, now=now, reason=f"quarantined: {reason}"[:_REASON_MAX]
+    ):
+        return False
+    claim = repository.get(session, Claim, claim_id)
+    robot = repository.get(session, Robot, claim.robot_id)
+    _reaper_event(session, robot, claim, "claim_quarantined", now, robot_status=robot.status, reason=reason)
+    return True
+
+
+def _quarantine(ctx: ServiceContext, claim_id: int, exc: Exception) -> bool:
+    """Log a failed reap and quarantine its claim (its own transaction); returns whether it was."""
+    reason = _failure_reason(exc)
+    if isinstance(exc, (OperationalError, InterfaceError)):
+        # The database failed, not this claim (``db.write`` already retried deadlocks and serialization
+        # failures): keep the claim for the next pass.
+        log.warning("reaping claim %d failed, retried next pass: %s", claim_id, reason)
+        return False
+    # A traceback for a bug; a domain or database error says all in its reason (a DBAPIError's text
+    # would log the SQL and its bound values).
+    log.error(
+        "reaping claim %d failed; quarantining it: %s",
+        claim_id,
+        reason,
+        exc_info=not isinstance(exc, (FabloopError, DBAPIError)),
+    )
+    try:
+        return ctx.db.write(functools.partial(_quarantine_one, ctx, claim_id=claim_id, reason=reason))
+    except Exception as again:  # the pass goes on; the next pass tries this claim again
+        log.error("quarantining claim %d failed: %s", claim_id, _failure_reason(again))
+        return False
+
+
+def reap_pass(ctx: ServiceContext, *, limit: int = 500) -> ReapPass:
     """Re-queue every claim whose lease lapsed (one short transaction and one conditional UPDATE each).
 
     A robot goes back to ``ready`` until it has had ``max_attempts`` claims, then to
     ``needs_attention``. Safe to run on several replicas at once: each claim is reaped once.
 
-    Returns:
-        Number of claims this call reaped.
+    A claim whose reap fails is isolated: its transaction is rolled back, the failure is logged and
+    counted, and the pass goes on with the next claim. A claim that cannot be reaped (its robot is not
+    ``claimed``, say, as an import can leave it) is quarantined in a transaction of its own: it ends as
+    ``expired`` with ``end_reason`` ``quarantined: <reason>`` and a ``claim_quarantined`` event naming
+    the reason and the robot's status; the robot is left as it is for staff. A failure of the database
+    itself (connection lost) quarantines nothing; that claim is tried again at the next pass.
     """
     now = ctx.clock.now()
     ids = ctx.db.read(lambda s: repository.expired_claim_ids(s, now=now, limit=limit))
-    reaped = 0
+    reaped = failed = quarantined = 0
     for claim_id in ids:
-        done, ended = ctx.db.write(functools.partial(_reap_one, ctx, claim_id=claim_id))
+        try:
+            done, ended = ctx.db.write(functools.partial(_reap_one, ctx, claim_id=claim_id))
+        except Exception as exc:  # isolate it: the other claims are still reaped
+            failed += 1
+            quarantined += int(_quarantine(ctx, claim_id, exc))
+            continue
         reaped += int(done)
         if ended:
             ctx.wake_planner()
-    return reaped
+    return ReapPass(reaped=reaped, failed=failed, quarantined=quarantined)
+
+
+def reap_expired(ctx: ServiceContext, *, limit: int = 500) -> int:
+    """:func:`reap_pass`, returning how many claims it reaped."""
+    return reap_pass(ctx, limit=limit).reaped

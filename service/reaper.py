@@ -3,6 +3,10 @@
 Several replicas may each run one: reaping is one conditional UPDATE per claim, so each lapsed claim
 is reaped once. A robot the reaper gives up on (``needs_attention``) may end its wafer; the reaper then
 wakes this process's planner (``service.planner``), which proposes the next wafer.
+
+One bad claim never stops a pass: each claim is reaped in its own transaction, and one that cannot be
+reaped is logged, counted (``failed``) and quarantined with its reason as an event (``quarantined``;
+``service.claims.reap_pass``), while the pass goes on with the others.
 """
 
 from __future__ import annotations
@@ -29,15 +33,20 @@ class Reaper:
         self.interval_s = interval_s
         self.passes = 0
         self.reaped = 0
+        #: Claims whose reap raised, and how many of them were quarantined (totals over all passes).
+        self.failed = 0
+        self.quarantined = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def run_once(self) -> int:
         """One pass: reap lapsed claims. Returns how many this pass reaped."""
-        reaped = claims.reap_expired(self.ctx)
+        result = claims.reap_pass(self.ctx)
         self.passes += 1
-        self.reaped += reaped
-        return reaped
+        self.reaped += result.reaped
+        self.failed += result.failed
+        self.quarantined += result.quarantined
+        return result.reaped
 
     def _loop(self) -> None:
         while not self._stop.wait(self.interval_s):

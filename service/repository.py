@@ -412,8 +412,13 @@ def _rowcount(result: Any) -> int:
     return result.rowcount
 
 
-def expire_claim_if_lapsed(session: Session, *, claim_id: int, now: datetime) -> bool:
+def expire_claim_if_lapsed(
+    session: Session, *, claim_id: int, now: datetime, reason: str = "lease expired"
+) -> bool:
     """One conditional UPDATE: mark the claim expired if it is still active and its lease has lapsed.
+
+    Args:
+        reason: The claim's ``end_reason`` (the reaper's quarantine records why it gave up on a claim).
 
     Returns:
         Whether this call expired it (False if a heartbeat, a completion or another reaper got there first).
@@ -421,7 +426,7 @@ def expire_claim_if_lapsed(session: Session, *, claim_id: int, now: datetime) ->
     stmt = (
         update(Claim)
         .where(Claim.id == claim_id, Claim.status == ClaimStatus.ACTIVE.value, Claim.lease_expires_at < now)
-        .values(status=ClaimStatus.EXPIRED.value, ended_at=now, end_reason="lease expired")
+        .values(status=ClaimStatus.EXPIRED.value, ended_at=now, end_reason=reason)
         .execution_options(synchronize_session=False)
     )
     return _rowcount(session.execute(stmt)) == 1

@@ -7,9 +7,10 @@ import uuid
 import pytest
 from service_helpers import Api, controller_for, small_campaign, trial_body, tune_robot
 from sqlalchemy import func, select
+from sqlalchemy.exc import OperationalError
 
 from service import claims as claim_cases
-from service.models import Claim, ControllerTrial, Robot
+from service.models import Claim, ControllerTrial, Event, Robot
 
 
 def _counts(api: Api) -> tuple[int, int, int]:
@@ -21,6 +22,12 @@ def _counts(api: Api) -> tuple[int, int, int]:
         )
 
     return api.ctx.db.read(q)
+
+
+def _claim_of(api: Api, campaign_id: int) -> dict:
+    r = api.post("/api/v1/claims", {"campaign_id": campaign_id}, role="worker")
+    assert r.status_code == 201, r.text
+    return r.json()
 
 
 def _claim(api: Api, role: str = "worker") -> dict:
@@ -102,6 +109,71 @@ def test_lease_expiry_reaping_and_needs_attention_after_max_attempts(api: Api) -
     assert _claim(api)["robot"]["id"] != g1["robot"]["id"]
     c = api.get(f"/api/v1/campaigns/{g1['campaign']['id']}/wafers").json()["items"]
     assert [w["status"] for w in c] == ["complete", "testing"]
+
+
+def _events(api: Api, kind: str) -> list[Event]:
+    return api.ctx.db.read(
+        lambda s: list(s.scalars(select(Event).where(Event.kind == kind).order_by(Event.id)))
+    )
+
+
+def test_a_poisoned_claim_is_quarantined_and_the_reaper_reaps_every_other_lease(api: Api) -> None:
+    """An active, lapsed claim on a robot that is not ``claimed`` (as an import can leave one) cannot be
+    reaped; it must neither stop the pass nor come back at the head of every pass."""
+    imported = api.post("/api/v1/campaigns", small_campaign(name="imported")).json()
+    victim = api.post("/api/v1/campaigns", small_campaign(name="victim")).json()
+    poisoned = _claim_of(api, imported["id"])
+    robot_id = poisoned["robot"]["id"]
+
+    def poison(s):  # the robot is ready while its claim is still active
+        s.get(Robot, robot_id).status = "ready"
+
+    api.ctx.db.write(poison)
+    api.clock.advance(0.5)
+    first = _claim_of(api, victim["id"])  # lapses after the poisoned claim: reaped after it
+    api.clock.advance(2.01)
+    reaper = api.app.state.reaper
+    assert reaper.run_once() == 1
+    assert (reaper.failed, reaper.quarantined) == (1, 1)
+    assert api.get(f"/api/v1/robots/{first['robot']['id']}").json()["status"] == "ready"
+    claim = api.ctx.db.read(lambda s: s.get(Claim, poisoned["claim_id"]))
+    assert claim.status == "expired" and claim.end_reason.startswith("quarantined: ")
+    reason = f"robot {robot_id} is ready; it cannot become ready"
+    assert reason in claim.end_reason
+    [event] = _events(api, "claim_quarantined")
+    assert (event.robot_id, event.campaign_id, event.actor) == (robot_id, imported["id"], "system")
+    assert event.data["claim_id"] == poisoned["claim_id"] and event.data["robot_status"] == "ready"
+    assert reason in event.data["reason"]
+    assert all(e.robot_id != robot_id for e in _events(api, "claim_expired"))
+    # the next passes: the quarantined claim is not tried again, other lapsed leases are still reaped
+    second = _claim_of(api, victim["id"])
+    api.clock.advance(2.01)
+    assert reaper.run_once() == 1
+    assert (reaper.failed, reaper.quarantined) == (1, 1)
+    assert api.get(f"/api/v1/robots/{second['robot']['id']}").json()["status"] == "ready"
+    assert reaper.run_once() == 0 and reaper.failed == 1
+    assert len(_events(api, "claim_quarantined")) == 1
+    # the poisoned robot is left as it was, and can be claimed again (its stale claim no longer blocks it)
+    again = _claim_of(api, imported["id"])
+    assert again["robot"]["id"] == robot_id and again["epoch"] == poisoned["epoch"] + 1
+
+
+def test_a_database_failure_quarantines_nothing(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A reap that fails because the database did (not the claim) leaves the claim for the next pass."""
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    api.clock.advance(2.01)
+
+    def down(ctx, session, *, claim_id):
+        raise OperationalError("UPDATE claim", {}, Exception("server closed the connection"))
+
+    monkeypatch.setattr(claim_cases, "_reap_one", down)
+    assert claim_cases.reap_pass(api.ctx) == (0, 1, 0)
+    monkeypatch.undo()
+    assert api.ctx.db.read(lambda s: s.get(Claim, g["claim_id"]).status) == "active"
+    assert claim_cases.reap_pass(api.ctx) == (1, 0, 0)
+    assert api.get(f"/api/v1/robots/{g['robot']['id']}").json()["status"] == "ready"
+    assert not _events(api, "claim_quarantined")
 
 
 def test_heartbeat_keeps_a_slow_worker_alive(api: Api) -> None:
