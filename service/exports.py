@@ -37,6 +37,7 @@ from service.schemas import (
     CampaignPublic,
     CampaignStatus,
     ClaimStatus,
+    Reward,
     RobotStatus,
     TrialPhase,
     WaferStatus,
@@ -48,7 +49,8 @@ EXPORT_VERSION: Final = 1
 
 _Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
 #: Every integer of a document fits the database's INTEGER (SQLite would store more, PostgreSQL not), so
-#: an out-of-range value is a 422 on both.
+#: an out-of-range value is a 422 on both. Rewards and metrics are held to ``schemas.REWARD_BOUND``, as
+#: in every other request.
 Int32 = Annotated[int, Field(ge=0, le=2**31 - 1)]
 Positive32 = Annotated[int, Field(ge=1, le=2**31 - 1)]
 
@@ -61,10 +63,10 @@ class TrialExport(BaseModel):
     trial_id: uuid.UUID
     index: Int32
     controller: list[float] = Field(max_length=64)
-    reward: float
+    reward: Reward
     phase: TrialPhase
     provenance: dict[str, Any]
-    metrics: dict[str, float] = Field(max_length=64)
+    metrics: dict[str, Reward] = Field(max_length=64)
     wall_s: float = Field(ge=0)
     worker: str | None = Field(default=None, max_length=200)
     notes: str = Field(default="", max_length=4000)
@@ -82,8 +84,8 @@ class RobotExport(BaseModel):
     status: RobotStatus
     attempts: int = Field(ge=0, le=10_000)
     epoch: Int32
-    best_reward: float | None
-    best_reward_any: float | None
+    best_reward: Reward | None
+    best_reward_any: Reward | None
     best_trial_id: uuid.UUID | None
     n_trials: Int32
     claimed_by: str | None = Field(default=None, max_length=200)

@@ -48,8 +48,9 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-#: Largest magnitude a stored reward may have (rejects ±inf; NaN fails every comparison on PostgreSQL
-#: and is stored as NULL by SQLite, which NOT NULL rejects).
+#: Largest magnitude a stored reward may have: the CHECK that keeps ±inf out (NaN fails every comparison
+#: on PostgreSQL and is stored as NULL by SQLite, which NOT NULL rejects). It is only a backstop: every
+#: request is held to the accepted range ``service.schemas.REWARD_BOUND``, far inside it.
 REWARD_MAX = 1.0e308
 
 #: Robot states from which no arrow leads on (the wafer completes when all its robots are here).

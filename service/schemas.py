@@ -6,7 +6,8 @@ database or web framework (an import-linter contract keeps it so). It also holds
 between the wire contract and the optimizer (:func:`optimizer_space`, :func:`ucb_settings`,
 :func:`check_controller`), used by the server and by the workers alike.
 
-Request models forbid extra fields and non-finite floats; strings and lists are bounded. Physical
+Request models forbid extra fields and non-finite floats; strings and lists are bounded; rewards and
+metrics are held to one accepted range, ``|x| <= REWARD_BOUND``. Physical
 quantities travel in physical units, in the order of their space.
 
 Names follow one convention: ``<Noun>Create`` for requests that create, ``<Noun>Public`` for what the
@@ -50,6 +51,12 @@ PAGE_MAX = 1000
 ROW_ID_MAX = 2**31 - 1
 #: Longest lifetime a token may be given at creation, in days (ten years).
 TOKEN_EXPIRY_DAYS_MAX = 3650
+#: The accepted range of every reward and metric a request carries: ``|x| <= REWARD_BOUND`` (worker
+#: trials, manual trials, the dashboard's form, imports, Table I). Beyond it the request is refused
+#: (422) and nothing is written. The database stores any finite value of this range (its CHECK,
+#: ``models.REWARD_MAX``, is only the backstop against ±inf and NaN), and the optimizer stays finite on
+#: it (tests/service/test_reward_range.py feeds it ±1e12; rewards of 1e308 overflow its arithmetic).
+REWARD_BOUND = 1.0e12
 
 
 def _json_number(value: Any) -> Any:
@@ -61,6 +68,12 @@ def _json_number(value: Any) -> Any:
 
 #: A finite float given as a JSON number (not ``"1.0"``, ``true``, ``NaN``, ``Infinity`` or ``1e309``).
 FiniteFloat = Annotated[float, BeforeValidator(_json_number), Field(allow_inf_nan=False)]
+#: A reward or a metric: a finite JSON number within ``±REWARD_BOUND``.
+Reward = Annotated[
+    float,
+    BeforeValidator(_json_number),
+    Field(ge=-REWARD_BOUND, le=REWARD_BOUND, allow_inf_nan=False),
+]
 Name = Annotated[str, Field(min_length=1, max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]+$")]
 ShortText = Annotated[str, Field(max_length=NAME_MAX, pattern=r"^[^\x00-\x1f\x7f]*$")]
 Notes = Annotated[str, Field(max_length=NOTES_MAX, pattern=r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$")]
@@ -518,7 +531,7 @@ class Provenance(_Request):
 
 
 Metrics = Annotated[
-    dict[Annotated[str, Field(min_length=1, max_length=64)], FiniteFloat], Field(max_length=METRICS_MAX)
+    dict[Annotated[str, Field(min_length=1, max_length=64)], Reward], Field(max_length=METRICS_MAX)
 ]
 
 
@@ -533,10 +546,10 @@ class TrialReport(_Request):
     index: Index
     #: Physical units, controller-space order.
     controller: Vector
-    reward: FiniteFloat
+    reward: Reward
     phase: TrialPhase
     provenance: Provenance = Field(default_factory=Provenance)
-    #: Extra finite figures (dx, dy, final_height, saturation...).
+    #: Extra finite figures (dx, dy, final_height, saturation...), each within ``±REWARD_BOUND``.
     metrics: Metrics = Field(default_factory=dict)
     wall_s: Annotated[
         float, BeforeValidator(_json_number), Field(ge=0, le=86_400 * 30, allow_inf_nan=False)
@@ -565,7 +578,7 @@ class ManualTrial(_Request):
     #: Optional idempotency key; the server makes one when absent.
     trial_id: UUID | None = None
     controller: Vector
-    reward: FiniteFloat
+    reward: Reward
     phase: TrialPhase = TrialPhase.BO
     operator: Name
     station: ShortText = ""

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from service.schemas import NOTES_MAX, ROW_ID_MAX, FiniteFloat, Notes
+from service.schemas import NOTES_MAX, ROW_ID_MAX, Notes, Reward
 
 #: Largest gait image, bytes (decoded). Its base64 (4/3 larger) stays below the 1 MiB body cap.
 GAIT_MAX_BYTES = 512 * 1024
@@ -110,13 +110,13 @@ class GaitPublic(BaseModel):
 
 class CrossEvaluationUpload(_Body):
     """Table I: ``rewards[i][j]`` is robot ``robot_ids[i]``'s best controller on robot ``robot_ids[j]``'s
-    morphology (rows: controllers, columns: morphologies)."""
+    morphology (rows: controllers, columns: morphologies); each reward is within ``±REWARD_BOUND``."""
 
     robot_ids: Annotated[
         list[Annotated[int, Field(ge=1, le=ROW_ID_MAX)]], Field(min_length=2, max_length=CROSS_MAX)
     ]
     rewards: Annotated[
-        list[Annotated[list[FiniteFloat], Field(min_length=2, max_length=CROSS_MAX)]],
+        list[Annotated[list[Reward], Field(min_length=2, max_length=CROSS_MAX)]],
         Field(min_length=2, max_length=CROSS_MAX),
     ]
     notes: Notes = ""

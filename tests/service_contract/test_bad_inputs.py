@@ -130,6 +130,10 @@ def _cases() -> Iterator[Case]:
         "reward 1e309 (overflows to inf)", 422, "finite_number", _raw(_TRIALS, _trial_with_literal("1e309"))
     )
     yield Case("reward -1e309", 422, "finite_number", _raw(_TRIALS, _trial_with_literal("-1e309")))
+    # finite, but beyond REWARD_BOUND (1e308 to 1.8e308 used to pass the schema and fail the CHECK: a 500)
+    yield Case("reward 1.5e308", 422, "less_than_equal", _post(_TRIALS, lambda s: s.trial(reward=1.5e308)))
+    beyond = {"dx": -1e308}
+    yield Case("metric -1e308", 422, "greater_than_equal", _post(_TRIALS, lambda s: s.trial(metrics=beyond)))
     yield Case(
         "metric NaN literal",
         422,
@@ -779,7 +783,8 @@ def test_the_seeded_state_accepts_the_valid_versions(api: Api) -> None:
 
 #: Import documents with a value a column cannot hold: PostgreSQL refuses them (INTEGER overflow, NUL
 #: in text), SQLite stores some of them. Either way: never a 5xx, and a refused import writes nothing.
-#: Integers above INTEGER are refused by the document schema itself, on both databases alike.
+#: Integers above INTEGER and rewards beyond REWARD_BOUND are refused by the document schema itself, on
+#: both databases alike.
 IMPORT_MUTATIONS: list[tuple[str, tuple[Any, ...], Any]] = [
     ("robot n_trials 2**40", ("wafers", 0, "robots", 0, "n_trials"), 2**40),
     ("claim epoch 2**40", ("claims", 0, "epoch"), 2**40),
@@ -788,6 +793,7 @@ IMPORT_MUTATIONS: list[tuple[str, tuple[Any, ...], Any]] = [
     ("NUL in wafer notes", ("wafers", 0, "notes"), "a\x00b"),
     ("NUL in event data", ("events", 0, "data"), {"a": "\x00"}),
     ("reward 1.7e308 (above the CHECK)", ("wafers", 0, "robots", 0, "trials", 0, "reward"), 1.7e308),
+    ("reward 1e308 (beyond REWARD_BOUND)", ("wafers", 0, "robots", 0, "trials", 0, "reward"), 1e308),
     ("wall_s 1e300", ("wafers", 0, "robots", 0, "trials", 0, "wall_s"), 1e300),
 ]
 #: Mutations every backend must refuse with this (status, code).
@@ -795,6 +801,8 @@ IMPORT_REFUSED_EVERYWHERE = {
     "robot n_trials 2**40": (422, "less_than_equal"),
     "claim epoch 2**40": (422, "less_than_equal"),
     "trial claim_epoch 2**40": (422, "less_than_equal"),
+    "reward 1.7e308 (above the CHECK)": (422, "less_than_equal"),
+    "reward 1e308 (beyond REWARD_BOUND)": (422, "less_than_equal"),
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import os
 import sys
 import threading
@@ -11,9 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC
+from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC, REWARD_BOUND, Provenance
 from workers.config import WorkerSettings
-from workers.evaluators import CommandEvaluator, EvaluationFailed, ManualEvaluator, TrialAborted, TrialSpec
+from workers.evaluators import (
+    CommandEvaluator,
+    EvaluationFailed,
+    ManualEvaluator,
+    TrialAborted,
+    TrialOutcome,
+    TrialSpec,
+    finite_metrics,
+)
 from workers.evaluators.command import parse_reward_output
 from workers.evaluators.manual import LineReader
 
@@ -43,6 +52,8 @@ elif mode == "garbage":
     print("the robot fell off the table")
 elif mode == "nan":
     print('{"reward": NaN}')
+elif mode == "huge":
+    print('{"reward": 1e308}')
 elif mode == "exit":
     sys.stderr.write("serial port /dev/ttyUSB0 not found")
     sys.exit(3)
@@ -83,11 +94,27 @@ def test_command_reads_a_bare_number_and_gets_named_parameters(driver: str) -> N
 
 
 @pytest.mark.parametrize(
-    ("mode", "message"), [("garbage", "not a number"), ("nan", "finite"), ("exit", "status 3.*ttyUSB0")]
+    ("mode", "message"),
+    [
+        ("garbage", "not a number"),
+        ("nan", "finite"),
+        ("huge", "outside the accepted range"),
+        ("exit", "status 3.*ttyUSB0"),
+    ],
 )
 def test_command_failures_are_clean(driver: str, mode: str, message: str) -> None:
     with pytest.raises(EvaluationFailed, match=message):
         CommandEvaluator(f"{driver} {mode}").evaluate(TRIAL, cancel=threading.Event())
+
+
+def test_outcomes_and_metrics_hold_the_servers_reward_range() -> None:
+    """What the server would refuse (|x| > REWARD_BOUND) fails the evaluation, or drops the metric."""
+    beyond = math.nextafter(REWARD_BOUND, math.inf)
+    assert TrialOutcome(reward=-REWARD_BOUND, provenance=Provenance()).reward == -REWARD_BOUND
+    with pytest.raises(EvaluationFailed, match="outside the accepted range"):
+        TrialOutcome(reward=beyond, provenance=Provenance())
+    values = {"a": REWARD_BOUND, "b": -beyond, "c": 1e308, "d": math.nan, "e": True}
+    assert finite_metrics(values) == {"a": REWARD_BOUND, "e": 1.0}
 
 
 def test_command_timeout_kills_the_program(driver: str) -> None:

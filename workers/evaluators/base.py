@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from service.schemas import METRICS_MAX, ParamSpec, Provenance
+from service.schemas import METRICS_MAX, REWARD_BOUND, ParamSpec, Provenance
 
 
 class TrialAborted(Exception):
@@ -64,9 +64,9 @@ class TrialOutcome:
     """The result of one evaluation, ready to post.
 
     Attributes:
-        reward: Finite reward (distance walked, m, for the hexapod).
+        reward: Finite reward within ``±REWARD_BOUND`` (distance walked, m, for the hexapod).
         provenance: Where the reward came from.
-        metrics: Extra finite figures (dx, dy, saturation...).
+        metrics: Extra finite figures (dx, dy, saturation...), each within ``±REWARD_BOUND``.
         wall_s: Wall-clock time of the evaluation, s.
     """
 
@@ -82,6 +82,10 @@ class TrialOutcome:
             or not math.isfinite(self.reward)
         ):
             raise EvaluationFailed(f"reward must be a finite number, got {self.reward!r}")
+        if abs(self.reward) > REWARD_BOUND:
+            raise EvaluationFailed(
+                f"reward {self.reward!r} is outside the accepted range |x| <= {REWARD_BOUND:g}"
+            )
 
 
 class TrialEvaluator(Protocol):
@@ -102,14 +106,15 @@ class TrialEvaluator(Protocol):
 
 
 def finite_metrics(values: Mapping[str, Any], *, skip: Sequence[str] = ()) -> dict[str, float]:
-    """The finite numeric entries of ``values`` (bools as 0/1), at most ``METRICS_MAX``, keys ≤ 64 chars."""
+    """The finite numeric entries of ``values`` within ``±REWARD_BOUND`` (bools as 0/1), at most
+    ``METRICS_MAX``, keys ≤ 64 chars."""
     out: dict[str, float] = {}
     for key, value in values.items():
         if key in skip or not isinstance(key, str) or not 1 <= len(key) <= 64:
             continue
         if isinstance(value, bool):
             value = float(value)
-        if isinstance(value, int | float) and math.isfinite(float(value)):
+        if isinstance(value, int | float) and abs(float(value)) <= REWARD_BOUND:  # NaN compares False
             out[key] = float(value)
         if len(out) >= METRICS_MAX:
             break
