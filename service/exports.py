@@ -42,6 +42,7 @@ from service.schemas import (
     TrialPhase,
     WaferStatus,
 )
+from service.spreadsheet import cell
 from service.views import document
 
 EXPORT_FORMAT: Final = "fabloop-campaign"
@@ -246,7 +247,7 @@ def _csv(rows: list[dict[str, Any]]) -> str:
     if rows:
         writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({k: cell(v) for k, v in row.items()} for row in rows)
     return buf.getvalue()
 
 

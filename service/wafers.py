@@ -32,6 +32,7 @@ from service.schemas import (
     WafersPublic,
     WaferStatus,
 )
+from service.spreadsheet import cell
 
 # ----------------------------------------------------------------------------- reads
 
@@ -96,7 +97,7 @@ def order_sheet(session: Session, wafer_id: int, fmt: str) -> tuple[str, str]:
     writer = csv.writer(buf, lineterminator="\n")
     header = ["campaign_id", "wafer_index", "slot", "robot_id", "status"]
     header += [f"{p['name']} [{p['unit']}]" if p.get("unit") else p["name"] for p in params]
-    writer.writerow(header)
+    writer.writerow([cell(h) for h in header])
     for r in robots:
         writer.writerow(
             [campaign.id, wafer.index, r.slot, r.id, r.status, *(repr(float(v)) for v in r.morphology)]

@@ -125,3 +125,19 @@ def test_csv_levels(api: Api) -> None:
     )
     assert {"m_leg_scale_front", "c_cpg_freq", "reward", "phase"} <= set(trials[0])
     assert api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level=nope").status_code == 422
+
+
+def test_csv_cells_a_spreadsheet_would_run_as_formulas_are_quoted(api: Api) -> None:
+    from service.spreadsheet import FORMULA_PREFIXES, cell
+
+    c = api.post("/api/v1/campaigns", small_campaign(auto_fabricate=False)).json()
+    w0 = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"][0]
+    note = '=HYPERLINK("http://evil.example","open")'
+    assert api.post(f"/api/v1/wafers/{w0['id']}/order", {"notes": note}).status_code == 200
+    r = api.get(f"/api/v1/campaigns/{c['id']}/export?format=csv&level=wafers")
+    assert list(csv.DictReader(io.StringIO(r.text)))[0]["notes"] == "'" + note
+    # the JSON export keeps the text as typed
+    assert api.get(f"/api/v1/campaigns/{c['id']}/export").json()["wafers"][0]["notes"] == note
+    for prefix in FORMULA_PREFIXES:
+        assert cell(prefix + "1+2") == "'" + prefix + "1+2"
+    assert cell("PO 7") == "PO 7" and cell(-1.5) == -1.5 and cell(3) == 3 and cell("") == ""
