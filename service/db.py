@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -31,7 +33,22 @@ T = TypeVar("T")
 RETRYABLE_SQLSTATES = frozenset({"40001", "40P01"})
 
 
+def create_private_sqlite_file(url: str) -> None:
+    """Create the SQLite database file of ``url`` readable and writable by its owner only (0600).
+
+    The database holds token hashes and the dashboard's CSRF tokens; created by SQLite itself it would
+    get the umask's mode (usually world-readable). SQLite gives its ``-wal`` and ``-shm`` files the mode
+    of the database file. An existing file, or a URL that is not a SQLite file, is left alone.
+    """
+    u = make_url(url)
+    if not u.drivername.startswith("sqlite") or not u.database or u.database == ":memory:":
+        return
+    with contextlib.suppress(FileExistsError):
+        os.close(os.open(Path(u.database), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+
+
 def _sqlite_engine(url: str, settings: Settings, *, begin: str) -> Engine:
+    create_private_sqlite_file(url)
     engine = create_engine(
         url,
         connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},

@@ -12,6 +12,8 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import create_engine, pool, text
 
+from service.db import create_private_sqlite_file
+
 #: Arbitrary constant key of the migration advisory lock ("fabloop" in ASCII, truncated to int64).
 ADVISORY_LOCK_KEY = 0x6661626C6F6F70
 
@@ -31,6 +33,7 @@ def upgrade(url: str, revision: str = "head") -> None:
     """Upgrade the database at ``url`` to ``revision`` (PostgreSQL: under an advisory lock)."""
     cfg = alembic_config(url)
     if not url.startswith("postgresql"):
+        create_private_sqlite_file(url)
         command.upgrade(cfg, revision)
         return
     engine = create_engine(url, poolclass=pool.NullPool)
