@@ -181,7 +181,11 @@ def wait_for_health(
 
 @contextlib.contextmanager
 def serve_in_thread(
-    app: Any, *, lifespan: Literal["on", "off"] = "on", timeout_s: float = 15.0
+    app: Any,
+    *,
+    lifespan: Literal["on", "off"] = "on",
+    timeout_s: float = 15.0,
+    access_log: bool = False,
 ) -> Iterator[str]:
     """Serve ``app`` with uvicorn in a daemon thread on 127.0.0.1; yield its base URL, then stop it.
 
@@ -189,13 +193,19 @@ def serve_in_thread(
         app: The ASGI app (``service.main.create_app(...)``).
         lifespan: ``"on"`` runs the app's startup (its reaper and planner threads, as configured).
         timeout_s: How long the server may take to start.
+        access_log: Log every request on ``uvicorn.access`` (at INFO, as ``fabloop serve`` does).
     """
     import uvicorn
 
     port = free_port()
     server = uvicorn.Server(
         uvicorn.Config(
-            app, host="127.0.0.1", port=port, log_level="warning", lifespan=lifespan, access_log=False
+            app,
+            host="127.0.0.1",
+            port=port,
+            log_level="info" if access_log else "warning",
+            lifespan=lifespan,
+            access_log=access_log,
         )
     )
     thread = threading.Thread(target=server.run, name="fabloop-uvicorn", daemon=True)

@@ -22,6 +22,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service import log_redaction
 from service.api import campaigns, claims, health, robots, tokens, wafers
 from service.clock import Clock, SystemClock
 from service.config import Settings, code_version, get_settings
@@ -269,6 +270,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         ``settings.reaper_enabled`` / ``settings.planner_enabled``).
     """
     settings = settings or get_settings()
+    log_redaction.install()
     ctx = ServiceContext(db=Database(settings), clock=clock or SystemClock(), settings=settings)
     reaper = Reaper(ctx, interval_s=settings.reaper_interval_s)
     planner = Planner(ctx, interval_s=settings.planner_interval_s)

@@ -135,7 +135,7 @@ def test_csv_cells_a_spreadsheet_would_run_as_formulas_are_quoted(api: Api) -> N
     note = '=HYPERLINK("http://evil.example","open")'
     assert api.post(f"/api/v1/wafers/{w0['id']}/order", {"notes": note}).status_code == 200
     r = api.get(f"/api/v1/campaigns/{c['id']}/export?format=csv&level=wafers")
-    assert list(csv.DictReader(io.StringIO(r.text)))[0]["notes"] == "'" + note
+    assert next(iter(csv.DictReader(io.StringIO(r.text))))["notes"] == "'" + note
     # the JSON export keeps the text as typed
     assert api.get(f"/api/v1/campaigns/{c['id']}/export").json()["wafers"][0]["notes"] == note
     for prefix in FORMULA_PREFIXES:
