@@ -6,6 +6,8 @@ claim is one serialised write transaction and no transaction upgrades from read 
 reads begin with a deferred ``BEGIN`` (WAL readers never block the writer). PostgreSQL runs at READ
 COMMITTED with ``pool_pre_ping``; one engine serves both, and a transaction that fails with a
 serialization failure (40001) or a deadlock (40P01) is retried, up to ``Settings.db_retries`` times.
+Every engine hides bound parameters from its error messages and logs (``hide_parameters``): a failing
+statement's values (token hashes, CSRF tokens, names) never reach the server log.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def _sqlite_engine(url: str, settings: Settings, *, begin: str) -> Engine:
         connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},
         pool_size=settings.pool_size,
         max_overflow=4,
+        hide_parameters=True,
     )
 
     @event.listens_for(engine, "connect")
@@ -93,6 +96,7 @@ def make_engines(settings: Settings) -> tuple[Engine, Engine]:
         pool_size=settings.pool_size,
         max_overflow=10,
         isolation_level="READ COMMITTED",
+        hide_parameters=True,
     )
     return engine, engine
 

@@ -1,5 +1,6 @@
-"""The embedded SQLite database is created readable by its owner only (it holds token hashes and the
-dashboard's CSRF tokens), whichever way it is first created; -wal and -shm follow the file's mode."""
+"""What the database layer keeps private: a new SQLite file is readable by its owner only (it holds token
+hashes and the dashboard's CSRF tokens), -wal and -shm following its mode; and database errors, which the
+server logs, carry the SQL but not its bound values."""
 
 from __future__ import annotations
 
@@ -54,3 +55,19 @@ def test_an_existing_file_and_other_urls_are_left_alone(tmp_path: Path) -> None:
     create_private_sqlite_file("postgresql+psycopg://postgres@127.0.0.1:5432/nowhere")
     create_private_sqlite_file("sqlite://")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shared.db"]
+
+
+def test_database_errors_do_not_carry_the_bound_values(db_url: str) -> None:
+    """A failing statement's message (which the server logs) names the SQL but not its parameters."""
+    import pytest
+    from sqlalchemy.exc import DBAPIError
+
+    write, read = make_engines(Settings(database_url=db_url))
+    secret = "fbl_do-not-log-me"
+    try:
+        with pytest.raises(DBAPIError) as info, write.begin() as conn:
+            conn.execute(text("INSERT INTO no_such_table (token) VALUES (:t)"), {"t": secret})
+        assert "no_such_table" in str(info.value) and secret not in str(info.value)
+    finally:
+        write.dispose()
+        read.dispose()
