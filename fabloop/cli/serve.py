@@ -8,8 +8,10 @@ token (``--server``/``FABLOOP_SERVER``, ``--token``/``FABLOOP_TOKEN``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -192,12 +194,23 @@ def register(app: typer.Typer) -> None:
     )
     app.add_typer(campaign_app, name="campaign")
 
-    def _client(server: str, token: str | None) -> Any:
+    @contextlib.contextmanager
+    def _client(server: str, token: str | None) -> Iterator[Any]:
+        """An HTTP client on ``server``; a server that cannot be reached is one line and exit 1."""
         import httpx
 
         if not token:
             _fail("a staff token is needed: --token or FABLOOP_TOKEN", 2)
-        return httpx.Client(base_url=server, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+        try:
+            with httpx.Client(
+                base_url=server, headers={"Authorization": f"Bearer {token}"}, timeout=30
+            ) as client:
+                yield client
+        except httpx.TransportError as exc:
+            _fail(
+                f"cannot reach the fabloop server at {server} ({type(exc).__name__}: {exc}); is "
+                "`fabloop serve` running there? (--server or FABLOOP_SERVER)"
+            )
 
     def _answer(response: Any) -> Any:
         if response.status_code >= 400:

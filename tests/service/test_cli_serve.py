@@ -80,3 +80,16 @@ def test_token_create_expires_days(db_url: str) -> None:
         r = runner.invoke(app, ["token", "create", "--role", "worker", "--expires-days", bad, "--db", db_url])
         assert r.exit_code == 2, (bad, r.output)
     assert cli_serve.TOKEN_EXPIRY_DAYS_MAX == schemas.TOKEN_EXPIRY_DAYS_MAX
+
+
+def test_campaign_commands_against_a_stopped_server_print_one_line() -> None:
+    from fabloop.local import free_port
+
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    for argv in (["campaign", "list"], ["campaign", "show", "3"], ["campaign", "create", "--name", "x"]):
+        r = CliRunner().invoke(app, [*argv, "--server", url, "--token", "fbl_x"])
+        assert r.exit_code == 1, r.output
+        assert r.exception is None or isinstance(r.exception, SystemExit)
+        lines = [ln for ln in r.output.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith(f"cannot reach the fabloop server at {url}"), r.output
+        assert "Traceback" not in r.output
