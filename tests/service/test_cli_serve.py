@@ -93,3 +93,18 @@ def test_campaign_commands_against_a_stopped_server_print_one_line() -> None:
         lines = [ln for ln in r.output.splitlines() if ln.strip()]
         assert len(lines) == 1 and lines[0].startswith(f"cannot reach the fabloop server at {url}"), r.output
         assert "Traceback" not in r.output
+
+
+def test_the_sign_in_page_suggests_a_token_create_line_that_works(tmp_path) -> None:
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).parents[2] / "service/dashboard/templates/login.html").read_text()
+    line = re.search(r"<code>(fabloop token create [^<]+)</code>", page)
+    assert line, "the sign-in page names a token create command"
+    url = f"sqlite:///{tmp_path / 'lab.db'}"
+    assert CliRunner().invoke(app, ["db", "upgrade", "--db", url]).exit_code == 0
+    argv = line.group(1).replace("NAME", "ana").replace("DATABASE_URL", url).split()[1:]
+    r = CliRunner().invoke(app, argv)
+    assert r.exit_code == 0, r.output
+    assert r.output.strip().splitlines()[-1].startswith("fbl_")
