@@ -316,7 +316,8 @@ class CampaignCreate(_Request):
     wafer_budget: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=1000)] = 6
     #: Controller trials per robot (the paper's N_c).
     trials_per_robot: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=10_000)] = 30
-    #: Initial random controllers before GP-UCB (the paper's init_uc).
+    #: Initial random controllers before the model-based search (the paper's init_uc); when not given,
+    #: 5 or ``trials_per_robot``, whichever is smaller.
     n_init_controllers: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=10_000)] = 5
     init_design: InitDesign = "sobol"
     ucb: UcbSpec = Field(default_factory=UcbSpec)
@@ -362,6 +363,9 @@ class CampaignCreate(_Request):
 
     @model_validator(mode="after")
     def _check_budget(self) -> CampaignCreate:
+        if "n_init_controllers" not in self.model_fields_set:
+            # the default must not refuse a short campaign (3 trials per robot on a test stand)
+            self.n_init_controllers = min(self.n_init_controllers, self.trials_per_robot)
         if self.n_init_controllers > self.trials_per_robot:
             raise ValueError(
                 f"n_init_controllers ({self.n_init_controllers}) exceeds trials_per_robot ({self.trials_per_robot})"

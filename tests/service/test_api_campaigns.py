@@ -191,3 +191,20 @@ def test_unknown_ids_are_404_with_codes(api: Api) -> None:
     assert r.status_code == 404 and r.json()["code"] == "claim_not_found"
     assert api.get("/api/v1/campaigns/abc").status_code == 422
     assert api.get(f"/api/v1/campaigns/{2**63}").status_code == 422
+
+
+def test_a_short_campaign_is_accepted_with_the_default_initial_controllers(api: Api) -> None:
+    """3 trials per robot on a test stand: the default of 5 random controllers becomes 3, not a 422."""
+    body = small_campaign(trials_per_robot=3)
+    del body["n_init_controllers"]
+    r = api.post("/api/v1/campaigns", body)
+    assert r.status_code == 201, r.text
+    assert r.json()["n_init_controllers"] == 3
+    body = small_campaign(trials_per_robot=30)
+    del body["n_init_controllers"]
+    assert api.post("/api/v1/campaigns", body).json()["n_init_controllers"] == 5
+    # asked for explicitly, more than the trials is still refused
+    assert (
+        api.post("/api/v1/campaigns", small_campaign(trials_per_robot=3, n_init_controllers=5)).status_code
+        == 422
+    )
