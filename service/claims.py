@@ -188,7 +188,7 @@ def record_trial(
 
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, ControllerOutOfSpace,
-        IdempotencyConflict, TrialIndexTaken.
+        IdempotencyConflict, TrialIndexTaken, TrialIndexOutOfBudget.
     """
 
     def write(session: Session) -> tuple[TrialPublic, bool]:
@@ -225,6 +225,7 @@ def record_trial(
         if ended_retry is not None:
             row, morphology = trials.match_stored(ended_retry, fields), None
         else:
+            trials.check_worker_index(ctx, session, claim.campaign_id, body.index)
             row, morphology = trials.insert_trial(session, fields)
         if morphology is None:
             return views.trial_public(row, row.robot.morphology), False

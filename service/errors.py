@@ -140,6 +140,16 @@ class TrialIndexTaken(Conflict):
     code = "trial_index_taken"
 
 
+class TrialIndexOutOfBudget(Conflict):
+    """A worker's trial post at an index at or past the campaign's ``trials_per_robot``.
+
+    Staff manual trials (``POST /robots/{id}/trials``) are not bounded: they take the robot's next index,
+    so a stand run after the budget is spent is stored beyond it.
+    """
+
+    code = "trial_index_out_of_budget"
+
+
 class NoTrials(Conflict):
     """Completing a claim whose robot has no trial (release it instead)."""
 

@@ -252,6 +252,18 @@ def fence_claim(session: Session, claim_id: int) -> ClaimFence:
     return ClaimFence._make(row)
 
 
+def trials_per_robot(session: Session, campaign_id: int) -> int:
+    """The campaign's trial budget per robot (fixed when the campaign is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    budget = session.scalar(select(Campaign.trials_per_robot).where(Campaign.id == campaign_id))
+    if budget is None:
+        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
+    return int(budget)
+
+
 def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]:
     """The campaign's controller space (fixed when the campaign is created).
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from optimizer import Space
 from service import repository
 from service.context import ServiceContext
-from service.errors import ControllerOutOfSpace, IdempotencyConflict, TrialIndexTaken
+from service.errors import ControllerOutOfSpace, IdempotencyConflict, TrialIndexOutOfBudget, TrialIndexTaken
 from service.models import ControllerTrial
 from service.schemas import check_controller, optimizer_space
 
@@ -33,6 +33,25 @@ def controller_space(ctx: ServiceContext, session: Session, campaign_id: int) ->
     if space is None:
         space = ctx.cache[key] = optimizer_space(repository.controller_space(session, campaign_id))
     return space
+
+
+def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, index: int) -> None:
+    """Refuse a worker's trial index at or past the campaign's ``trials_per_robot`` (cached per process,
+    fixed when the campaign is made). Staff manual trials are not checked (docs/reliability.md).
+
+    Raises:
+        TrialIndexOutOfBudget: ``detail`` holds the index and the budget.
+    """
+    key = ("trials_per_robot", campaign_id)
+    budget = ctx.cache.get(key)
+    if budget is None:
+        budget = ctx.cache[key] = repository.trials_per_robot(session, campaign_id)
+    if index >= budget:
+        raise TrialIndexOutOfBudget(
+            f"trial index {index} is past the campaign's budget: indices 0 to {budget - 1} "
+            f"(trials_per_robot = {budget})",
+            detail={"index": index, "trials_per_robot": budget},
+        )
 
 
 def checked_controller(space: Space, controller: list[float]) -> list[float]:

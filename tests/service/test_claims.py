@@ -281,6 +281,22 @@ def test_worker_cannot_touch_another_workers_claim_and_staff_cannot_post(api: Ap
     assert api.client.get("/health").status_code == 200
 
 
+def test_worker_trial_index_is_bounded_by_the_budget(api: Api) -> None:
+    """A worker's index at or past ``trials_per_robot`` is a 409 that stores nothing (issue 14 item 6)."""
+    api.post("/api/v1/campaigns", small_campaign())  # trials_per_robot = 4
+    g = _claim(api)
+    before = _counts(api)
+    for index in (4, 5, 2**31 - 1):
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, index, 1.0), role="worker")
+        assert r.status_code == 409, r.text
+        assert r.json()["code"] == "trial_index_out_of_budget"
+        assert r.json()["detail"] == {"index": index, "trials_per_robot": 4}
+        assert "indices 0 to 3" in r.json()["message"]
+    assert _counts(api) == before
+    r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, 3, 1.0), role="worker")
+    assert r.status_code == 201, r.text  # the last index of the budget is fine, in any order
+
+
 def test_manual_real_stand_trial(api: Api) -> None:
     api.post("/api/v1/campaigns", small_campaign())
     g = _claim(api)
@@ -303,10 +319,11 @@ def test_manual_real_stand_trial(api: Api) -> None:
 
 
 def test_campaign_trials_cursor(api: Api) -> None:
-    c = api.post("/api/v1/campaigns", small_campaign()).json()
+    c = api.post("/api/v1/campaigns", small_campaign(trials_per_robot=5)).json()
     g = _claim(api)
     for i in range(5):
-        api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, i, float(i)), role="worker")
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, i, float(i)), role="worker")
+        assert r.status_code == 201, r.text
     page = api.get(f"/api/v1/campaigns/{c['id']}/trials?limit=3", role="worker").json()
     assert [t["index"] for t in page["items"]] == [0, 1, 2]
     page2 = api.get(f"/api/v1/campaigns/{c['id']}/trials?after={page['next_cursor']}", role="worker").json()

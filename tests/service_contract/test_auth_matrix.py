@@ -152,6 +152,16 @@ def _fresh_claim(ctx: Ctx, *, with_trial: bool = False) -> dict[str, Any]:
     return {"grant": grant}
 
 
+def _fresh_claim_with_budget(ctx: Ctx) -> dict[str, Any]:
+    """A claim on a campaign whose budget has an index for every caller (a worker's index must be below
+    ``trials_per_robot``)."""
+    campaign = _fresh_campaign(ctx, trials_per_robot=len(CALLERS) + 1)["campaign"]
+    body = {"worker_name": "worker-a", "campaign_id": campaign["id"]}
+    r = ctx.api.post("/api/v1/claims", body, role="worker")
+    assert r.status_code == 201, r.text
+    return {"grant": r.json()}
+
+
 def _export(ctx: Ctx) -> dict[str, Any]:
     r = ctx.api.get(f"/api/v1/campaigns/{ctx.seeded.auto_campaign['id']}/export")
     assert r.status_code == 200, r.text
@@ -333,7 +343,7 @@ ROUTES: dict[tuple[str, str], Rule] = {
         Access.OWNER, _post(_claim_path("heartbeat"), _epoch), prepare=_fresh_claim
     ),
     ("POST", "/api/v1/claims/{claim_id}/trials"): Rule(
-        Access.OWNER, _post(_claim_path("trials"), _claim_trial), prepare=_fresh_claim
+        Access.OWNER, _post(_claim_path("trials"), _claim_trial), prepare=_fresh_claim_with_budget
     ),
     ("POST", "/api/v1/claims/{claim_id}/complete"): Rule(
         Access.OWNER,
