@@ -41,6 +41,37 @@ from fabloop.bench.compare_presets import BASELINE_METHODS, HPC_METHODS, Preset
 
 #: ``evaluate(theta_m (3,), theta_c (8,)) -> {"reward", "dx", "dy", "saturation_fraction", "fell_over", "wall_s"}``.
 EvaluateFn = Callable[[np.ndarray, np.ndarray], dict[str, Any]]
+
+
+class Snap(Protocol):
+    """Where a resumed HPC-BBO run takes the logged points (``compare_run.ReplayingEvaluator``).
+
+    Another machine's BLAS can round a proposal differently in the last bits; a model fit and an
+    acquisition maximiser amplify that (measured: 1e-15 at the first model-based trial, 8e-8 ten trials
+    later). Telling the optimiser the *logged* point of a proposal that differs from it by less than a
+    physically meaningless tolerance keeps it on the logged run, so the replay reaches the end of the
+    logged prefix instead of re-simulating from the first rounding difference.
+    """
+
+    def wafer(self, cycle: int, wafer: np.ndarray) -> np.ndarray:
+        """The wafer's morphologies, each replaced by the logged one of its slot when within tolerance."""
+        ...
+
+    def controller(self, theta_m: np.ndarray, theta_c: np.ndarray) -> np.ndarray:
+        """The proposed controller, replaced by the next logged one when within tolerance."""
+        ...
+
+
+class _NoSnap:
+    """A fresh run: every proposal is taken as it is."""
+
+    def wafer(self, cycle: int, wafer: np.ndarray) -> np.ndarray:
+        return wafer
+
+    def controller(self, theta_m: np.ndarray, theta_c: np.ndarray) -> np.ndarray:
+        return theta_c
+
+
 #: Receives each evaluation row (a JSON-ready dict) as soon as it is made.
 RecordFn = Callable[[dict[str, Any]], None]
 #: The simulator's credibility figures (``sim.credibility.FIGURE_NAMES``), copied into a row when the
@@ -154,7 +185,15 @@ class RunLog:
         self._record(row)
 
 
-def run_method(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, record: RecordFn) -> None:
+def run_method(
+    method: str,
+    seed: int,
+    preset: Preset,
+    evaluate: EvaluateFn,
+    record: RecordFn,
+    *,
+    snap: Snap | None = None,
+) -> None:
     """Run one (method, seed) of the comparison to its budget.
 
     Args:
@@ -163,13 +202,14 @@ def run_method(method: str, seed: int, preset: Preset, evaluate: EvaluateFn, rec
         preset: The budgets.
         evaluate: The evaluator (the PyBullet hexapod, or a replay of logged results).
         record: Callback receiving each evaluation row.
+        snap: A resumed run's logged points (HPC-BBO methods; the baselines replay exactly or not at all).
 
     Raises:
         ValueError: on an unknown method.
     """
     log = RunLog(method, seed, record)
     if method in HPC_METHODS:
-        _run_hpc(method, seed, preset, evaluate, log)
+        _run_hpc(method, seed, preset, evaluate, log, snap=snap or _NoSnap())
     elif method in BASELINE_METHODS:
         _run_baseline(method, seed, preset, evaluate, log)
     else:
@@ -251,11 +291,12 @@ def _step(
     robot: int,
     slot: int,
     trial: int,
+    snap: Snap,
 ) -> tuple[np.ndarray, float, bool]:
     """One ask -> evaluate -> tell on one robot; returns ``(theta_c, reward, was_bo_phase)``."""
     is_bo = not search.in_random_phase()
     t0 = time.perf_counter()
-    theta_c = np.asarray(search.ask(), dtype=float)
+    theta_c = snap.controller(theta_m, np.asarray(search.ask(), dtype=float))
     ask_s = time.perf_counter() - t0
     result = evaluate(theta_m, theta_c)
     search.tell(theta_c, float(result["reward"]))
@@ -282,10 +323,12 @@ def _run_hpc(
     log: RunLog,
     *,
     spaces: tuple[Any, Any] | None = None,
+    snap: Snap | None = None,
 ) -> None:
     from optimizer import UcbSettings, propose_wafer
 
     spaces = spaces if spaces is not None else _paper_spaces()
+    snap = snap or _NoSnap()
     morphology_space = spaces[1]
     contextual = method != "hpc-bbo"
     rng_morph = np.random.default_rng([seed, 0])
@@ -308,10 +351,11 @@ def _run_hpc(
             ),
             dtype=float,
         )
+        wafer = snap.wafer(w + 1, wafer)
         robots = list(range(robot, robot + len(wafer)))
         if method == "hpc-bbo-contextual-parallel":
             scores, trials, hyper = _tune_wafer_parallel(
-                preset, seed, w + 1, robots, wafer, campaign, hyper, evaluate, log, spaces=spaces
+                preset, seed, w + 1, robots, wafer, campaign, hyper, evaluate, log, spaces=spaces, snap=snap
             )
         else:
             scores, trials = [], []
@@ -320,7 +364,7 @@ def _run_hpc(
                 if contextual:
                     _tell_shared(search, campaign + trials)
                 best, own = _tune_robot(
-                    preset, search, theta_m, evaluate, log, cycle=w + 1, robot=r, slot=slot
+                    preset, search, theta_m, evaluate, log, cycle=w + 1, robot=r, slot=slot, snap=snap
                 )
                 if contextual and search.hyperparameters is not None:
                     hyper = search.hyperparameters
@@ -352,6 +396,7 @@ def _tune_robot(
     cycle: int,
     robot: int,
     slot: int,
+    snap: Snap,
 ) -> tuple[float, list[_Trial]]:
     """Tune one robot to ``n_ctrl_iters`` model-based trials; returns ``(R*, its trials)``."""
     trials: list[_Trial] = []
@@ -359,7 +404,7 @@ def _tune_robot(
     n_bo = 0
     while n_bo < preset.n_ctrl_iters:
         theta_c, y, is_bo = _step(
-            search, theta_m, evaluate, log, cycle=cycle, robot=robot, slot=slot, trial=len(trials)
+            search, theta_m, evaluate, log, cycle=cycle, robot=robot, slot=slot, trial=len(trials), snap=snap
         )
         trials.append(_Trial(theta_m, theta_c, y))
         if is_bo:
@@ -380,6 +425,7 @@ def _tune_wafer_parallel(
     log: RunLog,
     *,
     spaces: tuple[Any, Any],
+    snap: Snap,
 ) -> tuple[list[float], list[_Trial], Any]:
     """Tune the robots of one wafer together, round-robin, sharing new trials every ``share_every`` rounds.
 
@@ -402,7 +448,15 @@ def _tune_wafer_parallel(
             if n_bo[k] >= preset.n_ctrl_iters:
                 continue
             theta_c, y, is_bo = _step(
-                searches[k], wafer[k], evaluate, log, cycle=cycle, robot=robots[k], slot=k, trial=len(own[k])
+                searches[k],
+                wafer[k],
+                evaluate,
+                log,
+                cycle=cycle,
+                robot=robots[k],
+                slot=k,
+                trial=len(own[k]),
+                snap=snap,
             )
             trial = _Trial(wafer[k], theta_c, y)
             own[k].append(trial)

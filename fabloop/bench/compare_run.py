@@ -9,9 +9,12 @@ Layout of a run directory ``runs/<name>/``::
 
 Resume (``--resume``): finished runs are skipped. An interrupted run is re-executed from its seed, and
 the logged evaluations of its ``.part`` file are replayed instead of re-simulated for as long as the
-optimiser asks for exactly the logged points (the optimiser and the simulator are both deterministic,
-so this normally covers the whole prefix); from the first difference on, the episodes are simulated
-again. The finished file is therefore identical to an uninterrupted run, up to wall times.
+optimiser asks for the logged points (the optimiser and the simulator are both deterministic, so this
+normally covers the whole prefix); from the first difference on, the episodes are simulated again. On
+the same machine the finished file is identical to an uninterrupted run, up to wall times. On another
+machine the last bits of a proposal can differ (another BLAS build or CPU); an HPC-BBO proposal within
+:data:`SNAP_ATOL` of the logged point (per parameter, in its own units) is taken as that point, so the
+optimiser goes on from the logged data exactly (``compare_methods.Snap``).
 """
 
 from __future__ import annotations
@@ -31,6 +34,10 @@ from fabloop.bench.compare_presets import BASELINE_METHODS, METHODS, Preset
 
 MANIFEST = "manifest.json"
 ROWS_DIR = "rows"
+#: Largest difference, per parameter and in its own units (rad/s, rad, leg-length scale), between a
+#: resumed HPC-BBO proposal and its logged point for the logged one to be taken. Far below anything a
+#: controller or a fabricated leg can resolve; far above the rounding seen across machines (1e-8).
+SNAP_ATOL = 1e-6
 #: Manifest fields that must match for ``--resume`` (methods and seeds may grow).
 _FIXED_KEYS = ("preset", "sim_config_hash")
 
@@ -232,6 +239,37 @@ class ReplayingEvaluator:
         self._i = 0
         self.replayed = 0
         self.simulated = 0
+        self.snapped = 0  # proposals replaced by a logged point that differed from them
+
+    def wafer(self, cycle: int, wafer: Any) -> Any:
+        """The wafer with each morphology replaced by its slot's logged one when within :data:`SNAP_ATOL`."""
+        import numpy as np
+
+        out = np.array(wafer, dtype=float, copy=True)
+        for row in self._logged[self._i :]:
+            if row.get("cycle") == cycle and 0 <= row.get("slot", -1) < len(out):
+                logged = np.asarray(row["theta_m"], dtype=float)
+                slot = int(row["slot"])
+                if logged.shape == out[slot].shape and np.allclose(logged, out[slot], rtol=0, atol=SNAP_ATOL):
+                    self.snapped += int(not np.array_equal(logged, out[slot]))
+                    out[slot] = logged
+        return out
+
+    def controller(self, theta_m: Any, theta_c: Any) -> Any:
+        """The proposal, or the next logged controller when both points are within :data:`SNAP_ATOL`."""
+        import numpy as np
+
+        if self._i >= len(self._logged):
+            return theta_c
+        row = self._logged[self._i]
+        logged_c = np.asarray(row["theta_c"], dtype=float)
+        close = np.allclose(row["theta_m"], theta_m, rtol=0, atol=SNAP_ATOL) and np.allclose(
+            logged_c, theta_c, rtol=0, atol=SNAP_ATOL
+        )
+        if not close:
+            return theta_c
+        self.snapped += int(not np.array_equal(logged_c, theta_c))
+        return logged_c
 
     def __call__(self, theta_m: Any, theta_c: Any) -> dict[str, Any]:
         """Result of one episode (replayed when the point matches the next logged one)."""
@@ -270,7 +308,7 @@ def run_task(spec: TaskSpec) -> dict[str, Any]:
         spec: The task.
 
     Returns:
-        ``{"method", "seed", "n_rows", "replayed", "simulated", "wall_s", "best"}``.
+        ``{"method", "seed", "n_rows", "replayed", "snapped", "simulated", "wall_s", "best"}``.
     """
     from fabloop.bench.compare_methods import run_method
 
@@ -319,7 +357,7 @@ def run_task(spec: TaskSpec) -> dict[str, Any]:
                 best = max(best, row["reward"])
             _report(("advance", spec.stem, 1))
 
-        run_method(spec.method, spec.seed, preset, evaluate, record)
+        run_method(spec.method, spec.seed, preset, evaluate, record, snap=replay)
     os.replace(current, spec.final_path)
     for leftover in (spec.part_path, side):
         if leftover.exists():
@@ -330,6 +368,7 @@ def run_task(spec: TaskSpec) -> dict[str, Any]:
         "seed": spec.seed,
         "n_rows": n_rows,
         "replayed": replay.replayed,
+        "snapped": replay.snapped,
         "simulated": replay.simulated,
         "wall_s": time.perf_counter() - start,
         "best": best,

@@ -148,6 +148,38 @@ def test_resume_replays_an_interrupted_run(quick_run: tuple[Path, Path, dict], t
     assert out["runs"] == [] and out["skipped"] == 1
 
 
+@pytest.mark.parametrize("method", ["hpc-bbo-contextual", "hpc-bbo-contextual-parallel"])
+def test_resume_from_another_machine_takes_the_logged_points(
+    quick_run: tuple[Path, Path, dict], tmp_path: Path, method: str
+) -> None:
+    """A prefix logged where BLAS rounds differently (points off by 1e-9) is still replayed in full."""
+    from fabloop.bench.compare_run import run_compare
+
+    run_dir, _, _ = quick_run
+    p = PRESETS["quick"]
+    full = read_rows(run_dir / "rows" / f"{method}__seed0.jsonl")
+    prefix = full[:14]
+    for key in ("theta_c", "theta_m"):
+        values = np.array([r[key] for r in full])
+        low, high = values.min(axis=0), values.max(axis=0)
+        for r in prefix:  # nudge interior coordinates only, so every nudged point stays in the box
+            r[key] = [v + 1e-9 if lo < v < hi else v for v, lo, hi in zip(r[key], low, high, strict=True)]
+    work = tmp_path / "run"
+    (work / "rows").mkdir(parents=True)
+    (work / "manifest.json").write_text((run_dir / "manifest.json").read_text())
+    (work / "rows" / f"{method}__seed0.jsonl.part").write_text("".join(json.dumps(r) + "\n" for r in prefix))
+    (summary,) = run_compare(work, p, [method], [0], jobs=1, resume=True, argv=["test"], show_progress=False)[
+        "runs"
+    ]
+    assert summary["replayed"] == 14 and summary["snapped"] >= 10
+    assert summary["simulated"] == len(full) - 14
+    again = read_rows(work / "rows" / f"{method}__seed0.jsonl")
+    pick = lambda r: (r["theta_c"], r["theta_m"], r["reward"])  # noqa: E731
+    assert [pick(r) for r in again[:14]] == [
+        pick(r) for r in prefix
+    ]  # the logged points, not re-rounded ones
+
+
 def test_curves_and_tables() -> None:
     base = {"run_id": "x/seed0", "method": "x", "seed": 0, "theta_c": [0.0] * 8, "wall_s": 0.1}
     rows = [
