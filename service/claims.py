@@ -18,7 +18,7 @@ import logging
 from datetime import datetime, timedelta
 from typing import NamedTuple, TypeVar
 
-from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session
 
 from service import repository, trials, views, wafers
@@ -26,6 +26,7 @@ from service.auth import SYSTEM_ACTOR, Principal
 from service.context import ServiceContext
 from service.errors import (
     ClaimNotActive,
+    ClaimRequestEnded,
     FabloopError,
     LeaseExpired,
     NotClaimOwner,
@@ -62,6 +63,18 @@ def _fenced(session: Session, principal: Principal, claim_id: int, epoch: int, n
     """Lock the claim and check ownership, state, epoch and lease, in that order."""
     claim = repository.get(session, Claim, claim_id, lock=True)
     _check_owner(claim, principal)
+    return _check_live(claim, epoch, now)
+
+
+def _fenced_or_repeat(
+    session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime, ended: ClaimStatus
+) -> Claim:
+    """Like :func:`_fenced`, but a claim already ended as ``ended`` at ``epoch`` is returned as it is:
+    the owner repeating a complete or a release whose answer it lost (docs/reliability.md §1)."""
+    claim = repository.get(session, Claim, claim_id, lock=True)
+    _check_owner(claim, principal)
+    if claim.status == ended.value and claim.epoch == epoch:
+        return claim
     return _check_live(claim, epoch, now)
 
 
@@ -102,14 +115,28 @@ def _check_owner(claim: Claim | ClaimFence, principal: Principal) -> None:
 def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | None) -> ClaimGranted | None:
     """Claim the next ready robot for the calling worker (one write transaction).
 
+    With a ``request_id``, the request is idempotent per token: a repeat (the worker lost the answer)
+    gets the grant of the claim the first one made while that claim's lease holds, and makes no second
+    claim. Two repeats racing on two replicas meet at the UNIQUE (token, request id); the loser is run
+    again and finds the winner's claim.
+
     Returns:
         The grant, or ``None`` when no robot is ready (the route answers 204).
+
+    Raises:
+        ClaimRequestEnded: a repeat whose claim has ended since (lapsed, completed or released).
     """
     body = body or ClaimRequest()
     worker = body.worker_name or principal.name
 
     def write(session: Session) -> ClaimGranted | None:
         now = ctx.clock.now()
+        if body.request_id is not None:
+            earlier = repository.claim_of_request(
+                session, token_id=principal.token_id, request_id=body.request_id
+            )
+            if earlier is not None:
+                return _repeated_grant(session, earlier, now)
         robot = repository.claim_next_robot(session, campaign_id=body.campaign_id)
         if robot is None:
             return None
@@ -126,6 +153,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             claimed_at=now,
             lease_expires_at=now + timedelta(seconds=campaign.lease_s),
             end_reason="",
+            request_id=body.request_id if principal.token_id is not None else None,
         )
         session.add(claim)
         wafer = repository.get(session, Wafer, robot.wafer_id)
@@ -143,19 +171,46 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             epoch=epoch,
             worker=worker,
         )
-        trials = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot.id)]
-        return ClaimGranted(
-            claim_id=claim.id,
-            epoch=epoch,
-            lease_expires_at=claim.lease_expires_at,
-            lease_s=campaign.lease_s,
-            heartbeat_s=campaign.lease_s / 3,
-            robot=views.robot_public(robot),
-            campaign=views.campaign_settings(campaign),
-            trials=trials,
-        )
+        return _grant(session, claim, robot, campaign)
 
-    return ctx.db.write(write)
+    try:
+        return ctx.db.write(write)
+    except IntegrityError:
+        if body.request_id is None:
+            raise
+        return ctx.db.write(write)  # a racing repeat committed first: its claim is found now
+
+
+def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign) -> ClaimGranted:
+    """The answer to a claim (first or repeated): the lease, the robot, its campaign, its trials."""
+    trials = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot.id)]
+    return ClaimGranted(
+        claim_id=claim.id,
+        epoch=claim.epoch,
+        lease_expires_at=claim.lease_expires_at,
+        lease_s=campaign.lease_s,
+        heartbeat_s=campaign.lease_s / 3,
+        robot=views.robot_public(robot),
+        campaign=views.campaign_settings(campaign),
+        trials=trials,
+    )
+
+
+def _repeated_grant(session: Session, claim: Claim, now: datetime) -> ClaimGranted:
+    """The grant of a repeated claim request, while the claim it made is active and within its lease.
+
+    Raises:
+        ClaimRequestEnded: the claim has ended, or its lease lapsed (the reaper will re-queue it).
+    """
+    if claim.status != ClaimStatus.ACTIVE.value or now >= claim.lease_expires_at:
+        state = claim.status if claim.status != ClaimStatus.ACTIVE.value else "lapsed"
+        raise ClaimRequestEnded(
+            f"this request already made claim {claim.id}, which has ended ({state}); "
+            "claim again with a new request_id",
+            detail={"claim_id": claim.id, "status": state},
+        )
+    robot = repository.get(session, Robot, claim.robot_id)
+    return _grant(session, claim, robot, repository.get(session, Campaign, claim.campaign_id))
 
 
 def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: Heartbeat) -> LeaseStatus:
@@ -244,12 +299,17 @@ def complete_claim(
 
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, NoTrials.
+
+    A repeat by the claim's owner at the same epoch (the worker lost the answer) answers the robot as
+    it is, changing nothing.
     """
 
     def write(session: Session) -> tuple[RobotPublic, bool]:
         now = ctx.clock.now()
-        claim = _fenced(session, principal, claim_id, body.epoch, now)
+        claim = _fenced_or_repeat(session, principal, claim_id, body.epoch, now, ClaimStatus.COMPLETED)
         robot = repository.get(session, Robot, claim.robot_id, lock=True)
+        if claim.status == ClaimStatus.COMPLETED.value:
+            return views.robot_public(robot), False  # a repeat: the stored outcome
         rows = repository.robot_trials(session, robot.id)
         if not rows:
             raise NoTrials(f"robot {robot.id} has no trial; release the claim instead")
@@ -278,14 +338,18 @@ def release_claim(
 ) -> RobotPublic:
     """Give a robot back (ready again, attempt refunded), or mark it failed with ``failed=True``.
 
+    A repeat by the claim's owner at the same epoch answers the robot as it is, changing nothing.
+
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired.
     """
 
     def write(session: Session) -> tuple[RobotPublic, bool]:
         now = ctx.clock.now()
-        claim = _fenced(session, principal, claim_id, body.epoch, now)
+        claim = _fenced_or_repeat(session, principal, claim_id, body.epoch, now, ClaimStatus.RELEASED)
         robot = repository.get(session, Robot, claim.robot_id, lock=True)
+        if claim.status == ClaimStatus.RELEASED.value:
+            return views.robot_public(robot), False  # a repeat: the stored outcome
         claim.release(now, body.reason)
         ended = False
         if body.failed:

@@ -116,6 +116,13 @@ class ClaimNotActive(Conflict):
     code = "claim_not_active"
 
 
+class ClaimRequestEnded(Conflict):
+    """A repeated ``POST /claims`` whose claim has since ended (its lease lapsed, or it was completed or
+    released): the worker sends a new request id to claim again."""
+
+    code = "claim_request_ended"
+
+
 class StaleEpoch(Conflict):
     """A write whose fencing epoch is not the claim's epoch."""
 

@@ -361,6 +361,8 @@ class Claim(Base):
     __tablename__ = "claim"
     __table_args__ = (
         UniqueConstraint("robot_id", "epoch"),
+        # A worker's retry of a claim whose answer it lost names the same request (docs/reliability.md).
+        UniqueConstraint("token_id", "request_id"),
         CheckConstraint(_enum_check("status", ClaimStatus), name="status"),
         CheckConstraint("epoch >= 1", name="epoch"),
         CheckConstraint("attempt >= 1", name="attempt"),
@@ -390,6 +392,8 @@ class Claim(Base):
     heartbeat_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
     ended_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
     end_reason: Mapped[str] = mapped_column(Text, default="")
+    #: The worker's id for the ``POST /claims`` that made this claim (``None``: it sent none).
+    request_id: Mapped[uuid.UUID | None] = mapped_column(Uuid, nullable=True)
 
     robot: Mapped[Robot] = relationship()
 

@@ -387,6 +387,18 @@ def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
 # ----------------------------------------------------------------------------- the worker protocol
 
 
+def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid.UUID) -> Claim | None:
+    """The claim a token made with this request id, locked (``None``: no such request yet)."""
+    if token_id is None:
+        return None
+    return session.scalar(
+        select(Claim)
+        .where(Claim.token_id == token_id, Claim.request_id == request_id)
+        .with_for_update(key_share=True)
+        .execution_options(populate_existing=True)
+    )
+
+
 def claim_next_robot(session: Session, *, campaign_id: int | None = None) -> Robot | None:
     """Lock the next ready robot (oldest first), skipping rows other transactions hold.
 

@@ -640,8 +640,13 @@ class ClaimRequest(_Request):
     worker_name: Name | None = None
     #: Only claim robots of this campaign.
     campaign_id: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=ROW_ID_MAX)] | None = None
+    #: The worker's id for this request, repeated on a retry: the same token and id get the same grant
+    #: while its lease holds, never a second claim (docs/reliability.md §1).
+    request_id: UUID | None = None
 
-    model_config = _examples([{"worker_name": "lab-pc-3/1"}])
+    model_config = _examples(
+        [{"worker_name": "lab-pc-3/1", "request_id": "7b0d5c1e-2f4a-4c8e-9d3b-1a2b3c4d5e6f"}]
+    )
 
 
 class ClaimGranted(_Response):

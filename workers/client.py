@@ -3,7 +3,9 @@
 :class:`ServiceClient` wraps an injected :class:`httpx.Client`: production builds one with
 :meth:`ServiceClient.connect`; tests pass FastAPI's ``TestClient(app)`` (an ``httpx.Client``) or a client
 on an ``httpx.MockTransport``. Each method makes exactly one request; retrying is the caller's choice
-(:mod:`workers.retry`), because only requests that carry an idempotency key may be repeated.
+(:mod:`workers.retry`), because only requests that carry an idempotency key may be repeated: a claim
+with its ``request_id``, a trial with its ``trial_id``, a heartbeat, a complete or a release at the
+claim's epoch (docs/reliability.md §1).
 
 Status codes become typed errors, once, here:
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from typing import Any
+from uuid import UUID
 
 import httpx
 from pydantic import ValidationError
@@ -215,9 +218,13 @@ class ServiceClient:
         *,
         worker_name: str | None = None,
         campaign_id: int | None = None,
+        request_id: UUID | None = None,
         timeout_s: float | None = None,
     ) -> ClaimGranted | None:
         """``POST /claims``: lease the next ready robot.
+
+        With ``request_id`` the call is idempotent: repeated with the same id after a lost answer, it
+        returns the same grant (409 ``claim_request_ended``, a :class:`LeaseLost`, once that claim ended).
 
         Returns:
             The grant (robot, campaign settings, lease, epoch, posted trials), or ``None`` on 204
@@ -226,9 +233,9 @@ class ServiceClient:
         Raises:
             ServerUnavailable, Unauthorized, Forbidden, RequestRejected, ProtocolError.
         """
-        body = ClaimRequest(worker_name=worker_name, campaign_id=campaign_id).model_dump(
-            mode="json", exclude_none=True
-        )
+        body = ClaimRequest(
+            worker_name=worker_name, campaign_id=campaign_id, request_id=request_id
+        ).model_dump(mode="json", exclude_none=True)
         response = self._request("POST", "/claims", json=body, timeout_s=timeout_s)
         if response.status_code == 204 or not response.content:
             return None
@@ -265,6 +272,8 @@ class ServiceClient:
     def complete(self, claim_id: int, epoch: int, *, timeout_s: float | None = None) -> dict[str, Any]:
         """``POST /claims/{id}/complete``: the robot is tuned; its best reward becomes final.
 
+        Idempotent: repeated at the same epoch after a lost answer, it returns the robot as stored.
+
         Returns:
             The server's answer as a mapping (the robot, typically).
 
@@ -286,6 +295,8 @@ class ServiceClient:
         timeout_s: float | None = None,
     ) -> dict[str, Any]:
         """``POST /claims/{id}/release``: give the robot back (or mark it broken with ``failed``).
+
+        Idempotent: repeated at the same epoch after a lost answer, it returns the robot as stored.
 
         Raises:
             LeaseLost, ServerUnavailable, Unauthorized, Forbidden, NotFound, RequestRejected.

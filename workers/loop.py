@@ -488,10 +488,14 @@ class Worker:
         self.stop.graceful.wait(random.uniform(0.5, 1.5) * base_s)
 
     def _claim(self, slot: int) -> ClaimGranted | None:
+        request_id = (
+            uuid.uuid4()
+        )  # one id for this claim and all its retries: a lost answer claims nothing new
         return call_with_retry(
             lambda: self.client.claim(
                 worker_name=self.slot_name(slot),
                 campaign_id=self.settings.campaign_id,
+                request_id=request_id,
                 timeout_s=self.settings.request_timeout_s,
             ),
             what="claim",
@@ -514,6 +518,16 @@ class Worker:
                     claim = self._claim(slot)
                 except ServerUnavailable:
                     break  # interrupted by the stop signal
+                except LeaseLost as exc:
+                    # A retried claim whose first answer was lost, and its lease lapsed meanwhile: the
+                    # reaper re-queues that robot; claim again with a new request id.
+                    emit(
+                        logging.WARNING,
+                        "claim_request_ended",
+                        worker=self.slot_name(slot),
+                        error=str(exc)[:300],
+                    )
+                    continue
                 except (Unauthorized, Forbidden, RequestRejected, NotFound, ProtocolError) as exc:
                     self._fatal(slot, exc)
                     break

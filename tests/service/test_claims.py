@@ -245,7 +245,7 @@ def test_best_reward_is_over_bo_trials_and_complete_needs_a_trial(api: Api) -> N
     trials = api.get(f"/api/v1/robots/{robot['id']}/trials").json()["items"]
     assert str(robot["best_trial_id"]) == trials[2]["trial_id"]
     r = api.post(f"/api/v1/claims/{g['claim_id']}/complete", {"epoch": 1}, role="worker")
-    assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
+    assert r.status_code == 200 and r.json() == robot  # a repeat (lost answer) gets the stored outcome
 
 
 def test_release_gives_the_robot_back_or_fails_it(api: Api) -> None:
@@ -295,6 +295,71 @@ def test_worker_trial_index_is_bounded_by_the_budget(api: Api) -> None:
     assert _counts(api) == before
     r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, 3, 1.0), role="worker")
     assert r.status_code == 201, r.text  # the last index of the budget is fine, in any order
+
+
+def test_a_repeated_claim_request_gets_the_same_grant(api: Api) -> None:
+    """The worker lost the answer to POST /claims and repeats it: same claim, no second robot claimed."""
+    api.post("/api/v1/campaigns", small_campaign())
+    body = {"worker_name": "w", "request_id": str(uuid.uuid4())}
+    first = api.post("/api/v1/claims", body, role="worker")
+    assert first.status_code == 201, first.text
+    before = _counts(api)
+    again = api.post("/api/v1/claims", body, role="worker")
+    assert again.status_code == 201, again.text
+    assert again.json() == first.json()
+    assert _counts(api) == before  # no second claim, no robot stranded
+    robot = api.get(f"/api/v1/robots/{first.json()['robot']['id']}").json()
+    assert robot["attempts"] == 1 and robot["status"] == "claimed"
+    # another token's request with the same id is its own request
+    other = api.post("/api/v1/claims", body, role="worker_b")
+    assert other.status_code == 201 and other.json()["robot"]["id"] != robot["id"]
+    # once the claim has ended, the repeat says so and claims nothing
+    tune_robot(api, first.json())
+    before = _counts(api)
+    r = api.post("/api/v1/claims", body, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "claim_request_ended"
+    assert r.json()["detail"] == {"claim_id": first.json()["claim_id"], "status": "completed"}
+    assert _counts(api) == before
+    # a lapsed lease too (before the reaper ran), then with a new id the worker claims again
+    body = {"worker_name": "w", "request_id": str(uuid.uuid4())}
+    g = api.post("/api/v1/claims", body, role="worker").json()
+    api.clock.advance(2.5)
+    r = api.post("/api/v1/claims", body, role="worker")
+    assert r.status_code == 409 and r.json()["detail"] == {"claim_id": g["claim_id"], "status": "lapsed"}
+    assert claim_cases.reap_expired(api.ctx) == 2  # this claim and worker_b's
+    assert api.get(f"/api/v1/robots/{g['robot']['id']}").json()["status"] == "ready"
+    fresh = api.post("/api/v1/claims", body | {"request_id": str(uuid.uuid4())}, role="worker")
+    assert fresh.status_code == 201 and fresh.json()["claim_id"] != g["claim_id"]
+
+
+def test_repeated_complete_and_release_answer_the_stored_outcome(api: Api) -> None:
+    """A lost answer to /complete or /release: the repeat is a 200 with the robot, changing nothing."""
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    done = tune_robot(api, g)
+    url = f"/api/v1/claims/{g['claim_id']}"
+    before = api.ctx.db.read(lambda s: s.scalar(select(func.count()).select_from(Event)))
+    r = api.post(f"{url}/complete", {"epoch": g["epoch"]}, role="worker")
+    assert r.status_code == 200 and r.json() == done and done["status"] == "done"
+    assert api.ctx.db.read(lambda s: s.scalar(select(func.count()).select_from(Event))) == before
+    assert (
+        api.post(f"{url}/complete", {"epoch": g["epoch"] + 1}, role="worker").json()["code"]
+        == "claim_not_active"
+    )
+    assert (
+        api.post(f"{url}/release", {"epoch": g["epoch"]}, role="worker").json()["code"] == "claim_not_active"
+    )
+    assert api.post(f"{url}/complete", {"epoch": g["epoch"]}, role="worker_b").status_code == 403
+    # release, then its repeat
+    g = _claim(api)
+    url = f"/api/v1/claims/{g['claim_id']}"
+    r1 = api.post(f"{url}/release", {"epoch": g["epoch"], "reason": "stand busy"}, role="worker")
+    r2 = api.post(f"{url}/release", {"epoch": g["epoch"], "reason": "stand busy"}, role="worker")
+    assert (r1.status_code, r2.status_code) == (200, 200) and r2.json() == r1.json()
+    assert r1.json()["status"] == "ready"
+    assert (
+        api.post(f"{url}/complete", {"epoch": g["epoch"]}, role="worker").json()["code"] == "claim_not_active"
+    )
 
 
 def test_manual_real_stand_trial(api: Api) -> None:

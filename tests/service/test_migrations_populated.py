@@ -40,6 +40,7 @@ FIXTURED = [r for r in REVISIONS if uf.fixture_path(r).exists()]
 #: that adds a column lists it here, or the populated-upgrade test fails.
 NEW_COLUMNS: dict[tuple[str, str], Any] = {
     ("api_token", "expires_at"): None,
+    ("claim", "request_id"): None,  # an old claim was made without a request id
 }
 #: Tables a migration created and filled from existing rows (none so far): table -> expected row count
 #: as a function of the fixture. Any other new table must come out empty.

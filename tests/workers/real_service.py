@@ -23,7 +23,7 @@ from service.clock import FakeClock
 from service.config import Settings
 from service.main import create_app
 from service.migrate import upgrade
-from service.models import Campaign, ControllerTrial
+from service.models import Campaign, Claim, ControllerTrial, Robot
 from service.planning import insert_wafer
 from service.repository import get
 
@@ -44,7 +44,7 @@ class _FaultTransport(httpx.BaseTransport):
             response = httpx.Response(503, json={"code": "database_unavailable", "message": "down"})
         else:
             response = self.inner.handle_request(request)
-            if request.method == "POST" and path.endswith("/trials") and h.lose_answers > 0:
+            if request.method == "POST" and path.endswith(h.lose_route) and h.lose_answers > 0:
                 response.read()  # handled and stored; the answer is lost on the way back
                 h.lose_answers -= 1
                 response = httpx.Response(503, json={"code": "unavailable", "message": "answer lost"})
@@ -58,7 +58,7 @@ class _FaultTransport(httpx.BaseTransport):
 
 class RealService:
     """The real app with the fake's handle: ``add_robot``, ``add_trial``, ``steal``, ``go_down``,
-    ``lose_answers``, ``count`` and ``trials``.
+    ``lose_answers`` (on ``lose_route``), ``count``, ``trials``, ``n_claims`` and ``robot_status``.
 
     Args:
         workdir: Where the SQLite file goes.
@@ -86,6 +86,8 @@ class RealService:
         self.down_until = 0.0
         self.down_as_connect_error = False
         self.lose_answers = 0
+        #: The POST route (path suffix) whose answers ``lose_answers`` loses.
+        self.lose_route = "/trials"
         self._stack = contextlib.ExitStack()
         self.url = self._stack.enter_context(serve_in_thread(self.app))
         self._campaign_id: int | None = None
@@ -171,6 +173,13 @@ class RealService:
     def trials(self) -> list[Any]:
         """Every stored trial."""
         return self.ctx.db.read(lambda s: list(s.query(ControllerTrial).all()))
+
+    def n_claims(self) -> int:
+        """Claims ever made."""
+        return self.ctx.db.read(lambda s: s.query(Claim).count())
+
+    def robot_status(self, robot_id: int) -> str:
+        return str(self.ctx.db.read(lambda s: get(s, Robot, robot_id).status))
 
     def count(self, method: str, suffix: str, status: int | None = None) -> int:
         with self.lock:

@@ -124,6 +124,40 @@ def test_post_is_idempotent_across_a_lost_answer(service: Service, client: Servi
     assert len(service.trials) == 1
 
 
+def test_claim_is_idempotent_across_a_lost_answer(service: Service, client: ServiceClient) -> None:
+    """The claim was made but its answer lost: the retry (same request id) gets it; no robot is stranded."""
+    service.lose_route, service.lose_answers = "/claims", 2
+    request_id = uuid.uuid4()
+    grant = call_with_retry(lambda: client.claim(request_id=request_id), what="claim", backoff_max_s=0.05)
+    assert grant is not None and grant.robot.id == 1
+    assert service.count("POST", "/claims") == 3 and service.n_claims() == 1
+    assert client.heartbeat(grant.claim_id, grant.epoch).claim_id == grant.claim_id  # the lease is ours
+
+
+def test_complete_and_release_are_idempotent_across_a_lost_answer(
+    service: Service, client: ServiceClient
+) -> None:
+    grant = client.claim(request_id=uuid.uuid4())
+    assert grant is not None
+    client.post_trial(grant.claim_id, _report(grant.epoch))
+    service.lose_route, service.lose_answers = "/complete", 1
+    robot = call_with_retry(
+        lambda: client.complete(grant.claim_id, grant.epoch), what="complete", backoff_max_s=0.05
+    )
+    assert robot["status"] == "done" and service.robot_status(1) == "done"  # counted completed, once
+    assert service.count("POST", "/complete") == 2
+    service.add_robot(2)
+    grant = client.claim(request_id=uuid.uuid4())
+    assert grant is not None and grant.robot.id == 2
+    service.lose_route, service.lose_answers = "/release", 1
+    robot = call_with_retry(
+        lambda: client.release(grant.claim_id, grant.epoch, reason="stand busy"),
+        what="release",
+        backoff_max_s=0.05,
+    )
+    assert robot["status"] == "ready" and service.robot_status(2) == "ready"
+
+
 def test_409_is_never_retried(service: Service, client: ServiceClient) -> None:
     grant = client.claim()
     assert grant is not None

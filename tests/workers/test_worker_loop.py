@@ -242,6 +242,19 @@ def test_worker_slots_share_the_robots(service: FakeService) -> None:
     assert worker.summary()["robots"]["completed"] == 4  # type: ignore[index]
 
 
+@pytest.mark.parametrize("route", ["/claims", "/complete"])
+def test_a_lost_answer_to_claim_or_complete_costs_nothing(service: FakeService, route: str) -> None:
+    """The worker retries with the same request: one claim, the robot done, counted completed."""
+    service.lose_route, service.lose_answers = route, 1
+    worker = Worker(
+        ServiceClient(service.client(), token=service.token), make_settings(once=True), FakeEvaluator
+    )
+    assert worker.run() == 0
+    assert service.count("POST", route) == 2 and service.n_claims() == 1
+    assert service.robots[1].status == "done" and len(service.robot_trials(1)) == service.trials_per_robot
+    assert worker.summary()["robots"]["completed"] == 1  # type: ignore[index]
+
+
 def test_once_exits_when_nothing_is_ready(service: FakeService) -> None:
     worker = Worker(
         ServiceClient(service.client(), token=service.token), make_settings(once=True), FakeEvaluator

@@ -66,8 +66,12 @@ class FakeService:
     down_until: float = 0.0
     #: Raise httpx.ConnectError instead of answering 503 while down.
     down_as_connect_error: bool = False
-    #: Store the next N trial posts, then lose the answer (503).
+    #: Handle the next N POSTs to ``lose_route``, then lose the answer (503).
     lose_answers: int = 0
+    #: The POST route (path suffix) whose answers ``lose_answers`` loses.
+    lose_route: str = "/trials"
+    #: ``request_id`` of each claim request -> the claim it made.
+    claim_requests: dict[str, int] = field(default_factory=dict)
     #: Called with (method, path) before each request is handled (tests inject stops, delays...).
     hook: Callable[[str, str], None] | None = None
     _lock: threading.RLock = field(default_factory=threading.RLock)
@@ -116,6 +120,13 @@ class FakeService:
         return sorted(
             (t for t in self.trials.values() if t["robot_id"] == robot_id), key=lambda t: t["index"]
         )
+
+    def n_claims(self) -> int:
+        """Claims ever made."""
+        return len(self.claims)
+
+    def robot_status(self, robot_id: int) -> str:
+        return self.robots[robot_id].status
 
     def count(self, method: str, suffix: str, status: int | None = None) -> int:
         return sum(
@@ -223,6 +234,9 @@ class FakeService:
         else:
             with self._lock:
                 response = self._route(method, path, request)
+                if method == "POST" and path.endswith(self.lose_route) and self.lose_answers > 0:
+                    self.lose_answers -= 1  # handled; the answer is lost on the way back
+                    response = _error(503, "unavailable", "answer lost")
         self.requests.append((method, path, response.status_code))
         return response
 
@@ -240,14 +254,37 @@ class FakeService:
             return httpx.Response(200, json={"items": page, "next_cursor": cursor})
         if method == "POST" and len(parts) == 3 and parts[0] == "claims":
             claim_id, action = int(parts[1]), parts[2]
+            ended = {"complete": "completed", "release": "released"}.get(action)
+            claim = self.claims.get(claim_id)
+            if claim is not None and claim.status == ended and claim.epoch == int(body.get("epoch", 0)):
+                return httpx.Response(200, json=self._robot_public(self.robots[claim.robot_id]))  # a repeat
             live = self._live_claim(claim_id, int(body.get("epoch", 0)))
             if isinstance(live, httpx.Response):
                 return live
             return getattr(self, f"_{action}")(live, body)
         return _error(404, "not_found", path)
 
+    def _grant(self, claim: FakeClaim) -> dict[str, Any]:
+        robot = self.robots[claim.robot_id]
+        return {
+            "claim_id": claim.id,
+            "epoch": claim.epoch,
+            "lease_expires_at": (_now() + timedelta(seconds=claim.expires - time.monotonic())).isoformat(),
+            "lease_s": self.lease_s,
+            "heartbeat_s": self.lease_s / 3,
+            "robot": self._robot_public(robot),
+            "campaign": self._settings(),
+            "trials": self.robot_trials(robot.id),
+        }
+
     def _claim(self, body: dict[str, Any]) -> httpx.Response:
         self._reap()
+        request_id = body.get("request_id")
+        if request_id in self.claim_requests:
+            earlier = self.claims[self.claim_requests[request_id]]
+            if earlier.status != "active":
+                return _error(409, "claim_request_ended", f"claim {earlier.id} is {earlier.status}")
+            return httpx.Response(201, json=self._grant(earlier))
         for robot in sorted(self.robots.values(), key=lambda r: r.id):
             if robot.status == "ready":
                 robot.status = "claimed"
@@ -258,17 +295,9 @@ class FakeService:
                 self.claims[cid] = FakeClaim(
                     cid, robot.id, epoch, body.get("worker_name", "?"), time.monotonic() + self.lease_s
                 )
-                grant = {
-                    "claim_id": cid,
-                    "epoch": epoch,
-                    "lease_expires_at": (_now() + timedelta(seconds=self.lease_s)).isoformat(),
-                    "lease_s": self.lease_s,
-                    "heartbeat_s": self.lease_s / 3,
-                    "robot": self._robot_public(robot),
-                    "campaign": self._settings(),
-                    "trials": self.robot_trials(robot.id),
-                }
-                return httpx.Response(201, json=grant)
+                if request_id is not None:
+                    self.claim_requests[request_id] = cid
+                return httpx.Response(201, json=self._grant(self.claims[cid]))
         return httpx.Response(204)
 
     def _heartbeat(self, claim: FakeClaim, body: dict[str, Any]) -> httpx.Response:
@@ -289,9 +318,6 @@ class FakeService:
             stored = self.trials[key]
             if stored["controller"] != report.controller or stored["reward"] != report.reward:
                 return _error(409, "idempotency_conflict", "same trial_id, different payload")
-            if self.lose_answers > 0:
-                self.lose_answers -= 1
-                return _error(503, "unavailable", "answer lost")
             return httpx.Response(200, json=stored)
         if any(t["index"] == report.index for t in self.robot_trials(claim.robot_id)):
             return _error(409, "trial_index_taken", f"trial index {report.index} exists")
@@ -306,9 +332,6 @@ class FakeService:
             report.provenance.model_dump(),
             report.metrics,
         )
-        if self.lose_answers > 0:
-            self.lose_answers -= 1
-            return _error(503, "unavailable", "answer lost")
         return httpx.Response(201, json=row)
 
     def _complete(self, claim: FakeClaim, body: dict[str, Any]) -> httpx.Response:
