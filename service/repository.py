@@ -124,9 +124,16 @@ def robots_of_campaign(session: Session, campaign_id: int) -> Sequence[Robot]:
     return session.scalars(select(Robot).where(Robot.campaign_id == campaign_id).order_by(Robot.id)).all()
 
 
-def robot_trials(session: Session, robot_id: int) -> Sequence[ControllerTrial]:
-    """A robot's trials by index."""
-    stmt = select(ControllerTrial).where(ControllerTrial.robot_id == robot_id).order_by(ControllerTrial.index)
+def robot_trials(
+    session: Session, robot_id: int, *, start: int = 0, limit: int | None = None
+) -> Sequence[ControllerTrial]:
+    """A robot's trials by index (from index ``start``; at most ``limit`` of them, all by default)."""
+    stmt = (
+        select(ControllerTrial)
+        .where(ControllerTrial.robot_id == robot_id, ControllerTrial.index >= start)
+        .order_by(ControllerTrial.index)
+        .limit(limit)
+    )
     return session.scalars(stmt).all()
 
 

@@ -16,7 +16,7 @@ from service.auth import Principal
 from service.context import ServiceContext
 from service.errors import RobotNotTestable
 from service.models import Robot
-from service.schemas import ManualTrial, RobotPublic, RobotStatus, TrialPublic, TrialsPage
+from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, RobotStatus, TrialPublic, TrialsPage
 
 
 def robot_public(session: Session, robot_id: int) -> RobotPublic:
@@ -28,15 +28,18 @@ def robot_public(session: Session, robot_id: int) -> RobotPublic:
     return views.robot_public(repository.get(session, Robot, robot_id))
 
 
-def robot_trials(session: Session, robot_id: int) -> TrialsPage:
-    """Every trial of a robot, by index (a robot has at most a few thousand).
+def robot_trials(session: Session, robot_id: int, *, start: int = 0, limit: int = PAGE_MAX) -> TrialsPage:
+    """One page of a robot's trials by index, from index ``start``.
+
+    ``next_cursor`` is the index to pass as ``start`` for the next page, ``None`` on the last page.
 
     Raises:
         RobotNotFound: if there is no such robot.
     """
     robot = repository.get(session, Robot, robot_id)
-    items = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot_id)]
-    return TrialsPage(items=items, next_cursor=None)
+    rows = repository.robot_trials(session, robot_id, start=start, limit=limit + 1)
+    items = [views.trial_public(t, robot.morphology) for t in rows[:limit]]
+    return TrialsPage(items=items, next_cursor=rows[limit].index if len(rows) > limit else None)
 
 
 def record_manual_trial(

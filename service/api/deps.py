@@ -65,6 +65,10 @@ ClaimId = Annotated[int, Path(ge=1, le=ID_MAX, description="Claim id")]
 TokenId = Annotated[int, Path(ge=1, le=ID_MAX, description="Token id")]
 Limit = Annotated[int, Query(ge=1, le=PAGE_MAX, description=f"Page size (at most {PAGE_MAX})")]
 After = Annotated[int, Query(ge=0, le=ID_MAX, description="Cursor: the previous page's next_cursor")]
+Start = Annotated[
+    int,
+    Query(ge=0, le=2**31 - 1, description="First trial index of the page: the previous page's next_cursor"),
+]
 
 
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:

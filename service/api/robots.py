@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 
 from service import robots
-from service.api.deps import AnyRole, CtxDep, RobotId, StaffRole, errors
-from service.schemas import ManualTrial, RobotPublic, TrialPublic, TrialsPage
+from service.api.deps import AnyRole, CtxDep, Limit, RobotId, StaffRole, Start, errors
+from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, TrialPublic, TrialsPage
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"])
 
@@ -18,9 +18,11 @@ def get_robot(robot_id: RobotId, ctx: CtxDep, _: AnyRole) -> RobotPublic:
 
 
 @router.get("/{robot_id}/trials", response_model=TrialsPage, responses=errors(404))
-def list_robot_trials(robot_id: RobotId, ctx: CtxDep, _: AnyRole) -> TrialsPage:
-    """Every trial of the robot, by index."""
-    return ctx.db.read(lambda s: robots.robot_trials(s, robot_id))
+def list_robot_trials(
+    robot_id: RobotId, ctx: CtxDep, _: AnyRole, start: Start = 0, limit: Limit = PAGE_MAX
+) -> TrialsPage:
+    """The robot's trials by index, a page at a time (pass ``next_cursor`` as ``start``)."""
+    return ctx.db.read(lambda s: robots.robot_trials(s, robot_id, start=start, limit=limit))
 
 
 @router.post(

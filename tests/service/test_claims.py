@@ -398,6 +398,26 @@ def test_campaign_trials_cursor(api: Api) -> None:
     assert page["items"][0]["morphology"] == g["robot"]["morphology"]
 
 
+def test_robot_trials_come_in_pages_of_a_stated_size(api: Api) -> None:
+    api.post("/api/v1/campaigns", small_campaign(trials_per_robot=5))
+    g = _claim(api)
+    for i in range(5):
+        r = api.post(f"/api/v1/claims/{g['claim_id']}/trials", trial_body(g, i, float(i)), role="worker")
+        assert r.status_code == 201, r.text
+    url = f"/api/v1/robots/{g['robot']['id']}/trials"
+    pages, start = [], 0
+    while start is not None:
+        page = api.get(f"{url}?limit=2&start={start}").json()
+        pages.append([t["index"] for t in page["items"]])
+        start = page["next_cursor"]
+    assert pages == [[0, 1], [2, 3], [4]]
+    whole = api.get(url).json()  # the default page (PAGE_MAX = 1000) holds them all
+    assert [t["index"] for t in whole["items"]] == [0, 1, 2, 3, 4] and whole["next_cursor"] is None
+    for bad in ("limit=0", "limit=1001", "start=-1"):
+        r = api.get(f"{url}?{bad}")
+        assert r.status_code == 422, (bad, r.text)
+
+
 def test_db_invariant_one_active_claim_per_robot(api: Api) -> None:
     """The partial unique index refuses a second active claim even if code tried to write one."""
     from datetime import timedelta
