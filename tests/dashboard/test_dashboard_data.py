@@ -104,7 +104,10 @@ def test_fig3_series_and_learning_curves_match_the_trials(dash: Any) -> None:
     assert data["order_sheet"]["wafer_index"] == 2 and len(data["order_sheet"]["rows"]) == 3
 
 
-def test_gp_slices_are_the_optimizers_gp_through_the_best_morphology(dash: Any) -> None:
+def test_gp_slices_are_the_optimizers_gp_through_the_best_morphology(dash: Any, monkeypatch: Any) -> None:
+    # A request never waits for the fit here, as on a loaded machine where it takes longer than
+    # GP_WAIT_S: the test waits for it itself (it once failed under load).
+    monkeypatch.setattr(routes, "GP_WAIT_S", 0.0)
     cid = _campaign(dash, wafer_capacity=3, trials_per_robot=3)
     worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan)
     sign_in(dash.client, dash.tokens["staff"])
@@ -114,7 +117,8 @@ def test_gp_slices_are_the_optimizers_gp_through_the_best_morphology(dash: Any) 
     assert not gp["available"] and "3 robots" in gp["reason"]
     for _ in range(4):
         worker.tune(cid, 3)
-    SLICES.wait(60)
+    assert _data(dash, cid).json()["gp"]["pending"]  # the request started the fit of this state
+    assert SLICES.wait(60)
     gp = _data(dash, cid).json()["gp"]
     assert gp["available"] and gp["fresh"] and gp["n"] == 6
     robots = [
