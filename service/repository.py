@@ -394,6 +394,13 @@ def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
 # ----------------------------------------------------------------------------- the worker protocol
 
 
+def latest_claim(session: Session, robot_id: int) -> Claim | None:
+    """The robot's most recent claim (highest epoch), or ``None`` if it was never claimed."""
+    return session.scalar(
+        select(Claim).where(Claim.robot_id == robot_id).order_by(Claim.epoch.desc()).limit(1)
+    )
+
+
 def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid.UUID) -> Claim | None:
     """The claim a token made with this request id, locked (``None``: no such request yet)."""
     if token_id is None:

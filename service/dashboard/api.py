@@ -17,9 +17,10 @@ from service.dashboard.security import IMAGE_CSP
 router = APIRouter(prefix="/api/v1", tags=["dashboard"])
 
 
-@router.put("/robots/{robot_id}/gait", response_model=GaitPublic, responses=errors(404, 413))
+@router.put("/robots/{robot_id}/gait", response_model=GaitPublic, responses=errors(403, 404, 413))
 def put_gait(robot_id: RobotId, body: GaitUpload, ctx: CtxDep, principal: AnyRole) -> GaitPublic:
-    """Attach (or replace) a robot's gait picture (PNG) or animation (GIF)."""
+    """Attach (or replace) a robot's gait picture (PNG) or animation (GIF): staff and admin, or the
+    worker holding the robot's claim (or that completed it)."""
     return attachments.store_gait(ctx, robot_id, body, principal)
 
 
@@ -48,12 +49,15 @@ def delete_gait(robot_id: RobotId, ctx: CtxDep, principal: StaffRole) -> Respons
 
 
 @router.put(
-    "/campaigns/{campaign_id}/cross-evaluation", response_model=CrossEvaluationPublic, responses=errors(404)
+    "/campaigns/{campaign_id}/cross-evaluation",
+    response_model=CrossEvaluationPublic,
+    responses=errors(403, 404, 422),
 )
 def put_cross_evaluation(
-    campaign_id: CampaignId, body: CrossEvaluationUpload, ctx: CtxDep, principal: AnyRole
+    campaign_id: CampaignId, body: CrossEvaluationUpload, ctx: CtxDep, principal: StaffRole
 ) -> CrossEvaluationPublic:
-    """Record the campaign's Table I (top robots' controllers on each other's morphologies)."""
+    """Record the campaign's Table I (top robots' controllers on each other's morphologies); staff and
+    admin only: a worker token can post trials, not rewrite the lab's table."""
     return attachments.store_cross_evaluation(ctx, campaign_id, body, principal)
 
 

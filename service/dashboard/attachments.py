@@ -34,7 +34,9 @@ from service.dashboard.schemas import (
     GaitPublic,
     GaitUpload,
 )
+from service.errors import NotClaimOwner
 from service.models import Campaign, CrossEvaluation, Robot, RobotGait
+from service.schemas import ClaimStatus, Role
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -89,10 +91,11 @@ def _gait_public(row: RobotGait) -> GaitPublic:
 
 
 def store_gait(ctx: ServiceContext, robot_id: int, body: GaitUpload, principal: Principal) -> GaitPublic:
-    """Attach (or replace) a robot's gait image.
+    """Attach (or replace) a robot's gait image: staff and admin, or the worker holding (or that last
+    held and completed) the robot's claim.
 
     Raises:
-        RobotNotFound, GaitInvalid.
+        RobotNotFound, GaitInvalid, NotClaimOwner.
     """
     try:
         data = base64.b64decode(body.data_base64, validate=True)
@@ -106,6 +109,17 @@ def store_gait(ctx: ServiceContext, robot_id: int, body: GaitUpload, principal: 
     def write(session: Session) -> GaitPublic:
         now = ctx.clock.now()
         robot = repository.get(session, Robot, robot_id)
+        if principal.role == Role.WORKER:
+            claim = repository.latest_claim(session, robot.id)
+            holder = claim is not None and claim.token_id == principal.token_id
+            live = claim is not None and claim.status in (
+                ClaimStatus.ACTIVE.value,
+                ClaimStatus.COMPLETED.value,
+            )
+            if not (holder and live):
+                raise NotClaimOwner(
+                    f"robot {robot.id}'s gait is uploaded by staff or by the worker holding its claim"
+                )
         row = session.get(RobotGait, robot.id)
         if row is None:
             row = RobotGait(robot_id=robot.id, campaign_id=robot.campaign_id)

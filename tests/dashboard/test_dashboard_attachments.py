@@ -40,6 +40,34 @@ def _tuned_campaign(dash: Any, robots: int = 3) -> int:
     return cid
 
 
+def test_a_gait_is_uploaded_by_staff_or_the_robots_claim_holder(dash: Any) -> None:
+    """Issue 14 item 8: a worker token may attach a gait only to a robot whose claim it holds (or completed)."""
+    cid = _tuned_campaign(dash, robots=1)
+    robots = wafers_of(dash.client, cid, dash.tokens["staff"])[0]["robots"]
+    tuned = next(r["id"] for r in robots if r["status"] == "done")
+    untouched = next(r["id"] for r in robots if r["status"] == "ready")
+    made = dash.client.post(
+        "/api/v1/tokens", json={"role": "worker", "name": "rig-9"}, headers=dash.h("admin")
+    )
+    other = made.json()["token"]
+    for robot, token in ((tuned, other), (untouched, dash.tokens["worker"])):
+        r = dash.client.put(
+            f"/api/v1/robots/{robot}/gait", json=gait_body(), headers={"Authorization": f"Bearer {token}"}
+        )
+        assert r.status_code == 403 and r.json()["code"] == "not_claim_owner", r.text
+        assert dash.client.get(f"/api/v1/robots/{robot}/gait", headers=dash.h()).status_code == 404
+    assert (
+        dash.client.put(
+            f"/api/v1/robots/{tuned}/gait", json=gait_body(), headers=dash.h("worker")
+        ).status_code
+        == 200
+    )
+    assert (
+        dash.client.put(f"/api/v1/robots/{untouched}/gait", json=gait_body(), headers=dash.h()).status_code
+        == 200
+    )
+
+
 def test_image_size_checks_signature_header_and_trailer() -> None:
     assert image_size(_png(7, 5), "image/png") == (7, 5)
     gif = gait_gif(frames=2, size=(30, 20))
@@ -169,9 +197,11 @@ def test_cross_evaluation_round_trip_and_checks(dash: Any) -> None:
     assert dash.client.get(f"/dashboard/api/campaigns/{cid}/data").json()["cross_evaluation"] is None
 
     rewards = [[2.0, 1.0, 3.0], [1.0, 4.0, 1.5], [-1.0, 2.0, 1.5]]
-    r = dash.client.put(
-        url, json={"robot_ids": ids, "rewards": rewards, "notes": "3 seeds"}, headers=dash.h("worker")
-    )
+    body = {"robot_ids": ids, "rewards": rewards, "notes": "3 seeds"}
+    r = dash.client.put(url, json=body, headers=dash.h("worker"))
+    assert r.status_code == 403 and r.json()["code"] == "forbidden"  # Table I is the staff's
+    assert dash.client.get(url, headers=dash.h()).status_code == 404  # nothing stored
+    r = dash.client.put(url, json=body, headers=dash.h("staff"))
     assert r.status_code == 200, r.text
     pct = r.json()["relative_pct"]
     assert pct[0][0] == 0.0 and pct[1][0] == pytest.approx(-50.0) and pct[0][2] == pytest.approx(100.0)

@@ -45,6 +45,8 @@ class Access(Enum):
     WORKER = "worker"
     #: The worker holding the claim, or admin (the fenced claim writes).
     OWNER = "owner"
+    #: Staff, admin, or the worker holding the robot's claim (gait uploads).
+    STAFF_OR_HOLDER = "staff_or_holder"
     #: Admin only (tokens).
     ADMIN = "admin"
     #: A dashboard page: the session cookie, else a 303 to the sign-in page.
@@ -78,6 +80,7 @@ ALLOWED: dict[Access, frozenset[str]] = {
     Access.STAFF: frozenset({"staff", "admin"}),
     Access.WORKER: frozenset({"worker_a", "worker_b", "admin"}),
     Access.OWNER: frozenset({"worker_a", "admin"}),
+    Access.STAFF_OR_HOLDER: frozenset({"worker_a", "staff", "admin"}),
     Access.ADMIN: frozenset({"admin"}),
     Access.SESSION_PAGE: frozenset({SESSION}),
     Access.SESSION_API: frozenset({SESSION}),
@@ -367,7 +370,12 @@ ROUTES: dict[tuple[str, str], Rule] = {
     ),
     # the dashboard's /api/v1 additions (bearer tokens)
     ("PUT", "/api/v1/robots/{robot_id}/gait"): Rule(
-        Access.ANY, _put(lambda ctx: _ROBOT(ctx) + "/gait", lambda ctx, n: _gait_body())
+        Access.STAFF_OR_HOLDER,
+        _put(
+            lambda ctx: f"/api/v1/robots/{ctx.extra['grant']['robot']['id']}/gait",
+            lambda ctx, n: _gait_body(),
+        ),
+        prepare=_fresh_claim,
     ),
     ("GET", "/api/v1/robots/{robot_id}/gait"): Rule(
         Access.ANY, _get(lambda ctx: _ROBOT(ctx) + "/gait"), prepare=lambda ctx: _upload_gait(ctx)
@@ -378,7 +386,7 @@ ROUTES: dict[tuple[str, str], Rule] = {
         prepare=lambda ctx: _upload_gait(ctx),
     ),
     ("PUT", "/api/v1/campaigns/{campaign_id}/cross-evaluation"): Rule(
-        Access.ANY, _put(lambda ctx: _CAMPAIGN(ctx) + "/cross-evaluation", _cross_evaluation)
+        Access.STAFF, _put(lambda ctx: _CAMPAIGN(ctx) + "/cross-evaluation", _cross_evaluation)
     ),
     ("GET", "/api/v1/campaigns/{campaign_id}/cross-evaluation"): Rule(
         Access.ANY, _get(lambda ctx: _CAMPAIGN(ctx) + "/cross-evaluation"), prepare=_upload_cross_evaluation
@@ -546,7 +554,7 @@ def _expected_denial(rule: Rule, caller: str) -> tuple[int, str | None] | None:
         return 401, "unauthenticated"  # a dashboard cookie is not an API credential
     if caller in UNAUTHENTICATED:
         return 401, UNAUTHENTICATED[caller]
-    if rule.access is Access.OWNER and caller == "worker_b":
+    if rule.access in (Access.OWNER, Access.STAFF_OR_HOLDER) and caller == "worker_b":
         return 403, "not_claim_owner"
     return 403, "forbidden"
 
