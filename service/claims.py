@@ -125,6 +125,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
 
     Raises:
         ClaimRequestEnded: a repeat whose claim has ended since (lapsed, completed or released).
+        WorkerNameTaken: ``worker_name`` belongs to another live token.
     """
     body = body or ClaimRequest()
     worker = body.worker_name or principal.name
@@ -137,6 +138,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             )
             if earlier is not None:
                 return _repeated_grant(session, earlier, now)
+        repository.touch_worker(session, name=worker, token_id=principal.token_id, now=now)
         robot = repository.claim_next_robot(session, campaign_id=body.campaign_id)
         if robot is None:
             return None
@@ -159,7 +161,6 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
         wafer = repository.get(session, Wafer, robot.wafer_id)
         if wafer.status == WaferStatus.FABRICATED.value:
             wafer.start_testing()  # its first claim
-        repository.touch_worker(session, name=worker, token_id=principal.token_id, now=now)
         session.flush()
         repository.add_robot_event(
             session,
@@ -224,7 +225,8 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
         now = ctx.clock.now()
         claim = _fenced(session, principal, claim_id, body.epoch, now)
         claim.extend(now, repository.get(session, Campaign, claim.campaign_id).lease_s)
-        repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
+        if principal.token_id == claim.token_id:  # (an admin's heartbeat is not the worker being seen)
+            repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
         return LeaseStatus(claim_id=claim.id, epoch=claim.epoch, lease_expires_at=claim.lease_expires_at)
 
     return ctx.db.write(write)

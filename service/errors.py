@@ -41,6 +41,14 @@ class Forbidden(FabloopError):
     code = "forbidden"
 
 
+class WorkerNameTaken(FabloopError):
+    """A claim under a worker name another live token uses (names are bound to the first token that
+    claims with them, until that token is revoked or expires)."""
+
+    status = 403
+    code = "worker_name_taken"
+
+
 class NotClaimOwner(FabloopError):
     """A worker token acts on a claim another token holds."""
 

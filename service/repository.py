@@ -26,6 +26,7 @@ from service.errors import (
     RobotNotFound,
     TokenNotFound,
     WaferNotFound,
+    WorkerNameTaken,
 )
 from service.models import (
     TERMINAL_ROBOT_STATES,
@@ -487,15 +488,34 @@ def best_of_trials(trials: Sequence[ControllerTrial]) -> tuple[float | None, uui
 
 
 def touch_worker(session: Session, *, name: str, token_id: int | None, now: datetime) -> None:
-    """Record that worker ``name`` was seen now (insert it the first time)."""
-    stmt = update(Worker).where(Worker.name == name).values(last_seen_at=now, token_id=token_id)
+    """Record that worker ``name`` was seen now, under ``token_id`` (insert it the first time).
+
+    A name belongs to the token that first used it, so one machine cannot pose as another in the
+    claims, the events and the dashboard; it is freed when that token is revoked, expires or is deleted.
+
+    Raises:
+        WorkerNameTaken: another live token holds the name; nothing is written.
+    """
+    stale = select(ApiToken.id).where((ApiToken.revoked_at.is_not(None)) | (ApiToken.expires_at <= now))
+    stmt = (
+        update(Worker)
+        .where(
+            Worker.name == name,
+            (Worker.token_id == token_id) | Worker.token_id.is_(None) | Worker.token_id.in_(stale),
+        )
+        .values(last_seen_at=now, token_id=token_id)
+    )
     if _rowcount(session.execute(stmt.execution_options(synchronize_session=False))):
         return
     try:
         with session.begin_nested():
             session.add(Worker(name=name, token_id=token_id, created_at=now, last_seen_at=now))
     except IntegrityError:
-        pass  # another request inserted it first; last_seen is as good as ours
+        holder = session.scalar(select(Worker.token_id).where(Worker.name == name))
+        if holder is not None and holder != token_id:
+            raise WorkerNameTaken(
+                f"worker name {name!r} belongs to another token; give this worker its own --name"
+            ) from None
 
 
 def add_event(

@@ -297,6 +297,29 @@ def test_worker_trial_index_is_bounded_by_the_budget(api: Api) -> None:
     assert r.status_code == 201, r.text  # the last index of the budget is fine, in any order
 
 
+def test_a_worker_name_belongs_to_its_token(api: Api) -> None:
+    """Issue 14 item 8: one machine cannot claim under another's name; a revoked token frees the name."""
+    api.post("/api/v1/campaigns", small_campaign())
+    assert api.post("/api/v1/claims", {"worker_name": "rig-1"}, role="worker").status_code == 201
+    before = _counts(api)
+    r = api.post("/api/v1/claims", {"worker_name": "rig-1"}, role="worker_b")
+    assert r.status_code == 403 and r.json()["code"] == "worker_name_taken", r.text
+    assert "rig-1" in r.json()["message"] and _counts(api) == before  # no robot claimed
+    assert api.post("/api/v1/claims", {"worker_name": "rig-1"}, role="worker").status_code == 201  # its own
+    made = api.post("/api/v1/tokens", {"role": "worker", "name": "rig-1 again"}, role="admin").json()
+    r = api.client.post(
+        "/api/v1/claims", json={"worker_name": "rig-1"}, headers={"Authorization": f"Bearer {made['token']}"}
+    )
+    assert r.status_code == 403  # still bound to the live token
+    tokens = api.get("/api/v1/tokens", role="admin").json()
+    first = next(t for t in tokens if t["role"] == "worker" and t["name"] == "worker")
+    assert api.post(f"/api/v1/tokens/{first['id']}/revoke", role="admin").status_code == 200
+    r = api.client.post(
+        "/api/v1/claims", json={"worker_name": "rig-1"}, headers={"Authorization": f"Bearer {made['token']}"}
+    )
+    assert r.status_code == 201, r.text  # the machine's new token takes the name over
+
+
 def test_a_repeated_claim_request_gets_the_same_grant(api: Api) -> None:
     """The worker lost the answer to POST /claims and repeats it: same claim, no second robot claimed."""
     api.post("/api/v1/campaigns", small_campaign())
@@ -311,7 +334,7 @@ def test_a_repeated_claim_request_gets_the_same_grant(api: Api) -> None:
     robot = api.get(f"/api/v1/robots/{first.json()['robot']['id']}").json()
     assert robot["attempts"] == 1 and robot["status"] == "claimed"
     # another token's request with the same id is its own request
-    other = api.post("/api/v1/claims", body, role="worker_b")
+    other = api.post("/api/v1/claims", body | {"worker_name": "w-b"}, role="worker_b")
     assert other.status_code == 201 and other.json()["robot"]["id"] != robot["id"]
     # once the claim has ended, the repeat says so and claims nothing
     tune_robot(api, first.json())

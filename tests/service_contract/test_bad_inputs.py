@@ -34,7 +34,7 @@ class State:
     def trial(self, which: str = "valid", **overrides: Any) -> dict[str, Any]:
         """A valid trial body for one of the claims (a fresh trial id at a fresh index)."""
         grant = self.seeded.grant if which == "valid" else self.claims[which]
-        return trial_body(grant, 7, 0.5) | overrides
+        return trial_body(grant, 3, 0.5) | overrides  # (index 3: the last of the budget of 4)
 
     def claim_path(self, which: str = "valid", action: str = "trials") -> str:
         """``/api/v1/claims/{id}/{action}`` of one of the claims."""
@@ -602,13 +602,13 @@ def _cases() -> Iterator[Case]:
             lambda s: s.claim_path("lapsed", "heartbeat"), lambda s: {"epoch": s.claims["lapsed"]["epoch"]}
         ),
     )
-    yield Case(
-        "complete a completed claim again",
+    yield Case(  # (the same complete at its epoch is a lost answer's retry: 200, tests/service/test_claims.py)
+        "complete a completed claim at another epoch",
         409,
         "claim_not_active",
         _post(
             lambda s: s.claim_path("completed", "complete"),
-            lambda s: {"epoch": s.claims["completed"]["epoch"]},
+            lambda s: {"epoch": s.claims["completed"]["epoch"] + 1},
         ),
     )
     yield Case(
