@@ -27,6 +27,7 @@ from service.api import campaigns, claims, health, robots, tokens, wafers
 from service.clock import Clock, SystemClock
 from service.config import Settings, code_version, get_settings
 from service.context import ServiceContext
+from service.dashboard.apidocs import router as apidocs_router
 from service.dashboard.routes import router as dashboard_router
 from service.db import Database
 from service.errors import FabloopError
@@ -297,6 +298,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             "Every route but /health needs `Authorization: Bearer fbl_...`; every 4xx body is an ErrorBody."
         ),
         lifespan=lifespan,
+        docs_url=None,  # self-hosted under the CSP: service/dashboard/apidocs.py
+        redoc_url=None,
     )
     app.state.ctx = ctx
     app.state.reaper = reaper
@@ -305,5 +308,6 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     for module in (health, campaigns, wafers, robots, claims, tokens):
         app.include_router(module.router)
     app.include_router(dashboard_router)  # /dashboard pages + /api/v1 gait and cross-evaluation routes
+    app.include_router(apidocs_router)  # /docs
     app.add_middleware(BodyGuard, max_bytes=settings.body_max_bytes, max_depth=settings.json_max_depth)
     return app

@@ -275,10 +275,11 @@ ROUTES: dict[tuple[str, str], Rule] = {
     ("GET", "/health"): Rule(Access.PUBLIC, _get(lambda ctx: "/health"), reason="liveness probe"),
     ("GET", "/openapi.json"): Rule(Access.PUBLIC, _get(lambda ctx: "/openapi.json"), reason=_DOCS),
     ("GET", "/docs"): Rule(Access.PUBLIC, _get(lambda ctx: "/docs"), reason=_DOCS),
-    ("GET", "/docs/oauth2-redirect"): Rule(
-        Access.PUBLIC, _get(lambda ctx: "/docs/oauth2-redirect"), reason=_DOCS
+    ("GET", "/docs/assets/{name}"): Rule(
+        Access.PUBLIC,
+        _get(lambda ctx: "/docs/assets/swagger-ui.css"),
+        reason="the Swagger UI files of /docs, served here (no CDN)",
     ),
-    ("GET", "/redoc"): Rule(Access.PUBLIC, _get(lambda ctx: "/redoc"), reason=_DOCS),
     # campaigns
     ("POST", "/api/v1/campaigns"): Rule(
         Access.STAFF,
