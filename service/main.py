@@ -117,6 +117,44 @@ def check_json_body(body: bytes, *, max_depth: int) -> None:
         raise _BadJson(400, "json_too_deep", f"JSON nested deeper than {max_depth} levels")
 
 
+class CatchAll:
+    """ASGI middleware: an unexpected exception becomes a 500 ``internal_error`` answer, logged once, and
+    the connection stays open.
+
+    Starlette's handler for ``Exception`` answers and then re-raises to the server, which logs "Exception
+    in ASGI application" and drops the client's keep-alive connection; catching it here, inside that
+    layer, keeps the connection (a worker's next request on it does not fail with a reset).
+
+    Args:
+        app: The wrapped ASGI app.
+    """
+
+    def __init__(self, app: Callable[..., Awaitable[None]]) -> None:
+        self.app = app
+
+    async def __call__(
+        self, scope: dict[str, Any], receive: Callable[..., Any], send: Callable[..., Any]
+    ) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: dict[str, Any]) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            log.exception("unhandled error")
+            if started:  # the answer is half sent: only closing the connection can end it
+                raise
+            await _error(500, "internal_error", "internal server error")(scope, receive, send)
+
+
 class BodyGuard:
     """ASGI middleware: body cap (413) on every request; under ``/api/`` also a JSON content type (415)
     and strict JSON (400/422).
@@ -248,10 +286,7 @@ def _install_handlers(app: FastAPI) -> None:
         log.exception("database error")
         return _error(500, "database_error", "database error")
 
-    @app.exception_handler(Exception)
-    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error")
-        return _error(500, "internal_error", "internal server error")
+    # Any other exception: CatchAll (a 500 that keeps the connection).
 
 
 # ----------------------------------------------------------------------------- factory
@@ -310,4 +345,5 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.include_router(dashboard_router)  # /dashboard pages + /api/v1 gait and cross-evaluation routes
     app.include_router(apidocs_router)  # /docs
     app.add_middleware(BodyGuard, max_bytes=settings.body_max_bytes, max_depth=settings.json_max_depth)
+    app.add_middleware(CatchAll)  # outermost of ours: also catches what BodyGuard raises
     return app
