@@ -42,6 +42,9 @@ class Principal:
     name: str
     role: Role
     expires_at: datetime | None = None
+    #: An admin's stated reason for acting on a worker's claim (header ``X-Fabloop-Override``); without
+    #: it an admin is refused there like any other token (docs/reliability.md §1).
+    override: str | None = None
 
     def expired(self, now: datetime) -> bool:
         """Whether the token is expired at ``now`` (an expiry is exclusive: at ``expires_at`` it is over)."""

@@ -31,6 +31,7 @@ from service.errors import (
     LeaseExpired,
     NotClaimOwner,
     NoTrials,
+    OverrideRequired,
     StaleEpoch,
 )
 from service.models import Campaign, Claim, Robot, Wafer
@@ -59,10 +60,12 @@ log = logging.getLogger(__name__)
 _C = TypeVar("_C", Claim, ClaimFence)
 
 
-def _fenced(session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime) -> Claim:
+def _fenced(
+    session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime, action: str
+) -> Claim:
     """Lock the claim and check ownership, state, epoch and lease, in that order."""
     claim = repository.get(session, Claim, claim_id, lock=True)
-    _check_owner(claim, principal)
+    _check_owner(session, claim, principal, action, now)
     return _check_live(claim, epoch, now)
 
 
@@ -72,7 +75,8 @@ def _fenced_or_repeat(
     """Like :func:`_fenced`, but a claim already ended as ``ended`` at ``epoch`` is returned as it is:
     the owner repeating a complete or a release whose answer it lost (docs/reliability.md §1)."""
     claim = repository.get(session, Claim, claim_id, lock=True)
-    _check_owner(claim, principal)
+    action = "complete" if ended == ClaimStatus.COMPLETED else "release"
+    _check_owner(session, claim, principal, action, now)
     if claim.status == ended.value and claim.epoch == epoch:
         return claim
     return _check_live(claim, epoch, now)
@@ -104,9 +108,34 @@ def _then_wake(ctx: ServiceContext, answer: tuple[RobotPublic, bool]) -> RobotPu
     return robot
 
 
-def _check_owner(claim: Claim | ClaimFence, principal: Principal) -> None:
-    if principal.role == Role.WORKER and claim.token_id != principal.token_id:
+def _check_owner(
+    session: Session, claim: Claim | ClaimFence, principal: Principal, action: str, now: datetime
+) -> None:
+    """A worker acts on its own claims only; an admin on another token's claim only with a stated
+    reason (``Principal.override``), recorded as an ``admin_override`` event of the robot in the same
+    transaction (so a refused write leaves no event either)."""
+    if claim.token_id == principal.token_id:
+        return
+    if principal.role == Role.WORKER:
         raise NotClaimOwner(f"claim {claim.id} belongs to another worker")
+    if principal.role == Role.ADMIN:
+        if not principal.override:
+            raise OverrideRequired(
+                f"claim {claim.id} belongs to worker {claim.worker!r}: an admin acting on it sends the header "
+                "X-Fabloop-Override with the reason, which the event log records"
+            )
+        repository.add_event(
+            session,
+            campaign_id=claim.campaign_id,
+            kind="admin_override",
+            at=now,
+            actor=principal.actor,
+            robot_id=claim.robot_id,
+            claim_id=claim.id,
+            worker=claim.worker,
+            action=action,
+            reason=principal.override,
+        )
 
 
 # ----------------------------------------------------------------------------- claim
@@ -223,7 +252,7 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
 
     def write(session: Session) -> LeaseStatus:
         now = ctx.clock.now()
-        claim = _fenced(session, principal, claim_id, body.epoch, now)
+        claim = _fenced(session, principal, claim_id, body.epoch, now, "heartbeat")
         claim.extend(now, repository.get(session, Campaign, claim.campaign_id).lease_s)
         if principal.token_id == claim.token_id:  # (an admin's heartbeat is not the worker being seen)
             repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
@@ -251,7 +280,7 @@ def record_trial(
     def write(session: Session) -> tuple[TrialPublic, bool]:
         now = ctx.clock.now()
         claim = repository.fence_claim(session, claim_id)
-        _check_owner(claim, principal)
+        _check_owner(session, claim, principal, "trial", now)
         ended_retry = None
         try:
             _check_live(claim, body.epoch, now)
@@ -275,8 +304,8 @@ def record_trial(
             "provenance": body.provenance.model_dump(mode="json"),
             "metrics": {k: float(v) for k, v in body.metrics.items()},
             "wall_s": float(body.wall_s),
-            "worker": claim.worker,
-            "notes": "",
+            "worker": claim.worker if principal.override is None else principal.actor,
+            "notes": "" if principal.override is None else f"admin override: {principal.override}",
             "created_at": now,
         }
         if ended_retry is not None:

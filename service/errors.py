@@ -41,6 +41,13 @@ class Forbidden(FabloopError):
     code = "forbidden"
 
 
+class OverrideRequired(FabloopError):
+    """An admin acts on a worker's claim without ``X-Fabloop-Override: <reason>``."""
+
+    status = 403
+    code = "override_required"
+
+
 class WorkerNameTaken(FabloopError):
     """A claim under a worker name another live token uses (names are bound to the first token that
     claims with them, until that token is revoked or expires)."""

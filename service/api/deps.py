@@ -7,6 +7,7 @@ PostgreSQL serialization failures and deadlocks).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Annotated, Any
 
 from fastapi import Depends, Path, Query, Request, Security
@@ -52,8 +53,21 @@ def _role(*roles: Role) -> Any:
 AnyRole = Annotated[Principal, Depends(get_principal)]
 #: Lab staff (or admin): campaigns, wafer actions, manual trials.
 StaffRole = Annotated[Principal, _role(Role.STAFF, Role.ADMIN)]
-#: Worker daemons (or admin, audited in the event log): the claim protocol.
-WorkerRole = Annotated[Principal, _role(Role.WORKER, Role.ADMIN)]
+#: The header an admin sends, with a reason, to act on a worker's claim.
+OVERRIDE_HEADER = "X-Fabloop-Override"
+
+
+def _worker_or_admin(request: Request, principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    principal = auth.require(principal, Role.WORKER, Role.ADMIN)
+    reason = " ".join(request.headers.get(OVERRIDE_HEADER, "").split())[:500]
+    if principal.role == Role.ADMIN and reason:
+        return dataclasses.replace(principal, override=reason)
+    return principal
+
+
+#: Worker daemons, or admin (on a worker's claim only with ``X-Fabloop-Override``, audited in the event
+#: log): the claim protocol.
+WorkerRole = Annotated[Principal, Depends(_worker_or_admin)]
 #: Admin only: tokens.
 AdminRole = Annotated[Principal, _role(Role.ADMIN)]
 

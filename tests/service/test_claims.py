@@ -297,6 +297,36 @@ def test_worker_trial_index_is_bounded_by_the_budget(api: Api) -> None:
     assert r.status_code == 201, r.text  # the last index of the budget is fine, in any order
 
 
+def test_an_admin_acts_on_a_workers_claim_only_explicitly_and_audited(api: Api) -> None:
+    """Issue 14 item 8 (L2): without X-Fabloop-Override an admin is refused; with it, every write is an
+    ``admin_override`` event and the trial is stored under the admin, not the worker."""
+    api.post("/api/v1/campaigns", small_campaign())
+    g = _claim(api)
+    url = f"/api/v1/claims/{g['claim_id']}"
+    before = _counts(api)
+    r = api.post(f"{url}/trials", trial_body(g, 0, 1.0), role="admin")
+    assert r.status_code == 403 and r.json()["code"] == "override_required", r.text
+    assert "X-Fabloop-Override" in r.json()["message"] and _counts(api) == before
+    override = {**api.h("admin"), "X-Fabloop-Override": "stand 2 rerun after a driver crash"}
+    r = api.client.post(f"{url}/trials", json=trial_body(g, 0, 1.0), headers=override)
+    assert r.status_code == 201, r.text
+    assert r.json()["worker"] == "admin:admin"  # stored under the admin, not the worker
+    r = api.client.post(f"{url}/heartbeat", json={"epoch": g["epoch"]}, headers=override)
+    assert r.status_code == 200
+
+    def events(s):
+        rows = s.scalars(select(Event).where(Event.kind == "admin_override").order_by(Event.id)).all()
+        return [(e.actor, e.data["action"], e.data["reason"], e.data["worker"]) for e in rows]
+
+    assert api.ctx.db.read(events) == [
+        ("admin:admin", "trial", "stand 2 rerun after a driver crash", "worker"),
+        ("admin:admin", "heartbeat", "stand 2 rerun after a driver crash", "worker"),
+    ]
+    # the worker's own writes are not overrides
+    assert api.post(f"{url}/trials", trial_body(g, 1, 1.0), role="worker").status_code == 201
+    assert len(api.ctx.db.read(events)) == 2
+
+
 def test_a_worker_name_belongs_to_its_token(api: Api) -> None:
     """Issue 14 item 8: one machine cannot claim under another's name; a revoked token frees the name."""
     api.post("/api/v1/campaigns", small_campaign())

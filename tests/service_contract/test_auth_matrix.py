@@ -43,7 +43,8 @@ class Access(Enum):
     STAFF = "staff"
     #: Worker or admin (ask for a claim).
     WORKER = "worker"
-    #: The worker holding the claim, or admin (the fenced claim writes).
+    #: The worker holding the claim (the fenced claim writes; an admin needs X-Fabloop-Override, which
+    #: tests/service/test_claims.py covers).
     OWNER = "owner"
     #: Staff, admin, or the worker holding the robot's claim (gait uploads).
     STAFF_OR_HOLDER = "staff_or_holder"
@@ -79,7 +80,7 @@ ALLOWED: dict[Access, frozenset[str]] = {
     Access.ANY: frozenset(AUTHENTICATED),
     Access.STAFF: frozenset({"staff", "admin"}),
     Access.WORKER: frozenset({"worker_a", "worker_b", "admin"}),
-    Access.OWNER: frozenset({"worker_a", "admin"}),
+    Access.OWNER: frozenset({"worker_a"}),
     Access.STAFF_OR_HOLDER: frozenset({"worker_a", "staff", "admin"}),
     Access.ADMIN: frozenset({"admin"}),
     Access.SESSION_PAGE: frozenset({SESSION}),
@@ -555,6 +556,8 @@ def _expected_denial(rule: Rule, caller: str) -> tuple[int, str | None] | None:
         return 401, "unauthenticated"  # a dashboard cookie is not an API credential
     if caller in UNAUTHENTICATED:
         return 401, UNAUTHENTICATED[caller]
+    if rule.access is Access.OWNER and caller == "admin":
+        return 403, "override_required"
     if rule.access in (Access.OWNER, Access.STAFF_OR_HOLDER) and caller == "worker_b":
         return 403, "not_claim_owner"
     return 403, "forbidden"
