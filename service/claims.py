@@ -25,6 +25,7 @@ from service import repository, trials, views, wafers
 from service.auth import SYSTEM_ACTOR, Principal
 from service.context import ServiceContext
 from service.errors import (
+    ClaimCapReached,
     ClaimNotActive,
     ClaimRequestEnded,
     FabloopError,
@@ -155,6 +156,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
     Raises:
         ClaimRequestEnded: a repeat whose claim has ended since (lapsed, completed or released).
         WorkerNameTaken: ``worker_name`` belongs to another live token.
+        ClaimCapReached: the token already holds ``max_active_claims`` active claims (429).
     """
     body = body or ClaimRequest()
     worker = body.worker_name or principal.name
@@ -166,8 +168,16 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 session, token_id=principal.token_id, request_id=body.request_id
             )
             if earlier is not None:
-                return _repeated_grant(session, earlier, now)
+                return _repeated_grant(session, earlier, now, cap=ctx.settings.max_active_claims)
         repository.touch_worker(session, name=worker, token_id=principal.token_id, now=now)
+        cap = ctx.settings.max_active_claims
+        held = repository.active_claims_of(session, principal.token_id)
+        if held >= cap:
+            raise ClaimCapReached(
+                f"this token holds {held} active claims, the server's cap (FABLOOP_MAX_ACTIVE_CLAIMS = {cap}); "
+                "finish or release one first",
+                detail={"active_claims": held, "max_active_claims": cap},
+            )
         robot = repository.claim_next_robot(session, campaign_id=body.campaign_id)
         if robot is None:
             return None
@@ -201,7 +211,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             epoch=epoch,
             worker=worker,
         )
-        return _grant(session, claim, robot, campaign)
+        return _grant(session, claim, robot, campaign, cap=cap)
 
     try:
         return ctx.db.write(write)
@@ -211,8 +221,9 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
         return ctx.db.write(write)  # a racing repeat committed first: its claim is found now
 
 
-def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign) -> ClaimGranted:
-    """The answer to a claim (first or repeated): the lease, the robot, its campaign, its trials."""
+def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign, *, cap: int) -> ClaimGranted:
+    """The answer to a claim (first or repeated): the lease, the robot, its campaign, its trials, and
+    the token's cap on active claims."""
     trials = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot.id)]
     return ClaimGranted(
         claim_id=claim.id,
@@ -223,10 +234,11 @@ def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign) -> 
         robot=views.robot_public(robot),
         campaign=views.campaign_settings(campaign),
         trials=trials,
+        max_active_claims=cap,
     )
 
 
-def _repeated_grant(session: Session, claim: Claim, now: datetime) -> ClaimGranted:
+def _repeated_grant(session: Session, claim: Claim, now: datetime, *, cap: int) -> ClaimGranted:
     """The grant of a repeated claim request, while the claim it made is active and within its lease.
 
     Raises:
@@ -240,7 +252,7 @@ def _repeated_grant(session: Session, claim: Claim, now: datetime) -> ClaimGrant
             detail={"claim_id": claim.id, "status": state},
         )
     robot = repository.get(session, Robot, claim.robot_id)
-    return _grant(session, claim, robot, repository.get(session, Campaign, claim.campaign_id))
+    return _grant(session, claim, robot, repository.get(session, Campaign, claim.campaign_id), cap=cap)
 
 
 def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: Heartbeat) -> LeaseStatus:

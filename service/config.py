@@ -29,6 +29,9 @@ class Settings(BaseSettings):
         db_retries: Attempts of a transaction that hit a PostgreSQL serialization failure or deadlock.
         pool_size: Connections kept by the PostgreSQL pool.
         json_max_depth: Deepest JSON nesting a request body may have.
+        max_active_claims: Active claims one worker token may hold at once (a machine with more test
+            stands or worker slots than this needs a higher cap, or a token per machine group); a claim
+            beyond it is answered 429 ``claim_cap_reached`` with ``Retry-After``.
     """
 
     model_config = SettingsConfigDict(env_prefix="FABLOOP_", extra="ignore")
@@ -44,6 +47,7 @@ class Settings(BaseSettings):
     db_retries: int = Field(default=3, ge=1, le=10)
     pool_size: int = Field(default=10, ge=1, le=200)
     json_max_depth: int = Field(default=32, ge=4, le=1000)
+    max_active_claims: int = Field(default=16, ge=1, le=10_000)
 
     @field_validator("database_url")
     @classmethod

@@ -220,3 +220,14 @@ class ProposalFailed(FabloopError):
 
     status = 503
     code = "proposal_failed"
+
+
+# ----------------------------------------------------------------------------- 429
+
+
+class ClaimCapReached(FabloopError):
+    """A worker token already holds its ``max_active_claims`` active claims; retry after ``retry_after_s``."""
+
+    status = 429
+    code = "claim_cap_reached"
+    retry_after_s: int = 5

@@ -258,6 +258,9 @@ def _install_handlers(app: FastAPI) -> None:
     @app.exception_handler(FabloopError)
     async def _fabloop(_: Request, exc: FabloopError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        retry_after = getattr(exc, "retry_after_s", None)
+        if retry_after is not None:
+            headers = {"Retry-After": str(retry_after)}
         return _error(exc.status, exc.code, exc.message, exc.detail, headers)
 
     @app.exception_handler(RequestValidationError)

@@ -395,6 +395,12 @@ def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
 # ----------------------------------------------------------------------------- the worker protocol
 
 
+def active_claims_of(session: Session, token_id: int) -> int:
+    """How many active claims a token holds."""
+    stmt = select(func.count()).select_from(Claim).where(Claim.token_id == token_id, Claim.status == "active")
+    return int(session.scalar(stmt) or 0)
+
+
 def latest_claim(session: Session, robot_id: int) -> Claim | None:
     """The robot's most recent claim (highest epoch), or ``None`` if it was never claimed."""
     return session.scalar(

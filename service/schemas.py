@@ -663,6 +663,8 @@ class ClaimGranted(_Response):
     campaign: CampaignSettings
     #: This robot's trials already posted (a robot resumes after a worker crash).
     trials: list[TrialPublic]
+    #: Active claims one token may hold at once (the server's ``FABLOOP_MAX_ACTIVE_CLAIMS``).
+    max_active_claims: int | None = None
 
 
 class Heartbeat(_Request):

@@ -327,6 +327,23 @@ def test_an_admin_acts_on_a_workers_claim_only_explicitly_and_audited(api: Api) 
     assert len(api.ctx.db.read(events)) == 2
 
 
+def test_a_token_holds_at_most_its_cap_of_active_claims(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 14 item 5: the cap is stated in every grant; one more claim is a 429 with Retry-After."""
+    monkeypatch.setattr(api.ctx.settings, "max_active_claims", 2)
+    api.post("/api/v1/campaigns", small_campaign(wafer_capacity=5))
+    grants = [_claim(api), _claim(api)]
+    assert all(g["max_active_claims"] == 2 for g in grants)
+    before = _counts(api)
+    r = api.post("/api/v1/claims", {"worker_name": "worker"}, role="worker")
+    assert r.status_code == 429 and r.json()["code"] == "claim_cap_reached", r.text
+    assert r.headers["retry-after"] == "5"
+    assert r.json()["detail"] == {"active_claims": 2, "max_active_claims": 2}
+    assert _counts(api) == before  # nothing claimed
+    assert _claim(api, "worker_b")["robot"]["id"] not in {g["robot"]["id"] for g in grants}  # per token
+    tune_robot(api, grants[0])
+    assert _claim(api)["max_active_claims"] == 2  # one finished: room for the next
+
+
 def test_a_worker_name_belongs_to_its_token(api: Api) -> None:
     """Issue 14 item 8: one machine cannot claim under another's name; a revoked token frees the name."""
     api.post("/api/v1/campaigns", small_campaign())
