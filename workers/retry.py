@@ -1,6 +1,7 @@
 """Capped exponential backoff with full jitter for idempotent calls (tenacity).
 
-Only :class:`~workers.client.ServerUnavailable` is retried: a network error, a timeout, 5xx, 429 or 408.
+Only :class:`~workers.client.ServerUnavailable` is retried: a network error, a timeout, 5xx, 429 or 408;
+a ``Retry-After`` the server sent is waited at least.
 A 409 (:class:`~workers.client.LeaseLost`) or any other 4xx is raised at once. The caller passes the
 *same* request each attempt (the trial's ``trial_id`` is its idempotency key), so a retry after a lost
 answer returns the row the server already stored.
@@ -23,6 +24,8 @@ T = TypeVar("T")
 
 #: First backoff step, s; the wait before attempt n is uniform in [0, min(cap, base * 2**n)].
 BACKOFF_BASE_S = 0.25
+#: Longest server ``Retry-After`` honoured, s.
+RETRY_AFTER_MAX_S = 60.0
 
 
 def call_with_retry(
@@ -79,9 +82,18 @@ def call_with_retry(
             **(extra or {}),
         )
 
+    backoff = wait_random_exponential(multiplier=BACKOFF_BASE_S, max=backoff_max_s)
+
+    def _wait(state: RetryCallState) -> float:
+        # The server's Retry-After (a 429 claim cap, a 503) is a floor under the jittered backoff.
+        exc = state.outcome.exception() if state.outcome else None
+        hint = getattr(exc, "retry_after_s", None)
+        base = float(backoff(state))
+        return max(base, min(float(hint), RETRY_AFTER_MAX_S)) if hint else base
+
     retrying = Retrying(
         retry=retry_if_exception_type(ServerUnavailable),
-        wait=wait_random_exponential(multiplier=BACKOFF_BASE_S, max=backoff_max_s),
+        wait=_wait,
         stop=_stop,
         sleep=_sleep,
         before_sleep=_before_sleep,

@@ -192,3 +192,24 @@ def test_campaign_trials_follow_the_cursor(service: Service, client: ServiceClie
     assert [t.index for t in every] == list(range(7))
     later = list(client.iter_campaign_trials(1, after=every[4].id, limit=3))
     assert [t.index for t in later] == [5, 6]
+
+
+def test_retry_waits_at_least_the_servers_retry_after(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 429 claim cap's Retry-After is a floor under the jittered backoff (no hammering a capped server)."""
+    import workers.retry as retry
+
+    answers = iter([429, 429, 204])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        status = next(answers)
+        if status == 429:
+            return httpx.Response(
+                429, headers={"Retry-After": "3"}, json={"code": "claim_cap_reached", "message": "cap"}
+            )
+        return httpx.Response(204)
+
+    slept: list[float] = []
+    monkeypatch.setattr(retry.time, "sleep", slept.append)
+    c = ServiceClient(httpx.Client(transport=httpx.MockTransport(handler), base_url="http://x"), token="t")
+    assert call_with_retry(lambda: c.claim(), what="claim", backoff_max_s=0.05) is None
+    assert slept and len(slept) == 2 and all(s >= 3.0 for s in slept), slept
