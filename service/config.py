@@ -31,7 +31,9 @@ class Settings(BaseSettings):
         json_max_depth: Deepest JSON nesting a request body may have.
         max_active_claims: Active claims one worker token may hold at once (a machine with more test
             stands or worker slots than this needs a higher cap, or a token per machine group); a claim
-            beyond it is answered 429 ``claim_cap_reached`` with ``Retry-After``.
+            beyond it is answered 429 ``claim_cap_reached`` with ``Retry-After``. On PostgreSQL the count
+            is of committed claims, so simultaneous claims of one token can pass it by the number in
+            flight (a token row lock made it exact but deadlocked under 16 concurrent claimers).
     """
 
     model_config = SettingsConfigDict(env_prefix="FABLOOP_", extra="ignore")

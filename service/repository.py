@@ -396,7 +396,8 @@ def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
 
 
 def active_claims_of(session: Session, token_id: int) -> int:
-    """How many active claims a token holds."""
+    """How many active claims a token holds (committed ones: on PostgreSQL, claims of the same token in
+    flight at the same instant are not counted, so a burst can pass a cap by that many)."""
     stmt = select(func.count()).select_from(Claim).where(Claim.token_id == token_id, Claim.status == "active")
     return int(session.scalar(stmt) or 0)
 

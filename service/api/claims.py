@@ -25,7 +25,7 @@ router = APIRouter(prefix="/api/v1/claims", tags=["claims"])
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=ClaimGranted,
-    responses={**errors(403), 204: {"description": "No robot is ready"}},
+    responses={**errors(403, 409, 429), 204: {"description": "No robot is ready"}},
 )
 def claim_robot(
     ctx: CtxDep, principal: WorkerRole, body: ClaimRequest | None = None

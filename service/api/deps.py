@@ -96,6 +96,7 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         413: "Body above the size cap",
         415: "Body is not application/json",
         422: "Invalid input",
+        429: "Too many at once (the token's cap on active claims); retry after Retry-After seconds",
         503: "Database or optimizer unavailable",
     }
     return {c: {"model": ErrorBody, "description": text[c]} for c in (400, 401, 422, *codes)}

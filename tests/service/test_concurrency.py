@@ -51,6 +51,7 @@ def _run_threads(n: int, target: Any) -> list[Any]:
 
 def test_16_concurrent_claimers_claim_every_robot_exactly_once(db_url: str) -> None:
     with live_server(db_url) as (base, app, tokens):
+        app.state.ctx.settings.max_active_claims = 60  # two tokens claim all 60 robots (not a cap test)
         staff = {"Authorization": f"Bearer {tokens['staff']}"}
         with httpx.Client(base_url=base, headers=staff, timeout=30) as c:
             for i in range(3):

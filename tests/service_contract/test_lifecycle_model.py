@@ -165,6 +165,7 @@ class MCampaign:
     capacity: int
     budget: int
     controller_space: list[dict[str, Any]]
+    trials_per_robot: int = 1
     status: str = "active"
     wafers: list[int] = field(default_factory=list)
 
@@ -304,6 +305,22 @@ class LifecycleMachine(RuleBasedStateMachine):
             return 409, "lease_expired"
         return None
 
+    @staticmethod
+    def _is_repeat(claim: MClaim, token: MToken, epoch: int, ended: str) -> bool:
+        """The owner repeating a complete or a release that already ended the claim at this epoch (a lost
+        answer's retry): 200 with the robot as stored, nothing changes (docs/reliability.md §1)."""
+        return (
+            not token.revoked
+            and token.id == claim.token_id
+            and claim.status == ended
+            and epoch == claim.epoch
+        )
+
+    def _repeat(self, r: Any, robot: Any, what: str) -> None:
+        assert r.status_code == 200, r.text
+        assert r.json()["status"] == robot.status
+        self._seen(f"{what} 200 repeat")
+
     def _epoch(self, claim: MClaim, delta: int) -> int:
         epoch = claim.epoch + delta
         return epoch if epoch >= 1 else claim.epoch + 1
@@ -398,6 +415,7 @@ class LifecycleMachine(RuleBasedStateMachine):
             capacity=capacity,
             budget=budget,
             controller_space=c["controller_space"],
+            trials_per_robot=trials,
         )
         self.campaigns[campaign.id] = campaign
         (w,) = self._staff_get(f"/api/v1/campaigns/{campaign.id}/wafers")["items"]
@@ -528,6 +546,8 @@ class LifecycleMachine(RuleBasedStateMachine):
                 )
                 return None
             return self._check(r, (409, "idempotency_conflict"), f"post_trial ({kind})")
+        if body["index"] >= self.campaigns[claim.campaign_id].trials_per_robot:
+            return self._check(r, (409, "trial_index_out_of_budget"), f"post_trial ({kind})")
         if body["index"] in robot.trials:
             return self._check(r, (409, "trial_index_taken"), f"post_trial ({kind})")
         assert r.status_code == 201, f"post_trial ({kind}): {r.text}"
@@ -549,6 +569,8 @@ class LifecycleMachine(RuleBasedStateMachine):
         token = self._token_for(claim, who)
         epoch = self._epoch(claim, delta)
         r = self._send(token.secret, f"/api/v1/claims/{claim.id}/complete", {"epoch": epoch})
+        if self._is_repeat(claim, token, epoch, "completed"):
+            return self._repeat(r, robot, "complete")
         refused = self._fence(claim, token, epoch) or (None if robot.trials else (409, "no_trials"))
         if refused:
             return self._check(r, refused, "complete")
@@ -573,6 +595,8 @@ class LifecycleMachine(RuleBasedStateMachine):
         token = self._token_for(claim, who)
         epoch = self._epoch(claim, delta)
         r = self._send(token.secret, f"/api/v1/claims/{claim.id}/release", {"epoch": epoch, "failed": failed})
+        if self._is_repeat(claim, token, epoch, "released"):
+            return self._repeat(r, robot, "release")
         refused = self._fence(claim, token, epoch)
         if refused:
             return self._check(r, refused, "release")
@@ -786,11 +810,14 @@ REQUIRED_OUTCOMES = {
     "post_trial 200 retry on an ended claim",
     "post_trial 409 idempotency_conflict",
     "post_trial 409 trial_index_taken",
+    "post_trial 409 trial_index_out_of_budget",
     "post_trial 409 lease_expired",
     "post_trial 403 not_claim_owner",
     "complete 200",
     "complete 409 no_trials",
     "complete 409 claim_not_active",
+    "complete 200 repeat",
+    "release 200 repeat",
     "release 200 ready",
     "release 200 failed",
     "reaped",
@@ -875,8 +902,11 @@ def test_scripted_protocol_outcomes(api: Api) -> None:
         ("release", {"pick": ("valid", 1), "who": "owner", "failed": True, "delta": 0}),  # failed
         ("heartbeat", {"pick": ended, "who": "owner", "delta": 0}),  # 409 claim_not_active
         ("complete", {"pick": ended, "who": "owner", "delta": 0}),  # 409 claim_not_active
+        ("release", {"pick": ended, "who": "owner", "failed": True, "delta": 0}),  # 200 repeat (lost answer)
         ("post_trial", _trial(valid, "new", reward=2.0, phase="bo")),
+        ("post_trial", _trial(valid, "new", reward=3.0, phase="bo")),  # index 2 of 2: 409 out of budget
         ("complete", {"pick": valid, "who": "owner", "delta": 0}),  # the wafer's last robot: complete
+        ("complete", {"pick": ("ended", 0), "who": "owner", "delta": 0}),  # claim 1 again: 200 repeat
         ("claim", {"worker": "A", "only": 0, "stale": 1}),  # 204: the next wafer is not proposed yet
         ("run_planner", {}),  # wafer 1
         ("claim", {"worker": "A", "only": 1, "stale": 1}),  # robot 3, claim 4
