@@ -43,6 +43,7 @@ def _escaped_only(html: str, value: str) -> None:
 def test_hostile_strings_render_as_text(
     dash: Any, name: str, notes: str, wafer_notes: str, worker_name: str, operator: str
 ) -> None:
+    dash.app.state.ctx.settings.max_active_claims = 1000  # every example keeps a claim (not a cap test)
     body = campaign_body(name=name, notes=notes, auto_fabricate=False, wafer_capacity=2, trials_per_robot=2)
     r = dash.client.post("/api/v1/campaigns", json=body, headers=dash.h())
     assert r.status_code == 201, r.text
