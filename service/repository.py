@@ -260,16 +260,25 @@ def fence_claim(session: Session, claim_id: int) -> ClaimFence:
     return ClaimFence._make(row)
 
 
+def _fixed_campaign_field(session: Session, campaign_id: int, column: Any) -> Any:
+    """One field of a campaign that is fixed when it is created.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    value = session.scalar(select(column).where(Campaign.id == campaign_id))
+    if value is None:
+        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
+    return value
+
+
 def trials_per_robot(session: Session, campaign_id: int) -> int:
     """The campaign's trial budget per robot (fixed when the campaign is created).
 
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    budget = session.scalar(select(Campaign.trials_per_robot).where(Campaign.id == campaign_id))
-    if budget is None:
-        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
-    return int(budget)
+    return int(_fixed_campaign_field(session, campaign_id, Campaign.trials_per_robot))
 
 
 def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]:
@@ -278,10 +287,7 @@ def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    space = session.scalar(select(Campaign.controller_space).where(Campaign.id == campaign_id))
-    if space is None:
-        raise CampaignNotFound(f"campaign {campaign_id} does not exist")
-    return list(space)
+    return list(_fixed_campaign_field(session, campaign_id, Campaign.controller_space))
 
 
 def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:

@@ -7,6 +7,7 @@ unique-key collision here is a retry, a conflict or a taken index, never a race.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -28,11 +29,19 @@ def controller_space(ctx: ServiceContext, session: Session, campaign_id: int) ->
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    key = ("controller_space", campaign_id)
-    space = ctx.cache.get(key)
-    if space is None:
-        space = ctx.cache[key] = optimizer_space(repository.controller_space(session, campaign_id))
-    return space
+    return _cached(
+        ctx,
+        ("controller_space", campaign_id),
+        lambda: optimizer_space(repository.controller_space(session, campaign_id)),
+    )
+
+
+def _cached(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) -> Any:
+    """A campaign's fixed setting from the process cache, loaded once."""
+    value = ctx.cache.get(key)
+    if value is None:
+        value = ctx.cache[key] = load()
+    return value
 
 
 def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, index: int) -> None:
@@ -42,10 +51,9 @@ def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, 
     Raises:
         TrialIndexOutOfBudget: ``detail`` holds the index and the budget.
     """
-    key = ("trials_per_robot", campaign_id)
-    budget = ctx.cache.get(key)
-    if budget is None:
-        budget = ctx.cache[key] = repository.trials_per_robot(session, campaign_id)
+    budget = _cached(
+        ctx, ("trials_per_robot", campaign_id), lambda: repository.trials_per_robot(session, campaign_id)
+    )
     if index >= budget:
         raise TrialIndexOutOfBudget(
             f"trial index {index} is past the campaign's budget: indices 0 to {budget - 1} "
