@@ -32,10 +32,27 @@ hostile = st.builds(lambda pre, p, post: (pre + p + post)[:190], _text, st.sampl
 
 
 def _escaped_only(html: str, value: str) -> None:
-    """``value`` appears in ``html`` escaped, and never raw if it holds a character HTML cares about."""
-    assert str(markupsafe.escape(value)) in html, value
+    """``value`` appears in ``html`` escaped, and never raw if it holds a character HTML cares about.
+
+    The escaped copies are cut out before looking for a raw one: a value ending in ``&`` is a prefix
+    of its own escaped form (``...&amp;``), which is not a raw copy. The cut leaves a NUL, a character
+    no stored name or note can hold, so no raw copy can be formed across a cut.
+    """
+    escaped = str(markupsafe.escape(value))
+    assert escaped in html, value
     if any(c in value for c in "<>\"'&"):
-        assert value not in html, value
+        assert value not in html.replace(escaped, "\x00"), value
+
+
+def test_the_escaping_check_is_not_fooled_by_a_trailing_ampersand() -> None:
+    value = "javascript:alert(document.cookie)&"
+    _escaped_only(f"<p>{markupsafe.escape(value)}</p>", value)  # escaped only: passes
+    for raw in (f"<p>{value}</p>", f"<p>{markupsafe.escape(value)}</p><i>{value}x</i>"):
+        try:
+            _escaped_only(raw, value)
+        except AssertionError:
+            continue
+        raise AssertionError(f"a raw copy went unseen in {raw!r}")
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
