@@ -107,6 +107,8 @@ def _campaign_row(body: CampaignCreate) -> Campaign:
         auto_fabricate=body.auto_fabricate,
         lease_s=body.lease_s,
         max_attempts=body.max_attempts,
+        evaluators=list(body.evaluators or []),
+        max_failures=body.max_failures,
         notes=body.notes,
         code_version=code_version(),
     )

@@ -28,6 +28,7 @@ from service.errors import (
     ClaimCapReached,
     ClaimNotActive,
     ClaimRequestEnded,
+    EvaluatorNotAdmitted,
     FabloopError,
     LeaseExpired,
     NotClaimOwner,
@@ -155,6 +156,8 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
 
     Raises:
         ClaimRequestEnded: a repeat whose claim has ended since (lapsed, completed or released).
+        EvaluatorNotAdmitted: ``campaign_id`` names an active campaign that does not admit the worker's
+            ``evaluator`` (without ``campaign_id``, such campaigns are skipped).
         WorkerNameTaken: ``worker_name`` belongs to another live token.
         ClaimCapReached: the token already holds ``max_active_claims`` active claims (429).
     """
@@ -178,7 +181,14 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 "finish or release one first",
                 detail={"active_claims": held, "max_active_claims": cap},
             )
-        robot = repository.claim_next_robot(session, campaign_id=body.campaign_id)
+        admitting, kinds = repository.active_campaigns_admitting(session, body.evaluator)
+        if body.campaign_id in kinds and body.campaign_id not in admitting:
+            raise EvaluatorNotAdmitted(
+                f"campaign {body.campaign_id} admits {', '.join(kinds[body.campaign_id])} evaluators, "
+                f"not this worker's {body.evaluator!r}",
+                detail={"evaluator": body.evaluator, "evaluators": kinds[body.campaign_id]},
+            )
+        robot = repository.claim_next_robot(session, campaign_ids=admitting, campaign_id=body.campaign_id)
         if robot is None:
             return None
         campaign = repository.get(session, Campaign, robot.campaign_id)
@@ -210,6 +220,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             claim_id=claim.id,
             epoch=epoch,
             worker=worker,
+            evaluator=body.evaluator,
         )
         return _grant(session, claim, robot, campaign, cap=cap)
 
@@ -286,7 +297,8 @@ def record_trial(
 
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, ControllerOutOfSpace,
-        IdempotencyConflict, TrialIndexTaken, TrialIndexOutOfBudget.
+        IdempotencyConflict, TrialIndexTaken, TrialIndexOutOfBudget, EvaluatorNotAdmitted (a provenance
+        the campaign's evaluators do not produce).
     """
 
     def write(session: Session) -> tuple[TrialPublic, bool]:
@@ -323,6 +335,7 @@ def record_trial(
         if ended_retry is not None:
             row, morphology = trials.match_stored(ended_retry, fields), None
         else:
+            trials.check_provenance(ctx, session, claim.campaign_id, body.provenance.kind)
             trials.check_worker_index(ctx, session, claim.campaign_id, body.index)
             row, morphology = trials.insert_trial(session, fields)
         if morphology is None:
@@ -379,7 +392,10 @@ def complete_claim(
 def release_claim(
     ctx: ServiceContext, principal: Principal, claim_id: int, body: ClaimRelease
 ) -> RobotPublic:
-    """Give a robot back (ready again, attempt refunded), or mark it failed with ``failed=True``.
+    """Give a robot back (ready again, attempt refunded), mark it failed with ``failed=True``, or give
+    it back as a failed evaluation with ``evaluation_failed=True``: one failure counted, and at the
+    campaign's ``max_failures``-th the robot goes to ``needs_attention`` (a ``robot_needs_attention``
+    event with the reason) instead of being offered again.
 
     A repeat by the claim's owner at the same epoch answers the robot as it is, changing nothing.
 
@@ -395,20 +411,21 @@ def release_claim(
             return views.robot_public(robot), False  # a repeat: the stored outcome
         claim.release(now, body.reason)
         ended = False
+        kind, data = ("robot_failed" if body.failed else "robot_released"), {}
         if body.failed:
             robot.fail(now)
-            session.flush()
-            ended = wafers.complete_if_finished(session, robot.wafer_id, now, principal.actor)
+        elif body.evaluation_failed:
+            budget = repository.get(session, Campaign, claim.campaign_id).max_failures
+            target = robot.fail_evaluation(now, max_failures=budget)
+            kind = "robot_needs_attention" if target == RobotStatus.NEEDS_ATTENTION else "evaluation_failed"
+            data = {"failures": robot.failures, "max_failures": budget}
         else:
             robot.release(now)
+        if robot.terminal:
+            session.flush()
+            ended = wafers.complete_if_finished(session, robot.wafer_id, now, principal.actor)
         repository.add_robot_event(
-            session,
-            robot,
-            "robot_failed" if body.failed else "robot_released",
-            at=now,
-            actor=principal.actor,
-            claim_id=claim.id,
-            reason=body.reason,
+            session, robot, kind, at=now, actor=principal.actor, claim_id=claim.id, reason=body.reason, **data
         )
         return views.robot_public(robot), ended
 

@@ -138,6 +138,13 @@ class ClaimRequestEnded(Conflict):
     code = "claim_request_ended"
 
 
+class EvaluatorNotAdmitted(Conflict):
+    """A claim of a campaign, or a trial, from an evaluator kind the campaign does not admit (a sim
+    worker on a physical campaign, a simulated trial on a physical robot, or the other way round)."""
+
+    code = "evaluator_not_admitted"
+
+
 class StaleEpoch(Conflict):
     """A write whose fencing epoch is not the claim's epoch."""
 

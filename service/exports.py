@@ -33,10 +33,12 @@ from service.context import ServiceContext
 from service.errors import ImportInvalid, InvalidInput
 from service.models import Campaign, Claim, ControllerTrial, Event, Robot, Wafer
 from service.schemas import (
+    EVALUATOR_KINDS,
     CampaignCreate,
     CampaignPublic,
     CampaignStatus,
     ClaimStatus,
+    EvaluatorKind,
     Reward,
     RobotStatus,
     TrialPhase,
@@ -84,6 +86,8 @@ class RobotExport(BaseModel):
     morphology: list[float] = Field(max_length=64)
     status: RobotStatus
     attempts: int = Field(ge=0, le=10_000)
+    #: Absent from an export made before failure budgets: 0.
+    failures: int = Field(default=0, ge=0, le=10_000)
     epoch: Int32
     best_reward: Reward | None
     best_reward_any: Reward | None
@@ -163,6 +167,9 @@ class CampaignConfigExport(BaseModel):
     auto_fabricate: bool
     lease_s: float
     max_attempts: Positive32
+    #: Absent from an export made before evaluator policies: every kind (what such a campaign admitted).
+    evaluators: list[EvaluatorKind] | None = None
+    max_failures: Positive32 = 3
     notes: str
     code_version: str
     created_at: datetime
@@ -366,6 +373,8 @@ def _check_document(doc: CampaignExport) -> None:
             auto_fabricate=c.auto_fabricate,
             lease_s=c.lease_s,
             max_attempts=c.max_attempts,
+            evaluators=c.evaluators or list(EVALUATOR_KINDS),
+            max_failures=c.max_failures,
             notes=c.notes,
         )
     except ValidationError as exc:
@@ -403,7 +412,10 @@ def _check_document(doc: CampaignExport) -> None:
 
 def _write_import(session: Session, doc: CampaignExport) -> int:
     c = doc.campaign
-    campaign = Campaign(**c.model_dump(exclude={"id"}) | {"status": c.status.value})
+    evaluators = c.evaluators or list(EVALUATOR_KINDS)
+    campaign = Campaign(
+        **c.model_dump(exclude={"id"}) | {"status": c.status.value, "evaluators": list(evaluators)}
+    )
     session.add(campaign)
     session.flush()
     all_ids = [t.trial_id for w in doc.wafers for r in w.robots for t in r.trials]

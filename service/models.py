@@ -109,6 +109,7 @@ class Campaign(Base):
         CheckConstraint("wafer_capacity >= 1", name="wafer_capacity"),
         CheckConstraint("wafer_budget >= 1", name="wafer_budget"),
         CheckConstraint("max_attempts >= 1", name="max_attempts"),
+        CheckConstraint("max_failures >= 1", name="max_failures"),
         CheckConstraint("lease_s > 0", name="lease_s"),
     )
 
@@ -128,6 +129,10 @@ class Campaign(Base):
     auto_fabricate: Mapped[bool] = mapped_column(Boolean)
     lease_s: Mapped[float] = mapped_column(Float)
     max_attempts: Mapped[int] = mapped_column(Integer)
+    #: Evaluator kinds whose trials it admits (``schemas.EvaluatorKind``), in ``EVALUATOR_KINDS`` order.
+    evaluators: Mapped[list[str]] = mapped_column(JSON)
+    #: Evaluation failures a robot may have before it becomes ``needs_attention``.
+    max_failures: Mapped[int] = mapped_column(Integer, default=3)
     notes: Mapped[str] = mapped_column(Text, default="")
     code_version: Mapped[str] = mapped_column(String(64), default="")
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
@@ -231,6 +236,7 @@ class Robot(Base):
         CheckConstraint(_enum_check("status", RobotStatus), name="status"),
         CheckConstraint("slot >= 0", name="slot"),
         CheckConstraint("attempts >= 0", name="attempts"),
+        CheckConstraint("failures >= 0", name="failures"),
         CheckConstraint("epoch >= 0", name="epoch"),
         CheckConstraint(
             f"best_reward IS NULL OR best_reward BETWEEN {-REWARD_MAX} AND {REWARD_MAX}", name="best"
@@ -247,6 +253,8 @@ class Robot(Base):
     status: Mapped[str] = mapped_column(String(24), default=RobotStatus.AWAITING_FABRICATION.value)
     #: Claims that count against ``max_attempts`` (a graceful release gives its attempt back).
     attempts: Mapped[int] = mapped_column(Integer, default=0)
+    #: Evaluations that failed (counted against the campaign's ``max_failures``).
+    failures: Mapped[int] = mapped_column(Integer, default=0)
     #: Fencing epoch of the latest claim (never decreases).
     epoch: Mapped[int] = mapped_column(Integer, default=0)
     best_reward: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -283,6 +291,18 @@ class Robot(Base):
         self.attempts = max(0, self.attempts - 1)
         self.claimed_by = None
         self.ready_at = now
+
+    def fail_evaluation(self, now: datetime, *, max_failures: int) -> RobotStatus:
+        """claimed → ready (attempt given back, one failure counted), or → needs_attention at the
+        ``max_failures``-th failure."""
+        self.failures += 1
+        if self.failures < max_failures:
+            self.release(now)
+            return RobotStatus.READY
+        _transition(f"robot {self.id}", self.status, RobotStatus.NEEDS_ATTENTION, {RobotStatus.CLAIMED})
+        self.status = RobotStatus.NEEDS_ATTENTION.value
+        self.claimed_by = None
+        return RobotStatus.NEEDS_ATTENTION
 
     def requeue(self, now: datetime, *, max_attempts: int) -> RobotStatus:
         """claimed → ready, or → needs_attention once ``max_attempts`` claims have lapsed."""

@@ -290,6 +290,24 @@ def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]
     return list(_fixed_campaign_field(session, campaign_id, Campaign.controller_space))
 
 
+def evaluators(session: Session, campaign_id: int) -> list[str]:
+    """The evaluator kinds whose trials the campaign admits (fixed when the campaign is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return list(_fixed_campaign_field(session, campaign_id, Campaign.evaluators))
+
+
+def active_campaigns_admitting(session: Session, evaluator: str) -> tuple[list[int], dict[int, list[str]]]:
+    """The active campaigns: the ids of those that admit ``evaluator``, and every one's evaluators."""
+    rows = session.execute(
+        select(Campaign.id, Campaign.evaluators).where(Campaign.status == CampaignStatus.ACTIVE.value)
+    ).all()
+    kinds = {int(cid): list(evs) for cid, evs in rows}
+    return [cid for cid, evs in kinds.items() if evaluator in evs], kinds
+
+
 def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:
     """Insert a trial unless its ``trial_id`` or its (robot, index) is taken; one statement, no savepoint.
 
@@ -427,18 +445,30 @@ def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid
     )
 
 
-def claim_next_robot(session: Session, *, campaign_id: int | None = None) -> Robot | None:
-    """Lock the next ready robot (oldest first), skipping rows other transactions hold.
+def claim_next_robot(
+    session: Session, *, campaign_ids: list[int], campaign_id: int | None = None
+) -> Robot | None:
+    """Lock the next ready robot of ``campaign_ids`` (fewest evaluation failures, then oldest first),
+    skipping rows other transactions hold.
+
+    A robot whose evaluation failed goes behind the ready robots that have not failed, so a worker moves
+    on rather than taking the same robot again at once.
 
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent claimers never wait on each other
     and never get the same robot. SQLite drops the clause, and the write transaction's lock serialises
     the claimers instead. Returns ``None`` when nothing is ready.
     """
+    if not campaign_ids:
+        return None
     stmt = (
         select(Robot)
         .join(Campaign, Campaign.id == Robot.campaign_id)
-        .where(Robot.status == RobotStatus.READY.value, Campaign.status == CampaignStatus.ACTIVE.value)
-        .order_by(Robot.id)
+        .where(
+            Robot.status == RobotStatus.READY.value,
+            Campaign.status == CampaignStatus.ACTIVE.value,
+            Robot.campaign_id.in_(campaign_ids),
+        )
+        .order_by(Robot.failures, Robot.id)
         .limit(1)
         .with_for_update(skip_locked=True, key_share=True, of=Robot)
     )

@@ -54,13 +54,15 @@ def record_manual_trial(
         ``(trial, created)``.
 
     Raises:
-        RobotNotFound, RobotNotTestable, ControllerOutOfSpace, IdempotencyConflict.
+        RobotNotFound, RobotNotTestable, ControllerOutOfSpace, IdempotencyConflict, EvaluatorNotAdmitted
+        (a campaign that admits no physical evaluator).
     """
     trial_id = body.trial_id or uuid.uuid4()
 
     def write(session: Session) -> tuple[TrialPublic, bool]:
         now = ctx.clock.now()
         robot = repository.get(session, Robot, robot_id, lock=True)
+        trials.check_provenance(ctx, session, robot.campaign_id, "real")
         controller = trials.checked_controller(
             trials.controller_space(ctx, session, robot.campaign_id), body.controller
         )

@@ -253,6 +253,15 @@ class UcbSpec(_Request):
 #: How a campaign draws its wafer 0 (and how the ``random`` strategy draws every wafer).
 InitDesign = Literal["sobol", "random"]
 
+#: What produces a trial's reward: ``sim`` (the PyBullet model), or a physical robot on a test stand,
+#: ``manual`` (an operator types the measurement) or ``command`` (a driver program measures it).
+EvaluatorKind = Literal["sim", "manual", "command"]
+EVALUATOR_KINDS: tuple[EvaluatorKind, ...] = ("sim", "manual", "command")
+#: The evaluator kinds that run a physical robot (their trials have provenance ``real``).
+PHYSICAL_EVALUATORS: tuple[EvaluatorKind, ...] = ("manual", "command")
+#: The provenance kind of a trial from each evaluator kind.
+PROVENANCE_OF: dict[str, str] = {"sim": "sim", "manual": "real", "command": "real"}
+
 
 def optimizer_space(params: Iterable[ParamSpec | Mapping[str, Any]]) -> Space:
     """The optimizer's :class:`~optimizer.Space` of a wire space (``ParamSpec`` models or the dicts a
@@ -330,6 +339,12 @@ class CampaignCreate(_Request):
     ] = 60.0
     #: Claims a robot may get before it becomes ``needs_attention``.
     max_attempts: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
+    #: The evaluator kinds whose trials the campaign admits. When not given: ``["sim"]`` for an
+    #: auto-fabricated campaign, ``["manual", "command"]`` (a physical robot) otherwise.
+    evaluators: Annotated[list[EvaluatorKind], Field(min_length=1, max_length=3)] | None = None
+    #: Evaluation failures (a driver's error or timeout, an operator's "broken") a robot may have before
+    #: it becomes ``needs_attention``.
+    max_failures: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
     notes: Notes = ""
 
     model_config = _examples(
@@ -346,6 +361,8 @@ class CampaignCreate(_Request):
                 "auto_fabricate": True,
                 "lease_s": 60,
                 "max_attempts": 3,
+                "evaluators": ["sim"],
+                "max_failures": 3,
                 "notes": "paper settings",
             }
         ]
@@ -370,6 +387,11 @@ class CampaignCreate(_Request):
             raise ValueError(
                 f"n_init_controllers ({self.n_init_controllers}) exceeds trials_per_robot ({self.trials_per_robot})"
             )
+        if self.evaluators is None:
+            self.evaluators = ["sim"] if self.auto_fabricate else list(PHYSICAL_EVALUATORS)
+        if len(set(self.evaluators)) != len(self.evaluators):
+            raise ValueError("evaluators must not repeat a kind")
+        self.evaluators = [k for k in EVALUATOR_KINDS if k in self.evaluators]
         return self
 
 
@@ -410,6 +432,9 @@ class CampaignPublic(_Response):
     auto_fabricate: bool
     lease_s: float
     max_attempts: int
+    #: The evaluator kinds whose trials the campaign admits.
+    evaluators: list[EvaluatorKind]
+    max_failures: int
     notes: str
     best: BestRobot | None = None
     counts: CampaignCounts = Field(default_factory=CampaignCounts)
@@ -437,6 +462,8 @@ class CampaignSettings(_Response):
     seed: int
     #: One controller GP shared by the campaign (``hpc-bbo-contextual``).
     contextual: bool
+    #: The evaluator kinds whose trials the campaign admits.
+    evaluators: list[EvaluatorKind] = Field(default_factory=lambda: list(EVALUATOR_KINDS))
 
 
 # --------------------------------------------------------------------------------------------- wafers, robots
@@ -453,6 +480,8 @@ class RobotPublic(_Response):
     morphology: list[float]
     status: RobotStatus
     attempts: int
+    #: Evaluation failures so far (``needs_attention`` at the campaign's ``max_failures``).
+    failures: int = 0
     #: Max over ``bo`` trials (over all trials if none is ``bo``); the value the morphology GP sees.
     best_reward: float | None = None
     #: Max over every trial.
@@ -643,9 +672,17 @@ class ClaimRequest(_Request):
     #: The worker's id for this request, repeated on a retry: the same token and id get the same grant
     #: while its lease holds, never a second claim (docs/reliability.md §1).
     request_id: UUID | None = None
+    #: What the worker evaluates with; only robots of campaigns that admit it are granted.
+    evaluator: EvaluatorKind = "sim"
 
     model_config = _examples(
-        [{"worker_name": "lab-pc-3/1", "request_id": "7b0d5c1e-2f4a-4c8e-9d3b-1a2b3c4d5e6f"}]
+        [
+            {
+                "worker_name": "lab-pc-3/1",
+                "request_id": "7b0d5c1e-2f4a-4c8e-9d3b-1a2b3c4d5e6f",
+                "evaluator": "sim",
+            }
+        ]
     )
 
 
@@ -692,13 +729,30 @@ class ClaimComplete(_Request):
 
 
 class ClaimRelease(_Request):
-    """Give a robot back (shutdown, lost stand...). ``failed=True`` marks the robot broken instead."""
+    """Give a robot back (shutdown, lost stand...). ``failed=True`` marks the robot broken instead;
+    ``evaluation_failed=True`` gives it back as a failed evaluation, which counts against the campaign's
+    ``max_failures`` (then ``needs_attention``)."""
 
     epoch: Epoch
     reason: Notes = ""
     failed: StrictBool = False
+    #: The evaluation failed (a driver's error or timeout, an operator's "broken"): counted.
+    evaluation_failed: StrictBool = False
 
-    model_config = _examples([{"epoch": 1, "reason": "worker shutting down", "failed": False}])
+    model_config = _examples(
+        [
+            {"epoch": 1, "reason": "worker shutting down", "failed": False},
+            {"epoch": 2, "reason": "driver exited with code 3", "evaluation_failed": True},
+        ]
+    )
+
+    @model_validator(mode="after")
+    def _one_outcome(self) -> ClaimRelease:
+        if self.failed and self.evaluation_failed:
+            raise ValueError(
+                "failed (the robot is broken) and evaluation_failed (retry it) exclude each other"
+            )
+        return self
 
 
 # --------------------------------------------------------------------------------------------- tokens, errors

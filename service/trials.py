@@ -15,9 +15,15 @@ from sqlalchemy.orm import Session
 from optimizer import Space
 from service import repository
 from service.context import ServiceContext
-from service.errors import ControllerOutOfSpace, IdempotencyConflict, TrialIndexOutOfBudget, TrialIndexTaken
+from service.errors import (
+    ControllerOutOfSpace,
+    EvaluatorNotAdmitted,
+    IdempotencyConflict,
+    TrialIndexOutOfBudget,
+    TrialIndexTaken,
+)
 from service.models import ControllerTrial
-from service.schemas import check_controller, optimizer_space
+from service.schemas import PROVENANCE_OF, check_controller, optimizer_space
 
 #: Fields a retry must repeat exactly (the idempotency payload).
 COMPARED = ("robot_id", "index", "controller", "reward", "phase", "provenance", "metrics", "wall_s")
@@ -60,6 +66,24 @@ def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, 
             f"(trials_per_robot = {budget})",
             detail={"index": index, "trials_per_robot": budget},
         )
+
+
+def check_provenance(ctx: ServiceContext, session: Session, campaign_id: int, provenance_kind: str) -> None:
+    """Refuse a trial whose provenance (``sim`` or ``real``) no evaluator kind of the campaign produces:
+    a simulated reward on a physical campaign's robot, or a stand's reward on a simulated campaign's
+    (the campaign's ``evaluators``, cached per process, fixed when the campaign is made).
+
+    Raises:
+        EvaluatorNotAdmitted: ``detail`` holds the provenance and the admitted kinds.
+    """
+    admitted = _cached(ctx, ("evaluators", campaign_id), lambda: repository.evaluators(session, campaign_id))
+    if any(PROVENANCE_OF[kind] == provenance_kind for kind in admitted):
+        return
+    raise EvaluatorNotAdmitted(
+        f"campaign {campaign_id} admits trials from {', '.join(admitted)} evaluators only; "
+        f"a trial of provenance {provenance_kind!r} is refused",
+        detail={"provenance": provenance_kind, "evaluators": admitted},
+    )
 
 
 def checked_controller(space: Space, controller: list[float]) -> list[float]:

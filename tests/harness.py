@@ -30,6 +30,7 @@ from typing import Any, TypeVar
 import httpx
 
 from fabloop.local import ProcessGroup, create_tokens, free_port, server_argv, wait_for_health, worker_argv
+from service.schemas import EVALUATOR_KINDS as EVERY_EVALUATOR  # helpers' campaigns admit every kind
 
 T = TypeVar("T")
 
@@ -195,6 +196,7 @@ def small_campaign(**overrides: Any) -> dict[str, Any]:
         "auto_fabricate": True,
         "lease_s": 2.0,
         "max_attempts": 5,
+        "evaluators": list(EVERY_EVALUATOR),
     }
     body.update(overrides)
     return body

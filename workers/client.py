@@ -17,6 +17,7 @@ network error, 5xx    :class:`ServerUnavailable` (also 429, 408): safe to retry 
 403                   :class:`Forbidden`
 404                   :class:`NotFound`
 409                   :class:`LeaseLost`: the claim's lease or epoch is gone; stop the robot
+409 of a policy       :class:`RequestRejected` (``evaluator_not_admitted``): never retried
 other 4xx             :class:`RequestRejected`: the request itself is wrong; never retried
 ====================  ==========================================================================
 """
@@ -35,6 +36,7 @@ from service.schemas import (
     ClaimGranted,
     ClaimRelease,
     ClaimRequest,
+    EvaluatorKind,
     Heartbeat,
     LeaseStatus,
     TrialPublic,
@@ -43,6 +45,8 @@ from service.schemas import (
 )
 
 API = "/api/v1"
+#: 409 codes that refuse the request itself (a campaign's policy), not a lost lease.
+_POLICY_409 = frozenset({"evaluator_not_admitted"})
 
 
 class ClientError(Exception):
@@ -130,6 +134,8 @@ def _error_for(response: httpx.Response) -> ClientError:
     cls: type[ClientError] = {401: Unauthorized, 403: Forbidden, 404: NotFound, 409: LeaseLost}.get(
         status, RequestRejected
     )
+    if status == 409 and code in _POLICY_409:
+        cls = RequestRejected
     return cls(text, status=status, code=code)
 
 
@@ -219,9 +225,10 @@ class ServiceClient:
         worker_name: str | None = None,
         campaign_id: int | None = None,
         request_id: UUID | None = None,
+        evaluator: EvaluatorKind = "sim",
         timeout_s: float | None = None,
     ) -> ClaimGranted | None:
-        """``POST /claims``: lease the next ready robot.
+        """``POST /claims``: lease the next ready robot of a campaign that admits ``evaluator``.
 
         With ``request_id`` the call is idempotent: repeated with the same id after a lost answer, it
         returns the same grant (409 ``claim_request_ended``, a :class:`LeaseLost`, once that claim ended).
@@ -231,10 +238,12 @@ class ServiceClient:
             (nothing is ready).
 
         Raises:
-            ServerUnavailable, Unauthorized, Forbidden, RequestRejected, ProtocolError.
+            RequestRejected: also 409 ``evaluator_not_admitted``, ``campaign_id``'s campaign does not
+                admit ``evaluator``.
+            ServerUnavailable, Unauthorized, Forbidden, ProtocolError.
         """
         body = ClaimRequest(
-            worker_name=worker_name, campaign_id=campaign_id, request_id=request_id
+            worker_name=worker_name, campaign_id=campaign_id, request_id=request_id, evaluator=evaluator
         ).model_dump(mode="json", exclude_none=True)
         response = self._request("POST", "/claims", json=body, timeout_s=timeout_s)
         if response.status_code == 204 or not response.content:
@@ -292,16 +301,21 @@ class ServiceClient:
         *,
         reason: str = "",
         failed: bool = False,
+        evaluation_failed: bool = False,
         timeout_s: float | None = None,
     ) -> dict[str, Any]:
-        """``POST /claims/{id}/release``: give the robot back (or mark it broken with ``failed``).
+        """``POST /claims/{id}/release``: give the robot back (or mark it broken with ``failed``, or
+        count a failed evaluation with ``evaluation_failed``: at the campaign's ``max_failures`` the
+        robot needs attention).
 
         Idempotent: repeated at the same epoch after a lost answer, it returns the robot as stored.
 
         Raises:
             LeaseLost, ServerUnavailable, Unauthorized, Forbidden, NotFound, RequestRejected.
         """
-        body = ClaimRelease(epoch=epoch, reason=reason[:4000], failed=failed).model_dump(mode="json")
+        body = ClaimRelease(
+            epoch=epoch, reason=reason[:4000], failed=failed, evaluation_failed=evaluation_failed
+        ).model_dump(mode="json")
         return self._json_or_empty(
             self._request("POST", f"/claims/{claim_id}/release", json=body, timeout_s=timeout_s)
         )

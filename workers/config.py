@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import os
 import socket
-from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-EvaluatorKind = Literal["sim", "manual", "command"]
+from service.schemas import EvaluatorKind
 
 
 def default_worker_name() -> str:

@@ -256,8 +256,9 @@ class RobotRun:
                 self.slot, status=status, done=tuner.n_done, total=tuner.budget, best=tuner.best_reward
             )
 
-    def _release(self, reason: str) -> RobotOutcome:
-        """Give the robot back (ready again); returns RELEASED, LEASE_LOST, or ABANDONED if the server could
+    def _release(self, reason: str, *, evaluation_failed: bool = False) -> RobotOutcome:
+        """Give the robot back (ready again; with ``evaluation_failed`` one failure is counted against
+        the campaign's ``max_failures``); returns RELEASED, LEASE_LOST, or ABANDONED if the server could
         not be told.
 
         Retried for at most ``shutdown_grace_s`` (2 s when aborting); after that the reaper frees the robot
@@ -276,6 +277,7 @@ class RobotRun:
                     self.claim.epoch,
                     reason=reason[:1000],
                     failed=False,
+                    evaluation_failed=evaluation_failed,
                     timeout_s=self.timeout_s,
                 ),
                 what="release",
@@ -289,7 +291,14 @@ class RobotRun:
         except ClientError as exc:
             emit(logging.ERROR, "release_failed", **self._fields(), error=str(exc)[:300])
             return RobotOutcome.ABANDONED
-        emit(logging.INFO, "released", **self._fields(), reason=reason[:300], failed=False)
+        emit(
+            logging.INFO,
+            "released",
+            **self._fields(),
+            reason=reason[:300],
+            failed=False,
+            evaluation_failed=evaluation_failed,
+        )
         return RobotOutcome.RELEASED
 
     # ------------------------------------------------------------------------------------------ the run
@@ -350,7 +359,7 @@ class RobotRun:
             return self._release(f"trial abandoned: {exc}")
         except EvaluationFailed as exc:
             emit(logging.ERROR, "evaluation_failed", **self._fields(), error=str(exc)[:500])
-            released = self._release(f"evaluation failed: {exc}")
+            released = self._release(f"evaluation failed: {exc}", evaluation_failed=True)
             return RobotOutcome.EVALUATION_FAILED if released is RobotOutcome.RELEASED else released
         except ServerUnavailable as exc:
             # Only raised when a retry loop was interrupted (abort or lease lost).
@@ -496,6 +505,7 @@ class Worker:
                 worker_name=self.slot_name(slot),
                 campaign_id=self.settings.campaign_id,
                 request_id=request_id,
+                evaluator=self.settings.evaluator,
                 timeout_s=self.settings.request_timeout_s,
             ),
             what="claim",
@@ -512,6 +522,7 @@ class Worker:
         except Exception as exc:
             self._fatal(slot, exc)
             return
+        failures_in_a_row = 0
         try:
             while not self.stop.graceful.is_set():
                 try:
@@ -552,8 +563,23 @@ class Worker:
                 stats.robots[outcome.value] += 1
                 if self.settings.once:
                     break
-                if outcome in (RobotOutcome.EVALUATION_FAILED, RobotOutcome.RELEASED):
-                    self._idle(self.settings.idle_s)  # do not hot-loop on a robot that keeps failing
+                failures_in_a_row = failures_in_a_row + 1 if outcome is RobotOutcome.EVALUATION_FAILED else 0
+                if failures_in_a_row:
+                    # The evaluator keeps failing (a driver, a stand): wait longer each time, up to the
+                    # backoff cap, rather than spin; the server offers other robots first meanwhile.
+                    wait_s = min(
+                        self.settings.idle_s * 2 ** (failures_in_a_row - 1), self.settings.backoff_max_s
+                    )
+                    emit(
+                        logging.WARNING,
+                        "backing_off",
+                        worker=self.slot_name(slot),
+                        failures_in_a_row=failures_in_a_row,
+                        wait_s=round(wait_s, 3),
+                    )
+                    self.stop.graceful.wait(wait_s)
+                elif outcome is RobotOutcome.RELEASED:
+                    self._idle(self.settings.idle_s)  # do not hot-loop on a robot handed back
         finally:
             try:
                 evaluator.close()

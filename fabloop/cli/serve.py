@@ -236,12 +236,22 @@ def register(app: typer.Typer) -> None:
             bool, typer.Option("--auto-fabricate", help="Simulation: no staff steps.")
         ] = False,
         lease: Annotated[float, typer.Option(help="Lease L, seconds.")] = 60.0,
+        evaluators: Annotated[
+            str | None,
+            typer.Option(
+                help="Evaluator kinds admitted, comma-separated (sim, manual, command); default: sim with "
+                "--auto-fabricate, manual,command without."
+            ),
+        ] = None,
+        max_failures: Annotated[
+            int, typer.Option(help="Evaluation failures of a robot before it needs attention.")
+        ] = 3,
         server: ServerOption = "http://127.0.0.1:8000",
         token: TokenOption = None,
         as_json: JsonOption = False,
     ) -> None:
         """Create a campaign (its first wafer is proposed at once)."""
-        body = {
+        body: dict[str, Any] = {
             "name": name,
             "strategy": strategy,
             "wafer_capacity": wafer_capacity,
@@ -251,10 +261,18 @@ def register(app: typer.Typer) -> None:
             "seed": seed,
             "auto_fabricate": auto_fabricate,
             "lease_s": lease,
+            "max_failures": max_failures,
         }
+        if evaluators is not None:
+            body["evaluators"] = [k.strip() for k in evaluators.split(",") if k.strip()]
         with _client(server, token) as client:
             c = _answer(client.post("/api/v1/campaigns", json=body))
-        typer.echo(json.dumps(c) if as_json else f"campaign {c['id']} '{c['name']}' created ({c['status']})")
+        typer.echo(
+            json.dumps(c)
+            if as_json
+            else f"campaign {c['id']} '{c['name']}' created ({c['status']}; evaluators "
+            f"{', '.join(c['evaluators'])})"
+        )
 
     @campaign_app.command("list")
     def campaign_list(

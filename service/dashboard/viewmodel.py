@@ -175,6 +175,8 @@ def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
         "wafer_budget": c.wafer_budget,
         "trials_per_robot": c.trials_per_robot,
         "auto_fabricate": c.auto_fabricate,
+        "evaluators": list(c.evaluators),
+        "max_failures": c.max_failures,
         "seed": c.seed,
         "created_at": c.created_at,
         "morphology_space": list(c.morphology_space),

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from service.schemas import EVALUATOR_KINDS as EVERY_EVALUATOR  # helpers' campaigns admit every kind
+
 #: A fixed optimum of the synthetic reward in the paper's morphology space.
 OPTIMUM = np.array([1.15, 0.95, 1.25])
 
@@ -163,6 +165,7 @@ def campaign_body(**overrides: Any) -> dict[str, Any]:
         "auto_fabricate": True,
         "lease_s": 60.0,
         "max_attempts": 3,
+        "evaluators": list(EVERY_EVALUATOR),
     }
     body.update(overrides)
     return body

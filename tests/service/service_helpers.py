@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from fabloop.local import create_tokens
 from service.clock import FakeClock
 from service.config import Settings
+from service.schemas import EVALUATOR_KINDS as EVERY_EVALUATOR  # helpers' campaigns admit every kind
 
 
 @dataclass
@@ -58,6 +59,7 @@ def small_campaign(**overrides: Any) -> dict[str, Any]:
         "auto_fabricate": True,
         "lease_s": 2.0,
         "max_attempts": 3,
+        "evaluators": list(EVERY_EVALUATOR),
     }
     body.update(overrides)
     return body

@@ -36,11 +36,15 @@ HEAD = REVISIONS[-1]
 FIXTURED = [r for r in REVISIONS if uf.fixture_path(r).exists()]
 
 #: Every column a migration added to an existing table, with the value the rows it found must get: the
-#: value under which an old row means what it meant (an old token never expires...). A new migration
-#: that adds a column lists it here, or the populated-upgrade test fails.
+#: value under which an old row means what it meant (an old token never expires...), or a function of
+#: the old row giving it. A new migration that adds a column lists it here, or the populated-upgrade
+#: test fails.
 NEW_COLUMNS: dict[tuple[str, str], Any] = {
     ("api_token", "expires_at"): None,
     ("claim", "request_id"): None,  # an old claim was made without a request id
+    ("campaign", "evaluators"): ["sim", "manual", "command"],  # any worker took any robot
+    ("campaign", "max_failures"): 3,
+    ("robot", "failures"): 0,  # no failure was counted before
 }
 #: Tables a migration created and filled from existing rows (none so far): table -> expected row count
 #: as a function of the fixture. Any other new table must come out empty.
@@ -208,9 +212,9 @@ def test_upgrade_keeps_every_row(
                     f"{table} row {old.get('id', old)}: {column} {value!r} -> {new[column]!r}"
                 )
             for column in added:
-                assert new[column] == NEW_COLUMNS[(table, column)], (
-                    f"{table}.{column} of an old row: {new[column]!r}"
-                )
+                expected = NEW_COLUMNS[(table, column)]
+                expected = expected(old) if callable(expected) else expected
+                assert new[column] == expected, f"{table}.{column} of an old row: {new[column]!r}"
     for table in set(after) - set(fixture["tables"]):
         expected = BACKFILLED_TABLES.get(table, lambda _f: 0)(fixture)
         assert len(after[table]["rows"]) == expected, f"new table {table}: {len(after[table]['rows'])} rows"

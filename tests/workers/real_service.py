@@ -26,6 +26,7 @@ from service.migrate import upgrade
 from service.models import Campaign, Claim, ControllerTrial, Robot
 from service.planning import insert_wafer
 from service.repository import get
+from service.schemas import EVALUATOR_KINDS as EVERY_EVALUATOR  # helpers' campaigns admit every kind
 
 
 class _FaultTransport(httpx.BaseTransport):
@@ -119,6 +120,7 @@ class RealService:
                 "auto_fabricate": True,
                 "lease_s": self.lease_s,
                 "max_attempts": 3,
+                "evaluators": list(EVERY_EVALUATOR),
             }
             with self._as(self._staff) as staff:
                 r = staff.post("/api/v1/campaigns", json=body)

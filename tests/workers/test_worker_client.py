@@ -96,6 +96,29 @@ def test_other_4xx_and_bad_bodies() -> None:
         c.claim()
 
 
+def test_a_policy_409_is_a_rejection_not_a_lost_lease(tmp_path: Path) -> None:
+    """A campaign that does not admit the worker's evaluator answers 409 ``evaluator_not_admitted``: the
+    request itself is wrong (never retried, the worker stops), unlike a lease's 409s."""
+    real = RealService(tmp_path)
+    try:
+        real.add_robot(1, [1.0, 1.1, 0.9])  # its campaign admits every kind
+        c = ServiceClient(real.client(), token=real.token, timeout_s=2.0)
+        grant = c.claim(worker_name="stand-1", evaluator="command")
+        assert grant is not None and grant.campaign.evaluators == ["sim", "manual", "command"]
+    finally:
+        real.close()
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = {"code": "evaluator_not_admitted", "message": "campaign 1 admits manual, command evaluators"}
+        return httpx.Response(409, json=body)
+
+    c = ServiceClient(httpx.Client(transport=httpx.MockTransport(handler), base_url="http://x"), token="t")
+    with pytest.raises(RequestRejected) as rejected:
+        c.claim(campaign_id=1, evaluator="sim")
+    assert rejected.value.status == 409 and "admits manual" in rejected.value.message
+    assert not isinstance(rejected.value, LeaseLost)
+
+
 def test_timeouts_are_server_unavailable() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
         raise httpx.ReadTimeout("slow", request=request)

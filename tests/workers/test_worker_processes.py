@@ -386,3 +386,46 @@ def test_manual_evaluator_driven_through_stdin(tmp_path: Path) -> None:
             assert t["provenance"]["kind"] == "real"
             assert t["provenance"]["station"] == "stand-1" and t["provenance"]["operator"] == "bo"
         assert d.campaign(campaign["id"])["status"] == "complete"
+
+
+def test_a_failing_driver_ends_in_needs_attention_without_spinning(tmp_path: Path) -> None:
+    """Issue 12 item 2: a driver that always fails costs the robot ``max_failures`` claims, then the
+    robot needs attention; the worker backs off between failures (longer each time) and a sim worker
+    never touches the command-only campaign."""
+    driver = tmp_path / "driver.py"
+    driver.write_text(DRIVER)
+    with Deployment(tmp_path, reaper_interval_s=REAPER_S) as d:
+        campaign = d.create_campaign(
+            wafer_capacity=1,
+            wafer_budget=1,
+            trials_per_robot=3,
+            lease_s=LEASE_S,
+            evaluators=["command"],
+            max_failures=3,
+        )
+        sim = d.start_worker("sim")
+        bad = d.start_worker(
+            "bad",
+            "--evaluator",
+            "command",
+            "--command",
+            f"{sys.executable} {driver} fail",
+            "--campaign",
+            str(campaign["id"]),
+        )
+        robot = wait_for(
+            lambda: (r := d.wafers(campaign["id"])[0]["robots"][0])["status"] == "needs_attention" and r,
+            timeout_s=60,
+            what="the robot to need attention",
+        )
+        assert robot["failures"] == 3 and robot["n_trials"] == 0
+        d.wait_campaign_complete(campaign["id"], timeout_s=30)  # its only wafer ended
+        bad.stop(timeout_s=30)
+        sim.stop(timeout_s=30)
+        claims = d.claim_rows(robot["id"])
+        assert len(claims) == 3 and {c["worker"] for c in claims} == {"bad"}  # no spinning, no sim worker
+        assert all(c["status"] == "released" for c in claims)
+        waits = [e.data["wait_s"] for e in bad.events("backing_off")]
+        assert len(waits) == 3 and waits == sorted(waits) and waits[0] < waits[-1] <= 1.0  # capped
+        failures = bad.events("evaluation_failed")
+        assert len(failures) == 3 and "status 4" in failures[0].data["error"]
