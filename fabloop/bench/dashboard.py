@@ -97,6 +97,7 @@ def build_campaign(
             auto_fabricate=True,
             lease_s=60.0,
             max_attempts=3,
+            evaluators=["sim"],
             notes="synthetic rewards; written by fabloop bench dashboard",
             code_version="bench",
             created_at=now,
