@@ -304,6 +304,14 @@ class Robot(Base):
         self.claimed_by = None
         return RobotStatus.NEEDS_ATTENTION
 
+    def return_to_service(self, now: datetime) -> None:
+        """needs_attention → ready, with a fresh count of attempts and failures (staff fixed the cause)."""
+        _transition(f"robot {self.id}", self.status, RobotStatus.READY, {RobotStatus.NEEDS_ATTENTION})
+        self.status = RobotStatus.READY.value
+        self.attempts = 0
+        self.failures = 0
+        self.ready_at = now
+
     def requeue(self, now: datetime, *, max_attempts: int) -> RobotStatus:
         """claimed → ready, or → needs_attention once ``max_attempts`` claims have lapsed."""
         exhausted = self.attempts >= max_attempts

@@ -1,5 +1,5 @@
-"""Use cases of robots outside the worker protocol: read a robot and its trials, and the staff's manual
-(real test stand) trials.
+"""Use cases of robots outside the worker protocol: read a robot and its trials, the staff's manual
+(real test stand) trials, and the staff's return of a ``needs_attention`` robot to service.
 
 A robot's claim-driven transitions (claim, release, finish, requeue) belong to ``service.claims``; its
 fabrication and cancellation to ``service.wafers``.
@@ -14,9 +14,19 @@ from sqlalchemy.orm import Session
 from service import repository, trials, views
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import RobotNotTestable
-from service.models import Robot
-from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, RobotStatus, TrialPublic, TrialsPage
+from service.errors import CampaignClosed, InvalidTransition, RobotNotTestable
+from service.models import Campaign, Robot, Wafer
+from service.schemas import (
+    PAGE_MAX,
+    CampaignStatus,
+    ManualTrial,
+    RobotPublic,
+    RobotReturn,
+    RobotStatus,
+    TrialPublic,
+    TrialsPage,
+    WaferStatus,
+)
 
 
 def robot_public(session: Session, robot_id: int) -> RobotPublic:
@@ -118,5 +128,42 @@ def record_manual_trial(
             )
         session.flush()
         return views.trial_public(row, robot.morphology), created
+
+    return ctx.db.write(write)
+
+
+def return_to_service(
+    ctx: ServiceContext, principal: Principal, robot_id: int, body: RobotReturn
+) -> RobotPublic:
+    """Return a ``needs_attention`` robot to ``ready`` with fresh attempt and failure counts, recorded
+    as a ``robot_returned`` event with who and why.
+
+    Only while its wafer is still being tested: once the wafer completed, the next wafer was planned
+    without this robot (its result can still be added as a manual trial).
+
+    Raises:
+        RobotNotFound, InvalidTransition (not ``needs_attention``, or its wafer ended), CampaignClosed.
+    """
+
+    def write(session: Session) -> RobotPublic:
+        now = ctx.clock.now()
+        robot = repository.get(session, Robot, robot_id, lock=True)
+        campaign = repository.get(session, Campaign, robot.campaign_id)
+        if campaign.status != CampaignStatus.ACTIVE.value:
+            raise CampaignClosed(f"campaign {campaign.name!r} is {campaign.status}")
+        wafer = repository.get(session, Wafer, robot.wafer_id)
+        if robot.status == RobotStatus.NEEDS_ATTENTION.value and wafer.status != WaferStatus.TESTING.value:
+            raise InvalidTransition(
+                f"wafer {wafer.index} of {campaign.name!r} is {wafer.status}: the next wafer was planned "
+                "without this robot; add its result as a manual trial instead",
+                detail={"wafer_index": wafer.index, "wafer_status": wafer.status},
+                code="wafer_not_testing",
+            )
+        before = {"attempts": robot.attempts, "failures": robot.failures}
+        robot.return_to_service(now)
+        repository.add_robot_event(
+            session, robot, "robot_returned", at=now, actor=principal.actor, reason=body.reason, **before
+        )
+        return views.robot_public(robot)
 
     return ctx.db.write(write)

@@ -540,6 +540,14 @@ class FabricationReport(_Request):
         return sorted(v)
 
 
+class RobotReturn(_Request):
+    """Staff return a ``needs_attention`` robot to service (the cause is fixed), saying why."""
+
+    reason: Annotated[str, Field(min_length=1, max_length=4000, pattern=r"\S")]
+
+    model_config = _examples([{"reason": "stand 2 driver fixed (loose USB cable)"}])
+
+
 class WaferCancel(_Request):
     """Staff cancel a wafer that is not complete."""
 

@@ -1,4 +1,4 @@
-"""Routes of robots: read, list trials, post a manual real-stand trial."""
+"""Routes of robots: read, list trials, post a manual real-stand trial, return one to service."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from fastapi import APIRouter, Response, status
 
 from service import robots
 from service.api.deps import AnyRole, CtxDep, Limit, RobotId, StaffRole, Start, errors
-from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, TrialPublic, TrialsPage
+from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, RobotReturn, TrialPublic, TrialsPage
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"])
 
@@ -42,3 +42,9 @@ def post_manual_trial(
     if not created:
         response.status_code = status.HTTP_200_OK
     return trial
+
+
+@router.post("/{robot_id}/return", response_model=RobotPublic, responses=errors(403, 404, 409))
+def return_to_service(robot_id: RobotId, body: RobotReturn, ctx: CtxDep, principal: StaffRole) -> RobotPublic:
+    """Return a ``needs_attention`` robot to service (ready, counts reset), with the reason."""
+    return robots.return_to_service(ctx, principal, robot_id, body)

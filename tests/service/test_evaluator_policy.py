@@ -43,7 +43,9 @@ def _events(api: Api, campaign_id: int) -> list[Event]:
 
 def _physical(api: Api, **overrides: Any) -> dict[str, Any]:
     """A staff-fabricated campaign with the default policy, its wafer 0 ordered and fabricated."""
-    body = small_campaign(name="stand campaign", auto_fabricate=False, wafer_capacity=2, **overrides)
+    body = small_campaign(
+        **{"name": "stand campaign", "auto_fabricate": False, "wafer_capacity": 2} | overrides
+    )
     body.pop("evaluators")  # the default policy
     r = api.post("/api/v1/campaigns", body)
     assert r.status_code == 201, r.text
@@ -177,3 +179,36 @@ def test_failure_budget_sends_the_robot_to_needs_attention(api: Api) -> None:
     assert _claim(api, "command", campaign_id=campaign["id"]).status_code == 204
     wafer = api.get(f"/api/v1/campaigns/{campaign['id']}/wafers").json()["items"][0]
     assert wafer["status"] == "complete"
+
+
+def test_staff_return_a_robot_to_service_while_its_wafer_is_tested(api: Api) -> None:
+    campaign = _physical(api, max_failures=1)
+    grant = _claim(api, "manual", campaign_id=campaign["id"]).json()
+    assert _fail(api, grant, "operator: leg 2 jammed")["status"] == "needs_attention"
+    path = f"/api/v1/robots/{grant['robot']['id']}/return"
+    before = _counts(api)
+    for bad in ({}, {"reason": ""}, {"reason": "   "}, {"reason": "x", "extra": 1}):
+        assert api.post(path, bad).status_code == 422, bad
+    assert api.post(path, {"reason": "fixed"}, role="worker").status_code == 403
+    assert api.post("/api/v1/robots/999999/return", {"reason": "fixed"}).status_code == 404
+    assert _counts(api) == before
+    r = api.post(path, {"reason": "leg 2 freed, stand re-zeroed"})
+    assert r.status_code == 200, r.text
+    assert (r.json()["status"], r.json()["failures"], r.json()["attempts"]) == ("ready", 0, 0)
+    returned = [e for e in _events(api, campaign["id"]) if e.kind == "robot_returned"]
+    assert len(returned) == 1 and returned[0].data["reason"] == "leg 2 freed, stand re-zeroed"
+    assert returned[0].data["failures"] == 1 and returned[0].actor
+    again = api.post(path, {"reason": "twice"})
+    assert again.status_code == 409 and again.json()["code"] == "invalid_transition"
+    assert _claim(api, "manual", campaign_id=campaign["id"]).json()["robot"]["id"] == grant["robot"]["id"]
+
+
+def test_a_robot_of_a_finished_wafer_is_not_returned(api: Api) -> None:
+    campaign = _physical(api, max_failures=1, wafer_capacity=1, wafer_budget=2)
+    grant = _claim(api, "command", campaign_id=campaign["id"]).json()
+    _fail(api, grant, "driver exited 4")  # its wafer's only robot: the wafer completes
+    before = _counts(api)
+    r = api.post(f"/api/v1/robots/{grant['robot']['id']}/return", {"reason": "fixed"})
+    assert r.status_code == 409 and r.json()["code"] == "wafer_not_testing", r.text
+    assert "wafer 0" in r.json()["message"] and "manual trial" in r.json()["message"]
+    assert _counts(api) == before

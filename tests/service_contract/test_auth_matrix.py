@@ -166,6 +166,17 @@ def _fresh_claim_with_budget(ctx: Ctx) -> dict[str, Any]:
     return {"grant": r.json()}
 
 
+def _robot_needing_attention(ctx: Ctx) -> dict[str, Any]:
+    """A robot whose one allowed evaluation failed (``max_failures`` 1), in a wafer still being tested."""
+    campaign = _fresh_campaign(ctx, max_failures=1, wafer_capacity=2)["campaign"]
+    body = {"worker_name": "worker-a", "campaign_id": campaign["id"]}
+    grant = ctx.api.post("/api/v1/claims", body, role="worker").json()
+    release = {"epoch": grant["epoch"], "reason": "driver exited 4", "evaluation_failed": True}
+    r = ctx.api.post(f"/api/v1/claims/{grant['claim_id']}/release", release, role="worker")
+    assert r.status_code == 200 and r.json()["status"] == "needs_attention", r.text
+    return {"robot_id": grant["robot"]["id"]}
+
+
 def _export(ctx: Ctx) -> dict[str, Any]:
     r = ctx.api.get(f"/api/v1/campaigns/{ctx.seeded.auto_campaign['id']}/export")
     assert r.status_code == 200, r.text
@@ -338,6 +349,13 @@ ROUTES: dict[tuple[str, str], Rule] = {
         _post(lambda ctx: f"/api/v1/robots/{ctx.extra['robot_id']}/trials", _manual_trial),
         # a ready robot of the manual campaign is not fabricated; use a ready one of the auto campaign
         prepare=lambda ctx: {"robot_id": _ready_robot(ctx)},
+    ),
+    ("POST", "/api/v1/robots/{robot_id}/return"): Rule(
+        Access.STAFF,
+        _post(
+            lambda ctx: f"/api/v1/robots/{ctx.extra['robot_id']}/return", lambda ctx, n: {"reason": "fixed"}
+        ),
+        prepare=_robot_needing_attention,
     ),
     # the worker protocol
     ("POST", "/api/v1/claims"): Rule(
