@@ -10,24 +10,14 @@ import threading
 from pathlib import Path
 
 import pytest
+from test_worker_evaluators import TRIAL  # the paper-space trial the evaluator tests use
 
-from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC
 from sim.config import SimConfig
-from workers.evaluators import EvaluationFailed, TrialSpec
+from workers.evaluators import EvaluationFailed
 from workers.evaluators.command import CommandEvaluator
 
 ROOT = Path(__file__).resolve().parents[2]
 DRIVER = ROOT / "examples" / "drive_robot.py"
-TRIAL = TrialSpec(
-    campaign_id=1,
-    robot_id=7,
-    index=3,
-    n_trials=10,
-    morphology=(1.0, 1.1, 0.9),
-    controller=(20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8),
-    morphology_space=PAPER_MORPHOLOGY_SPEC,
-    controller_space=PAPER_CONTROLLER_SPEC,
-)
 
 
 def test_the_sim_stand_answers_a_trial_with_sim_provenance() -> None:
