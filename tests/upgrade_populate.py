@@ -5,7 +5,8 @@ schema revision was head, runs it there (``python upgrade_populate.py DB META``)
 written by that era's service, then dumps them as the revision's fixture. It therefore speaks only what
 every era speaks: the ``/api/v1`` routes, ``service.auth.create_token`` for the first admin token, the
 app's reaper and (when the era has one) planner, a fake clock, and the dashboard routes when the era has
-a dashboard. Features an era lacks (token expiry before 0003, the dashboard before 0002) are skipped.
+a dashboard. Features an era lacks (token expiry before 0003, the dashboard before 0002, evaluator
+policies before 0005, fabrication settings and purchase orders before 0006) are skipped.
 
 The lab it builds: campaigns in every state (proposed, ordered, fabricated with a defect, testing with
 done / failed / released / lapsed-and-reaped / needs-attention robots, one lapsed unreaped claim and one
@@ -68,7 +69,13 @@ class Lab:
         self.client = TestClient(self.app)
         self.client.__enter__()
         self.tokens: dict[str, dict[str, Any]] = {}
-        self.features = {"dashboard": _has_module("service.dashboard"), "token_expiry": _token_expiry()}
+        self.features = {
+            "dashboard": _has_module("service.dashboard"),
+            "token_expiry": _token_expiry(),
+            "evaluators": _has_field("CampaignCreate", "evaluators"),
+            "fabrication_settings": _has_field("CampaignCreate", "nominal_dimensions_mm"),
+            "po": _has_field("WaferOrder", "po"),
+        }
 
     # ------------------------------------------------------------------ plumbing
 
@@ -134,6 +141,8 @@ class Lab:
             "lease_s": LEASE_S,
             "max_attempts": 3,
         }
+        if self.features["evaluators"]:  # this lab's one worker runs every campaign, as before policies
+            body["evaluators"] = ["sim", "manual", "command"]
         body.update(overrides)
         return int(self.call("POST", "/campaigns", "staff", body, expect=201)["id"])
 
@@ -234,8 +243,17 @@ class Lab:
         self.run(c["next_wafer"], robots=3)  # wafer 0 whole, one robot of wafer 1
 
         c["proposed"] = self.campaign("proposed", seed=13)
-        c["ordered"] = self.campaign("ordered", seed=14)
-        self.call("POST", f"/wafers/{self.last_wafer(c['ordered'])['id']}/order", body={"notes": "PO 4711"})
+        fabrication: dict[str, Any] = {}
+        if self.features["fabrication_settings"]:  # a lab's own robot size and fab precision
+            fabrication = {
+                "nominal_dimensions_mm": {"leg_scale_front": 4.2, "leg_scale_mid": 4.0},
+                "fabrication_precision_mm": 0.005,
+            }
+        c["ordered"] = self.campaign("ordered", seed=14, **fabrication)
+        order: dict[str, Any] = {"notes": "PO 4711"}
+        if self.features["po"]:
+            order = {"notes": "fab run 17", "po": "PO-4711"}
+        self.call("POST", f"/wafers/{self.last_wafer(c['ordered'])['id']}/order", body=order)
         c["fabricated"] = self.campaign("fabricated-with-defect", wafer_capacity=3, seed=15)
         w = self.last_wafer(c["fabricated"])
         self.call("POST", f"/wafers/{w['id']}/order")
@@ -381,6 +399,13 @@ def _token_expiry() -> bool:
     from service.schemas import TokenCreate
 
     return "expires_in_days" in TokenCreate.model_fields
+
+
+def _has_field(model: str, field: str) -> bool:
+    """Whether this era's request model ``service.schemas.<model>`` has ``field``."""
+    from service import schemas
+
+    return field in getattr(schemas, model).model_fields
 
 
 def _only_this_tree() -> None:
