@@ -193,6 +193,12 @@ class Wafer(Base):
         if notes:
             self.notes = _join_notes(self.notes, notes)
 
+    def reopen(self) -> None:
+        """complete → fabricated (its fabrication record was amended before any trial)."""
+        _transition(f"wafer {self.id}", self.status, WaferStatus.FABRICATED, {WaferStatus.COMPLETE})
+        self.status = WaferStatus.FABRICATED.value
+        self.completed_at = None
+
     def start_testing(self) -> None:
         """fabricated → testing (its first robot was claimed)."""
         _transition(f"wafer {self.id}", self.status, WaferStatus.TESTING, {WaferStatus.FABRICATED})
@@ -275,6 +281,28 @@ class Robot(Base):
         if not defective:
             self.ready_at = now
 
+    def amend_fabrication(self, now: datetime, *, defective: bool) -> None:
+        """Correct the fabrication record of an untested robot: ready | claimed | needs_attention | failed →
+        defective, or defective → ready (the caller ends an active claim first)."""
+        if defective:
+            if self.status == RobotStatus.DEFECTIVE:
+                return
+            _transition(
+                f"robot {self.id}",
+                self.status,
+                RobotStatus.DEFECTIVE,
+                {RobotStatus.READY, RobotStatus.CLAIMED, RobotStatus.NEEDS_ATTENTION, RobotStatus.FAILED},
+            )
+            self.status = RobotStatus.DEFECTIVE.value
+            self.claimed_by = None
+            return
+        if self.status != RobotStatus.DEFECTIVE:
+            return
+        self.status = RobotStatus.READY.value
+        self.attempts = 0
+        self.failures = 0
+        self.ready_at = now
+
     def claim(self, worker: str) -> int:
         """ready → claimed; returns the new fencing epoch and counts one attempt."""
         _transition(f"robot {self.id}", self.status, RobotStatus.CLAIMED, {RobotStatus.READY})
@@ -331,12 +359,18 @@ class Robot(Base):
         self.done_at = now
 
     def fail(self, now: datetime) -> None:
-        """awaiting_fabrication | ready | claimed → failed (broken in testing, or its wafer was cancelled)."""
+        """awaiting_fabrication | ready | claimed | needs_attention → failed (broken in testing, or its
+        wafer was cancelled)."""
         _transition(
             f"robot {self.id}",
             self.status,
             RobotStatus.FAILED,
-            {RobotStatus.AWAITING_FABRICATION, RobotStatus.READY, RobotStatus.CLAIMED},
+            {
+                RobotStatus.AWAITING_FABRICATION,
+                RobotStatus.READY,
+                RobotStatus.CLAIMED,
+                RobotStatus.NEEDS_ATTENTION,
+            },
         )
         self.status = RobotStatus.FAILED.value
         self.claimed_by = None

@@ -1,5 +1,6 @@
 """Use cases of robots outside the worker protocol: read a robot and its trials, the staff's manual
-(real test stand) trials, and the staff's return of a ``needs_attention`` robot to service.
+(real test stand) trials, the staff's return of a ``needs_attention`` robot to service, and the staff's
+marking of a robot broken during testing.
 
 A robot's claim-driven transitions (claim, release, finish, requeue) belong to ``service.claims``; its
 fabrication and cancellation to ``service.wafers``.
@@ -11,7 +12,7 @@ import uuid
 
 from sqlalchemy.orm import Session
 
-from service import repository, trials, views
+from service import repository, trials, views, wafers
 from service.auth import Principal
 from service.context import ServiceContext
 from service.errors import CampaignClosed, InvalidTransition, RobotNotTestable
@@ -20,6 +21,7 @@ from service.schemas import (
     PAGE_MAX,
     CampaignStatus,
     ManualTrial,
+    RobotBroken,
     RobotPublic,
     RobotReturn,
     RobotStatus,
@@ -167,3 +169,59 @@ def return_to_service(
         return views.robot_public(robot)
 
     return ctx.db.write(write)
+
+
+def mark_broken(ctx: ServiceContext, principal: Principal, robot_id: int, body: RobotBroken) -> RobotPublic:
+    """Staff mark a robot of a wafer under test broken: its active claim ends (the worker's next write
+    is refused), its trials are kept, it becomes ``failed``, and the wafer's planning goes on without
+    it (the wafer completes if this was its last unfinished robot). Recorded as a
+    ``robot_marked_broken`` event with who and why.
+
+    Raises:
+        RobotNotFound, CampaignClosed, InvalidTransition (code ``robot_not_in_test``: the robot is not
+        ready, claimed or ``needs_attention`` on a fabricated or testing wafer).
+    """
+
+    def write(session: Session) -> tuple[RobotPublic, bool]:
+        now = ctx.clock.now()
+        wafer_id = repository.get(session, Robot, robot_id).wafer_id
+        wafer = wafers.lock_for_staff(session, wafer_id)
+        robot = repository.get(session, Robot, robot_id, lock=True)
+        campaign = repository.get(session, Campaign, robot.campaign_id)
+        testable = (RobotStatus.READY.value, RobotStatus.CLAIMED.value, RobotStatus.NEEDS_ATTENTION.value)
+        in_test = wafer.status in (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value)
+        if robot.status not in testable or not in_test:
+            raise InvalidTransition(
+                f"robot at wafer {wafer.index} slot {robot.slot} of {campaign.name!r} is {robot.status} "
+                f"(wafer {wafer.status}); only a robot of a wafer under test can be marked broken",
+                detail={
+                    "wafer_index": wafer.index,
+                    "slot": robot.slot,
+                    "robot_status": robot.status,
+                    "wafer_status": wafer.status,
+                },
+                code="robot_not_in_test",
+            )
+        before = robot.status
+        claim = repository.active_claim_of_robot(session, robot.id)
+        if claim is not None:
+            claim.release(now, f"marked broken by staff: {body.reason}")
+        robot.fail(now)
+        repository.add_robot_event(
+            session,
+            robot,
+            "robot_marked_broken",
+            at=now,
+            actor=principal.actor,
+            reason=body.reason,
+            status_before=before,
+            n_trials=robot.n_trials,
+        )
+        session.flush()
+        ended = wafers.complete_if_finished(session, wafer.id, now, principal.actor)
+        return views.robot_public(robot), ended
+
+    robot, ended = ctx.db.write(write)
+    if ended:
+        ctx.wake_planner()
+    return robot

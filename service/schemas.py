@@ -540,6 +540,32 @@ class FabricationReport(_Request):
         return sorted(v)
 
 
+class FabricationAmend(_Request):
+    """Staff correct a wafer's fabrication record (which slots are defective) while no robot of it has a
+    trial, saying why."""
+
+    #: The corrected set of defective slots (0-based), replacing the recorded one.
+    defective_slots: Annotated[list[Index], Field(max_length=64)] = Field(default_factory=list)
+    reason: Annotated[str, Field(min_length=1, max_length=4000, pattern=r"\S")]
+
+    model_config = _examples([{"defective_slots": [3], "reason": "slots 0-2 and 4 were typed by mistake"}])
+
+    @field_validator("defective_slots")
+    @classmethod
+    def _unique_slots(cls, v: list[int]) -> list[int]:
+        if len(set(v)) != len(v):
+            raise ValueError("defective_slots must not repeat a slot")
+        return sorted(v)
+
+
+class RobotBroken(_Request):
+    """Staff mark a robot broken during testing (its trials are kept), saying why."""
+
+    reason: Annotated[str, Field(min_length=1, max_length=4000, pattern=r"\S")]
+
+    model_config = _examples([{"reason": "front-left leg snapped on stand 2"}])
+
+
 class RobotReturn(_Request):
     """Staff return a ``needs_attention`` robot to service (the cause is fixed), saying why."""
 

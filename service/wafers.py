@@ -20,10 +20,11 @@ from sqlalchemy.orm import Session
 from service import repository, views
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import CampaignClosed, InvalidInput, SlotOutOfRange
+from service.errors import CampaignClosed, InvalidInput, InvalidTransition, SlotOutOfRange
 from service.models import Campaign, Wafer
 from service.schemas import (
     CampaignStatus,
+    FabricationAmend,
     FabricationReport,
     RobotStatus,
     WaferCancel,
@@ -207,6 +208,98 @@ def record_fabrication(
             at=now,
             actor=principal.actor,
             defective_slots=body.defective_slots,
+        )
+        session.flush()
+        ended = complete_if_finished(session, wafer.id, now, principal.actor)
+        return wafer_public(session, wafer_id), ended
+
+    wafer, ended = ctx.db.write(write)
+    if ended:
+        ctx.wake_planner()
+    return wafer
+
+
+def amend_fabrication(
+    ctx: ServiceContext, wafer_id: int, body: FabricationAmend, principal: Principal
+) -> WaferPublic:
+    """Staff correct which slots of a wafer are defective, while no robot of it has a trial.
+
+    Each robot's status follows the corrected record (a robot now defective loses its active claim; a
+    robot now good becomes ready with fresh counts). A wafer that had completed because every slot was
+    recorded defective reopens; the next wafer, if it was already proposed from the data without this
+    one, is withdrawn (cancelled, so it does not count against the budget) and proposed again when this
+    wafer completes. Recorded as a ``wafer_fabrication_amended`` event with who, why, and the record
+    before and after.
+
+    Raises:
+        WaferNotFound, CampaignClosed, SlotOutOfRange, InvalidTransition (code ``fabrication_final``: the
+        wafer is not fabricated yet, a robot of it has a trial, or a later wafer was ordered).
+    """
+
+    def write(session: Session) -> tuple[WaferPublic, bool]:
+        now = ctx.clock.now()
+        wafer = lock_for_staff(session, wafer_id)
+        campaign = repository.get(session, Campaign, wafer.campaign_id)
+        label = f"wafer {wafer.index} of {campaign.name!r}"
+        amendable = (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value, WaferStatus.COMPLETE.value)
+        if wafer.status not in amendable:
+            raise InvalidTransition(
+                f"{label} is {wafer.status}; only a fabricated wafer's record can be amended",
+                detail={"wafer_index": wafer.index, "wafer_status": wafer.status},
+                code="fabrication_final",
+            )
+        robots = repository.robots_of_wafers(session, [wafer.id])[wafer.id]
+        slots = {r.slot for r in robots}
+        unknown = sorted(set(body.defective_slots) - slots)
+        if unknown:
+            raise SlotOutOfRange(
+                f"{label} has slots {sorted(slots)}; {unknown} are not among them",
+                detail={"unknown_slots": unknown},
+            )
+        tested = sorted(r.slot for r in robots if r.n_trials)
+        if tested:
+            raise InvalidTransition(
+                f"{label} has trials on slots {tested}; its fabrication record is final "
+                "(mark a broken robot with POST /api/v1/robots/{id}/broken instead)",
+                detail={"wafer_index": wafer.index, "tested_slots": tested},
+                code="fabrication_final",
+            )
+        later = [w for w in repository.list_wafers(session, wafer.campaign_id) if w.index > wafer.index]
+        settled = (WaferStatus.PROPOSED.value, WaferStatus.CANCELLED.value)
+        ordered = [w.index for w in later if w.status not in settled]
+        if ordered:
+            raise InvalidTransition(
+                f"wafer {ordered[0]} of {campaign.name!r} was already ordered from the data without "
+                f"wafer {wafer.index}; the fabrication record of wafer {wafer.index} is final",
+                detail={"wafer_index": wafer.index, "later_wafers": ordered},
+                code="fabrication_final",
+            )
+        before = sorted(r.slot for r in robots if r.status == RobotStatus.DEFECTIVE.value)
+        revived = [r for r in robots if r.slot in before and r.slot not in body.defective_slots]
+        for robot in robots:
+            defective = robot.slot in body.defective_slots
+            if defective and robot.status == RobotStatus.CLAIMED.value:
+                claim = repository.active_claim_of_robot(session, robot.id)
+                if claim is not None:
+                    claim.release(now, "fabrication record amended: the robot is defective")
+            robot.amend_fabrication(now, defective=defective)
+        withdrawn = []
+        if wafer.status == WaferStatus.COMPLETE.value and revived:
+            for nxt in later:
+                if nxt.status == WaferStatus.PROPOSED.value:
+                    cancel_rows(session, nxt, now, f"withdrawn: {label} was amended", principal.actor)
+                    withdrawn.append(nxt.index)
+            wafer.reopen()
+        repository.add_wafer_event(
+            session,
+            wafer,
+            "wafer_fabrication_amended",
+            at=now,
+            actor=principal.actor,
+            reason=body.reason,
+            defective_slots_before=before,
+            defective_slots=body.defective_slots,
+            withdrawn_wafers=withdrawn,
         )
         session.flush()
         ended = complete_if_finished(session, wafer.id, now, principal.actor)

@@ -1,4 +1,5 @@
-"""Routes of robots: read, list trials, post a manual real-stand trial, return one to service."""
+"""Routes of robots: read, list trials, post a manual real-stand trial, return one to service, mark one
+broken."""
 
 from __future__ import annotations
 
@@ -6,7 +7,15 @@ from fastapi import APIRouter, Response, status
 
 from service import robots
 from service.api.deps import AnyRole, CtxDep, Limit, RobotId, StaffRole, Start, errors
-from service.schemas import PAGE_MAX, ManualTrial, RobotPublic, RobotReturn, TrialPublic, TrialsPage
+from service.schemas import (
+    PAGE_MAX,
+    ManualTrial,
+    RobotBroken,
+    RobotPublic,
+    RobotReturn,
+    TrialPublic,
+    TrialsPage,
+)
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"])
 
@@ -48,3 +57,9 @@ def post_manual_trial(
 def return_to_service(robot_id: RobotId, body: RobotReturn, ctx: CtxDep, principal: StaffRole) -> RobotPublic:
     """Return a ``needs_attention`` robot to service (ready, counts reset), with the reason."""
     return robots.return_to_service(ctx, principal, robot_id, body)
+
+
+@router.post("/{robot_id}/broken", response_model=RobotPublic, responses=errors(403, 404, 409))
+def mark_broken(robot_id: RobotId, body: RobotBroken, ctx: CtxDep, principal: StaffRole) -> RobotPublic:
+    """Mark a robot broken during testing (its trials kept; the wafer goes on without it), with the reason."""
+    return robots.mark_broken(ctx, principal, robot_id, body)

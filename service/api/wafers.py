@@ -1,4 +1,4 @@
-"""Routes of wafers: read, order, record fabrication, cancel, order sheet."""
+"""Routes of wafers: read, order, record fabrication, amend it, cancel, order sheet."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from fastapi import APIRouter, Response
 
 from service import wafers
 from service.api.deps import AnyRole, CtxDep, StaffRole, WaferId, errors
-from service.schemas import FabricationReport, WaferCancel, WaferOrder, WaferPublic
+from service.schemas import FabricationAmend, FabricationReport, WaferCancel, WaferOrder, WaferPublic
 
 router = APIRouter(prefix="/api/v1/wafers", tags=["wafers"])
 
@@ -33,6 +33,14 @@ def record_fabrication(
 ) -> WaferPublic:
     """Record an ordered wafer's arrival with its defective slots; good robots become ready."""
     return wafers.record_fabrication(ctx, wafer_id, body or FabricationReport(), principal)
+
+
+@router.post("/{wafer_id}/fabrication", response_model=WaferPublic, responses=errors(403, 404, 409))
+def amend_fabrication(
+    wafer_id: WaferId, body: FabricationAmend, ctx: CtxDep, principal: StaffRole
+) -> WaferPublic:
+    """Correct the wafer's defective slots while no robot of it has a trial, with the reason."""
+    return wafers.amend_fabrication(ctx, wafer_id, body, principal)
 
 
 @router.post("/{wafer_id}/cancel", response_model=WaferPublic, responses=errors(403, 404, 409))
