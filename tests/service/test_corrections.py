@@ -190,7 +190,9 @@ def test_mark_broken_mid_test_keeps_trials_and_the_wafer_goes_on(api: Api) -> No
     _fabricated(api, campaign, [2])
     grant = _claim(api, campaign)
     for i in range(2):
-        r = api.post(f"/api/v1/claims/{grant['claim_id']}/trials", trial_body(grant, i, 1.0 + i), role="worker")
+        r = api.post(
+            f"/api/v1/claims/{grant['claim_id']}/trials", trial_body(grant, i, 1.0 + i), role="worker"
+        )
         assert r.status_code == 201
     robot_id = grant["robot"]["id"]
     r = api.post(f"/api/v1/robots/{robot_id}/broken", {"reason": "front-left leg snapped"})

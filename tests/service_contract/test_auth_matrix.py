@@ -166,6 +166,19 @@ def _fresh_claim_with_budget(ctx: Ctx) -> dict[str, Any]:
     return {"grant": r.json()}
 
 
+def _fabricated_wafer(ctx: Ctx) -> dict[str, Any]:
+    out = _ordered_wafer(ctx)
+    r = ctx.api.post(f"/api/v1/wafers/{out['wafer_id']}/fabricated", {"defective_slots": [0]})
+    assert r.status_code == 200, r.text
+    return out
+
+
+def _ready_robot_of_a_fabricated_wafer(ctx: Ctx) -> dict[str, Any]:
+    out = _fabricated_wafer(ctx)
+    wafer = ctx.api.get(f"/api/v1/wafers/{out['wafer_id']}").json()
+    return {"robot_id": next(r["id"] for r in wafer["robots"] if r["status"] == "ready")}
+
+
 def _robot_needing_attention(ctx: Ctx) -> dict[str, Any]:
     """A robot whose one allowed evaluation failed (``max_failures`` 1), in a wafer still being tested."""
     campaign = _fresh_campaign(ctx, max_failures=1, wafer_capacity=2)["campaign"]
@@ -333,6 +346,14 @@ ROUTES: dict[tuple[str, str], Rule] = {
         ),
         prepare=_ordered_wafer,
     ),
+    ("POST", "/api/v1/wafers/{wafer_id}/fabrication"): Rule(
+        Access.STAFF,
+        _post(
+            lambda ctx: f"/api/v1/wafers/{ctx.extra['wafer_id']}/fabrication",
+            lambda ctx, n: {"defective_slots": [1], "reason": "typed the wrong slot"},
+        ),
+        prepare=_fabricated_wafer,
+    ),
     ("POST", "/api/v1/wafers/{wafer_id}/cancel"): Rule(
         Access.STAFF,
         _post(lambda ctx: f"/api/v1/wafers/{ctx.extra['wafer_id']}/cancel", lambda ctx, n: {"reason": "x"}),
@@ -356,6 +377,13 @@ ROUTES: dict[tuple[str, str], Rule] = {
             lambda ctx: f"/api/v1/robots/{ctx.extra['robot_id']}/return", lambda ctx, n: {"reason": "fixed"}
         ),
         prepare=_robot_needing_attention,
+    ),
+    ("POST", "/api/v1/robots/{robot_id}/broken"): Rule(
+        Access.STAFF,
+        _post(
+            lambda ctx: f"/api/v1/robots/{ctx.extra['robot_id']}/broken", lambda ctx, n: {"reason": "leg off"}
+        ),
+        prepare=_ready_robot_of_a_fabricated_wafer,
     ),
     # the worker protocol
     ("POST", "/api/v1/claims"): Rule(
