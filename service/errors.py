@@ -6,6 +6,8 @@ Every error carries a stable snake_case ``code`` (the ``ErrorBody.code`` clients
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar
 
 
@@ -117,6 +119,20 @@ class InvalidTransition(Conflict):
     """A lifecycle arrow that does not start at the entity's current state (e.g. ordering a fabricated wafer)."""
 
     code = "invalid_transition"
+
+
+@contextmanager
+def lab_named(entity: str, label: str) -> Iterator[None]:
+    """Inside the block, an :class:`InvalidTransition` about ``entity`` (a row's ``"wafer 12"``) names it
+    by the lab's ``label`` instead (``"wafer 2 of 'hexa-2'"``), so staff read the names they use."""
+    try:
+        yield
+    except InvalidTransition as exc:
+        if not exc.message.startswith(entity + " "):
+            raise
+        raise InvalidTransition(
+            label + exc.message[len(entity) :], detail=exc.detail, code=exc.code
+        ) from None
 
 
 class CampaignClosed(Conflict):

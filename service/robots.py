@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 from service import repository, trials, views, wafers
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import CampaignClosed, InvalidTransition, RobotNotTestable
+from service.errors import CampaignClosed, InvalidTransition, RobotNotTestable, lab_named
 from service.models import Campaign, Robot, Wafer
 from service.schemas import (
     PAGE_MAX,
@@ -29,6 +29,12 @@ from service.schemas import (
     TrialsPage,
     WaferStatus,
 )
+
+
+def robot_label(session: Session, robot: Robot) -> str:
+    """The lab's name of a robot: ``robot at wafer 2 slot 3 of 'hexa-2'`` (what is written on the part)."""
+    wafer = repository.get(session, Wafer, robot.wafer_id)
+    return f"robot at wafer {wafer.index} slot {robot.slot} of {repository.get(session, Campaign, robot.campaign_id).name!r}"
 
 
 def robot_public(session: Session, robot_id: int) -> RobotPublic:
@@ -106,9 +112,11 @@ def record_manual_trial(
             row = trials.match_stored(stored, fields)
             return views.trial_public(row, robot.morphology), False
         if robot.status in (RobotStatus.AWAITING_FABRICATION, RobotStatus.DEFECTIVE):
-            raise RobotNotTestable(f"robot {robot.id} is {robot.status}; it cannot be tested")
+            raise RobotNotTestable(f"{robot_label(session, robot)} is {robot.status}; it cannot be tested")
         if robot.status == RobotStatus.CLAIMED:
-            raise RobotNotTestable(f"robot {robot.id} is claimed by {robot.claimed_by}; wait or release it")
+            raise RobotNotTestable(
+                f"{robot_label(session, robot)} is claimed by {robot.claimed_by}; wait or release it"
+            )
         fields["index"] = repository.next_trial_index(session, robot.id)
         row, morphology = trials.insert_trial(session, fields)
         created = morphology is not None
@@ -162,7 +170,8 @@ def return_to_service(
                 code="wafer_not_testing",
             )
         before = {"attempts": robot.attempts, "failures": robot.failures}
-        robot.return_to_service(now)
+        with lab_named(f"robot {robot.id}", robot_label(session, robot)):
+            robot.return_to_service(now)
         repository.add_robot_event(
             session, robot, "robot_returned", at=now, actor=principal.actor, reason=body.reason, **before
         )
@@ -187,12 +196,11 @@ def mark_broken(ctx: ServiceContext, principal: Principal, robot_id: int, body: 
         wafer_id = repository.get(session, Robot, robot_id).wafer_id
         wafer = wafers.lock_for_staff(session, wafer_id)
         robot = repository.get(session, Robot, robot_id, lock=True)
-        campaign = repository.get(session, Campaign, robot.campaign_id)
         testable = (RobotStatus.READY.value, RobotStatus.CLAIMED.value, RobotStatus.NEEDS_ATTENTION.value)
         in_test = wafer.status in (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value)
         if robot.status not in testable or not in_test:
             raise InvalidTransition(
-                f"robot at wafer {wafer.index} slot {robot.slot} of {campaign.name!r} is {robot.status} "
+                f"{robot_label(session, robot)} is {robot.status} "
                 f"(wafer {wafer.status}); only a robot of a wafer under test can be marked broken",
                 detail={
                     "wafer_index": wafer.index,

@@ -230,7 +230,7 @@ def test_mark_broken_is_refused_outside_testing_with_a_message_and_nothing_writt
     robot_id = proposed["robots"][0]["id"]
     r = api.post(f"/api/v1/robots/{robot_id}/broken", {"reason": "x"})
     assert r.status_code == 409 and r.json()["code"] == "robot_not_in_test", r.text
-    assert "wafer 0 slot 0 of 'stand-7' is awaiting_fabrication" in r.json()["message"]
+    assert "robot at wafer 0 slot 0 of 'stand-7' is awaiting_fabrication" in r.json()["message"]
     for body in ({}, {"reason": ""}, {"reason": "  "}, {"reason": 3}):
         r = api.post(f"/api/v1/robots/{robot_id}/broken", body)
         assert r.status_code == 422 and "reason" in r.text, r.text
