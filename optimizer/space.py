@@ -289,11 +289,11 @@ PAPER_CONTROLLER_SPACE = Space(
     (
         Param("cpg_freq", 1.0, 45.0, "rad/s"),
         Param("phase_offset", -math.pi, math.pi, "rad"),
-        Param("amp_vert", 0.0, 0.4),
-        Param("amp_horiz", 0.0, 0.4),
-        Param("offset_vert", 0.0, 0.4),
-        Param("offset_horiz", 0.0, 0.4),
-        Param("gain_left", 0.5, 1.0),
-        Param("gain_right", 0.5, 1.0),
+        Param("amp_vert", 0.0, 0.4, "m of stroke"),
+        Param("amp_horiz", 0.0, 0.4, "m of stroke"),
+        Param("offset_vert", 0.0, 0.4, "m of stroke"),
+        Param("offset_horiz", 0.0, 0.4, "m of stroke"),
+        Param("gain_left", 0.5, 1.0, "factor"),
+        Param("gain_right", 0.5, 1.0, "factor"),
     )
 )

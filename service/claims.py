@@ -188,7 +188,9 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 f"not this worker's {body.evaluator!r}",
                 detail={"evaluator": body.evaluator, "evaluators": kinds[body.campaign_id]},
             )
-        robot = repository.claim_next_robot(session, campaign_ids=admitting, campaign_id=body.campaign_id)
+        robot = repository.claim_next_robot(
+            session, campaign_ids=admitting, campaign_id=body.campaign_id, exclude=body.exclude_robot_ids
+        )
         if robot is None:
             return None
         campaign = repository.get(session, Campaign, robot.campaign_id)
@@ -246,6 +248,8 @@ def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign, *, 
         campaign=views.campaign_settings(campaign),
         trials=trials,
         max_active_claims=cap,
+        campaign_name=campaign.name,
+        wafer_index=robot.wafer.index,
     )
 
 

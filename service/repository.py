@@ -446,10 +446,14 @@ def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid
 
 
 def claim_next_robot(
-    session: Session, *, campaign_ids: list[int], campaign_id: int | None = None
+    session: Session,
+    *,
+    campaign_ids: list[int],
+    campaign_id: int | None = None,
+    exclude: list[int] | None = None,
 ) -> Robot | None:
     """Lock the next ready robot of ``campaign_ids`` (fewest evaluation failures, then oldest first),
-    skipping rows other transactions hold.
+    skipping rows other transactions hold and the robots in ``exclude`` (an operator skipped them).
 
     A robot whose evaluation failed goes behind the ready robots that have not failed, so a worker moves
     on rather than taking the same robot again at once.
@@ -474,6 +478,8 @@ def claim_next_robot(
     )
     if campaign_id is not None:
         stmt = stmt.where(Robot.campaign_id == campaign_id)
+    if exclude:
+        stmt = stmt.where(Robot.id.not_in(exclude))
     return session.scalars(stmt).first()
 
 

@@ -49,6 +49,8 @@ PAGE_MAX = 1000
 #: Largest row id: ids are 32-bit INTEGER keys, so a larger one names no row (and PostgreSQL refuses
 #: to compare an INTEGER column with it).
 ROW_ID_MAX = 2**31 - 1
+#: Most robot ids a claim may ask the server to pass over.
+EXCLUDE_MAX = 1000
 #: Longest lifetime a token may be given at creation, in days (ten years).
 TOKEN_EXPIRY_DAYS_MAX = 3650
 #: The accepted range of every reward and metric a request carries: ``|x| <= REWARD_BOUND`` (worker
@@ -708,6 +710,14 @@ class ClaimRequest(_Request):
     request_id: UUID | None = None
     #: What the worker evaluates with; only robots of campaigns that admit it are granted.
     evaluator: EvaluatorKind = "sim"
+    #: Robots not to grant this time (an operator skipped them earlier in the session).
+    exclude_robot_ids: (
+        Annotated[
+            list[Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=ROW_ID_MAX)]],
+            Field(max_length=EXCLUDE_MAX),
+        ]
+        | None
+    ) = None
 
     model_config = _examples(
         [
@@ -736,6 +746,9 @@ class ClaimGranted(_Response):
     trials: list[TrialPublic]
     #: Active claims one token may hold at once (the server's ``FABLOOP_MAX_ACTIVE_CLAIMS``).
     max_active_claims: int | None = None
+    #: The lab's names of the part: its campaign's name and its wafer's index (``None`` from older servers).
+    campaign_name: str | None = None
+    wafer_index: int | None = None
 
 
 class Heartbeat(_Request):

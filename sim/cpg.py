@@ -38,16 +38,17 @@ N_LEGS = 6
 N_OSCILLATORS = 12
 
 #: The 8 controller parameters in the source order (docs/algorithm.md §1). Amplitudes and offsets are in
-#: actuator-stroke metres (the V-REP prismatic stroke is 0.1 m) and dimensionless in the optimizer.
+#: actuator-stroke metres (the V-REP prismatic stroke is 0.1 m; unit ``m of stroke``), the side gains
+#: are plain multipliers of the motor commands (``factor``).
 CONTROLLER_PARAMS: tuple[Param, ...] = (
     Param("cpg_freq", 1.0, 45.0, "rad/s"),
     Param("phase_offset", -math.pi, math.pi, "rad"),
-    Param("amp_vert", 0.0, 0.4),
-    Param("amp_horiz", 0.0, 0.4),
-    Param("offset_vert", 0.0, 0.4),
-    Param("offset_horiz", 0.0, 0.4),
-    Param("gain_left", 0.5, 1.0),
-    Param("gain_right", 0.5, 1.0),
+    Param("amp_vert", 0.0, 0.4, "m of stroke"),
+    Param("amp_horiz", 0.0, 0.4, "m of stroke"),
+    Param("offset_vert", 0.0, 0.4, "m of stroke"),
+    Param("offset_horiz", 0.0, 0.4, "m of stroke"),
+    Param("gain_left", 0.5, 1.0, "factor"),
+    Param("gain_right", 0.5, 1.0, "factor"),
 )
 
 #: CPG step, s: the source steps the network once per 50 ms control step, and the gait family depends on

@@ -46,6 +46,12 @@ def worker(
     sim_steps: Annotated[
         int | None, typer.Option(help="Control steps per simulated episode (default 401).")
     ] = None,
+    episode_s: Annotated[
+        float | None,
+        typer.Option(
+            "--episode-s", help="Manual evaluator: how long to run the gait, s (default: the sim's 20.05)."
+        ),
+    ] = None,
     idle: Annotated[float | None, typer.Option(help="Mean wait when nothing is ready, s.")] = None,
     once: Annotated[bool, typer.Option("--once", help="Tune at most one robot per slot, then exit.")] = False,
     log_json: Annotated[
@@ -75,6 +81,7 @@ def worker(
         "name": name,
         "campaign_id": campaign,
         "sim_steps": sim_steps,
+        "episode_s": episode_s,
         "idle_s": idle,
         "once": once or None,
         "log_json": log_json or None,

@@ -32,6 +32,7 @@ import httpx
 from pydantic import ValidationError
 
 from service.schemas import (
+    CampaignPublic,
     ClaimComplete,
     ClaimGranted,
     ClaimRelease,
@@ -226,9 +227,11 @@ class ServiceClient:
         campaign_id: int | None = None,
         request_id: UUID | None = None,
         evaluator: EvaluatorKind = "sim",
+        exclude_robot_ids: list[int] | None = None,
         timeout_s: float | None = None,
     ) -> ClaimGranted | None:
-        """``POST /claims``: lease the next ready robot of a campaign that admits ``evaluator``.
+        """``POST /claims``: lease the next ready robot of a campaign that admits ``evaluator``, passing
+        over ``exclude_robot_ids`` (robots the operator skipped; sent only when there are some).
 
         With ``request_id`` the call is idempotent: repeated with the same id after a lost answer, it
         returns the same grant (409 ``claim_request_ended``, a :class:`LeaseLost`, once that claim ended).
@@ -243,12 +246,25 @@ class ServiceClient:
             ServerUnavailable, Unauthorized, Forbidden, ProtocolError.
         """
         body = ClaimRequest(
-            worker_name=worker_name, campaign_id=campaign_id, request_id=request_id, evaluator=evaluator
+            worker_name=worker_name,
+            campaign_id=campaign_id,
+            request_id=request_id,
+            evaluator=evaluator,
+            exclude_robot_ids=sorted(exclude_robot_ids) if exclude_robot_ids else None,
         ).model_dump(mode="json", exclude_none=True)
         response = self._request("POST", "/claims", json=body, timeout_s=timeout_s)
         if response.status_code == 204 or not response.content:
             return None
         return self._parse(ClaimGranted, response)
+
+    def campaign(self, campaign_id: int, *, timeout_s: float | None = None) -> CampaignPublic:
+        """``GET /campaigns/{id}``: the campaign (its name and status, for the operator's terminal).
+
+        Raises:
+            NotFound, ServerUnavailable, Unauthorized, Forbidden, ProtocolError.
+        """
+        response = self._request("GET", f"/campaigns/{campaign_id}", timeout_s=timeout_s)
+        return self._parse(CampaignPublic, response)
 
     def heartbeat(self, claim_id: int, epoch: int, *, timeout_s: float | None = None) -> LeaseStatus:
         """``POST /claims/{id}/heartbeat``: extend the lease.

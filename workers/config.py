@@ -37,6 +37,8 @@ class WorkerSettings(BaseSettings):
         campaign_id: Only claim robots of this campaign.
         once: Tune at most one robot per slot, then exit (also exits when nothing is ready).
         sim_steps: Control steps per simulated episode (default: the simulator's 401).
+        episode_s: How long an operator runs the gait on the stand (manual evaluator), s (default: the
+            simulator's episode, 20.05 s, so real and simulated distances compare).
         idle_s: Mean wait before asking again when nothing is ready, s (jittered ±50 %).
         backoff_max_s: Cap of the exponential backoff while the server is unreachable, s.
         request_timeout_s: Upper bound of one HTTP request, s (per claim it is also kept below lease/2).
@@ -61,6 +63,7 @@ class WorkerSettings(BaseSettings):
     campaign_id: int | None = Field(default=None, ge=1)
     once: bool = False
     sim_steps: int | None = Field(default=None, ge=1, le=100_000)
+    episode_s: float | None = Field(default=None, gt=0, le=86_400)
     idle_s: float = Field(default=2.0, gt=0, le=3600)
     backoff_max_s: float = Field(default=30.0, gt=0, le=3600)
     request_timeout_s: float = Field(default=10.0, gt=0, le=600)

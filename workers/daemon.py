@@ -33,7 +33,9 @@ def make_evaluator_factory(settings: WorkerSettings) -> EvaluatorFactory:
 
         return lambda: SimTrialEvaluator(n_control_steps=settings.sim_steps)
     if settings.evaluator == "manual":
-        return lambda: ManualEvaluator(station=settings.station, operator=settings.operator)
+        return lambda: ManualEvaluator(
+            station=settings.station, operator=settings.operator, episode_s=settings.episode_s
+        )
     if settings.evaluator == "command":
         assert settings.command is not None
         command = settings.command

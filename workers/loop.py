@@ -28,7 +28,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from service.schemas import ClaimGranted, TrialPublic, TrialReport
 from workers.client import (
@@ -44,7 +44,17 @@ from workers.client import (
 )
 from workers.config import WorkerSettings
 from workers.controller_search import RobotTuner
-from workers.evaluators import EvaluationFailed, TrialAborted, TrialEvaluator, TrialSpec
+from workers.evaluators import (
+    EvaluationFailed,
+    OperatorQuit,
+    RobotReportedBroken,
+    RobotSkipped,
+    StatusDisplay,
+    TrialAborted,
+    TrialEvaluator,
+    TrialSpec,
+)
+from workers.evaluators.base import part_label
 from workers.lease import Heartbeater, Lease
 from workers.logs import emit
 from workers.progress import SlotProgress
@@ -64,8 +74,12 @@ class RobotOutcome(StrEnum):
 
     #: Every trial posted and ``complete`` acknowledged.
     COMPLETED = "completed"
-    #: Given back to the server (shutdown, aborted trial).
+    #: Given back to the server (shutdown, aborted trial, the operator quit).
     RELEASED = "released"
+    #: The operator skipped it: given back uncounted; this worker passes over it for the session.
+    SKIPPED = "skipped"
+    #: The operator marked it broken: released as ``failed`` (the server's ``RobotStatus.FAILED``).
+    MARKED_BROKEN = "marked_broken"
     #: Given back after an evaluation failure: the robot is ready again at once, its attempt refunded
     #: (not the server's ``RobotStatus.FAILED``, a robot given up).
     EVALUATION_FAILED = "evaluation_failed"
@@ -193,6 +207,17 @@ class RobotRun:
         # Requests of this claim must answer well inside the lease.
         self.timeout_s = max(0.5, min(settings.request_timeout_s, claim.lease_s / 2))
         self._cursor: int | None = None
+        #: The operator's terminal, if the evaluator has one.
+        self.display = evaluator if isinstance(evaluator, StatusDisplay) else None
+        #: The robot as the server answered the release (status, failures), if it did.
+        self.released: dict[str, Any] = {}
+        self.label = part_label(
+            campaign_id=claim.campaign.id,
+            campaign_name=claim.campaign_name,
+            wafer_index=claim.wafer_index,
+            slot=claim.robot.slot,
+            robot_id=claim.robot.id,
+        )
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -248,6 +273,10 @@ class RobotRun:
             emit(logging.INFO, "shared_trials", **self._fields(), new=new, cursor=self._cursor)
         return new
 
+    def _notice(self, text: str) -> None:
+        if self.display is not None:
+            self.display.show_notice(text)
+
     def _show(self, tuner: RobotTuner | None, status: str) -> None:
         if tuner is None:
             self.progress.update(self.slot, status=status)
@@ -256,10 +285,10 @@ class RobotRun:
                 self.slot, status=status, done=tuner.n_done, total=tuner.budget, best=tuner.best_reward
             )
 
-    def _release(self, reason: str, *, evaluation_failed: bool = False) -> RobotOutcome:
+    def _release(self, reason: str, *, evaluation_failed: bool = False, failed: bool = False) -> RobotOutcome:
         """Give the robot back (ready again; with ``evaluation_failed`` one failure is counted against
-        the campaign's ``max_failures``); returns RELEASED, LEASE_LOST, or ABANDONED if the server could
-        not be told.
+        the campaign's ``max_failures``; with ``failed`` it is broken, no more trials); returns RELEASED,
+        LEASE_LOST, or ABANDONED if the server could not be told.
 
         Retried for at most ``shutdown_grace_s`` (2 s when aborting); after that the reaper frees the robot
         once its lease lapses.
@@ -271,12 +300,12 @@ class RobotRun:
             else self.settings.shutdown_grace_s
         )
         try:
-            call_with_retry(
+            self.released = call_with_retry(
                 lambda: self.client.release(
                     self.claim.claim_id,
                     self.claim.epoch,
                     reason=reason[:1000],
-                    failed=False,
+                    failed=failed,
                     evaluation_failed=evaluation_failed,
                     timeout_s=self.timeout_s,
                 ),
@@ -296,7 +325,7 @@ class RobotRun:
             "released",
             **self._fields(),
             reason=reason[:300],
-            failed=False,
+            failed=failed,
             evaluation_failed=evaluation_failed,
         )
         return RobotOutcome.RELEASED
@@ -324,6 +353,7 @@ class RobotRun:
                 budget=tuner.budget,
                 attempts=self.claim.robot.attempts,
             )
+            self._notice(f"claimed {self.label}: {tuner.n_done} of {tuner.budget} trials already posted")
             self._sync_shared(tuner)
             since_sync = 0
             while tuner.remaining > 0:
@@ -348,18 +378,31 @@ class RobotRun:
                 trials=tuner.n_done,
                 best_reward=tuner.best_reward,
             )
+            best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
+            self._notice(f"{self.label} done: {tuner.n_done} trials, best {best}")
             return RobotOutcome.COMPLETED
         except LeaseLost as exc:
             self.lease.lose(str(exc))
+            self._notice(f"the lease on {self.label} was lost ({exc}); nothing more is sent for it")
             return RobotOutcome.LEASE_LOST
+        except (OperatorQuit, RobotSkipped, RobotReportedBroken) as exc:
+            if self.lease.lost.is_set():
+                return RobotOutcome.LEASE_LOST
+            return self._operator_ended(exc)
         except TrialAborted as exc:
             if self.lease.lost.is_set():
                 return RobotOutcome.LEASE_LOST
             emit(logging.WARNING, "trial_abandoned", **self._fields(), reason=str(exc)[:300])
             return self._release(f"trial abandoned: {exc}")
         except EvaluationFailed as exc:
+            if self.lease.lost.is_set():
+                return RobotOutcome.LEASE_LOST
             emit(logging.ERROR, "evaluation_failed", **self._fields(), error=str(exc)[:500])
             released = self._release(f"evaluation failed: {exc}", evaluation_failed=True)
+            if released is RobotOutcome.RELEASED:
+                failures = self.released.get("failures", "?")
+                status = self.released.get("status", "?")
+                self._notice(f"failed run recorded for {self.label}: failures {failures}, robot now {status}")
             return RobotOutcome.EVALUATION_FAILED if released is RobotOutcome.RELEASED else released
         except ServerUnavailable as exc:
             # Only raised when a retry loop was interrupted (abort or lease lost).
@@ -383,6 +426,30 @@ class RobotRun:
             self.stop.unsubscribe(self.cancel)
             self._show(None, "idle")
 
+    def _operator_ended(self, exc: TrialAborted) -> RobotOutcome:
+        """Give the robot back as the operator said: skipped, broken, or quitting (then stop the worker)."""
+        emit(logging.WARNING, "operator_ended_robot", **self._fields(), reason=str(exc)[:300])
+        if isinstance(exc, RobotReportedBroken):
+            released = self._release(f"marked broken by the operator: {exc.reason}", failed=True)
+            if released is RobotOutcome.RELEASED:
+                status = self.released.get("status", "?")
+                self._notice(f"{self.label} marked broken (robot now {status}): {exc.reason}")
+                return RobotOutcome.MARKED_BROKEN
+            return released
+        if isinstance(exc, RobotSkipped):
+            released = self._release("skipped by the operator")
+            if released is RobotOutcome.RELEASED:
+                self._notice(
+                    f"skipped {self.label}: back in the queue, not counted; this worker will not take it "
+                    "again this session"
+                )
+                return RobotOutcome.SKIPPED
+            return released
+        released = self._release(f"the operator quit: {exc}")
+        self._notice(f"gave {self.label} back (not counted); the worker stops")
+        self.stop.request("the operator quit")
+        return released
+
     def _one_trial(self, tuner: RobotTuner) -> None:
         """Ask → evaluate → post → tell one trial.
 
@@ -403,6 +470,9 @@ class RobotRun:
             controller=tuple(controller),
             morphology_space=tuple(claim.campaign.morphology_space),
             controller_space=tuple(claim.campaign.controller_space),
+            campaign_name=claim.campaign_name,
+            wafer_index=claim.wafer_index,
+            slot=claim.robot.slot,
         )
         # After a graceful stop request the trial in progress still finishes; only an abort cancels it.
         outcome = self.evaluator.evaluate(spec, cancel=self.cancel)
@@ -431,6 +501,11 @@ class RobotRun:
         self.stats.trials_posted += 1
         tuner.tell_own([stored])
         self._show(tuner, f"robot {claim.robot.id} ")
+        best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
+        self._notice(
+            f"  sent: trial {index + 1} of {tuner.budget} of {self.label}, reward {outcome.reward:.4g} m "
+            f"(best so far {best})"
+        )
         emit(
             logging.INFO,
             "trial_posted",
@@ -473,6 +548,11 @@ class Worker:
         self.stats = [SlotStats() for _ in range(settings.concurrency)]
         self.exit_code = EXIT_OK
         self._lock = threading.Lock()
+        #: Robots an operator skipped, per slot: not claimed again this session.
+        self.skipped: list[set[int]] = [set() for _ in range(settings.concurrency)]
+        #: False once the server refused ``exclude_robot_ids`` (an older server): skip on this side.
+        self._server_excludes = True
+        self._campaign_name: str | None = None
 
     def slot_name(self, slot: int) -> str:
         """Worker name of ``slot`` as sent with claims."""
@@ -500,19 +580,71 @@ class Worker:
         request_id = (
             uuid.uuid4()
         )  # one id for this claim and all its retries: a lost answer claims nothing new
+
+        def claim() -> ClaimGranted | None:
+            exclude = sorted(self.skipped[slot]) if self._server_excludes else []
+            try:
+                return self.client.claim(
+                    worker_name=self.slot_name(slot),
+                    campaign_id=self.settings.campaign_id,
+                    request_id=request_id,
+                    evaluator=self.settings.evaluator,
+                    exclude_robot_ids=exclude,
+                    timeout_s=self.settings.request_timeout_s,
+                )
+            except RequestRejected as exc:
+                if not exclude or exc.status != 422:
+                    raise
+                emit(
+                    logging.WARNING,
+                    "claim_exclude_refused",
+                    worker=self.slot_name(slot),
+                    error=str(exc)[:300],
+                )
+                self._server_excludes = False  # an older server: pass over skipped robots here instead
+                return claim()
+
         return call_with_retry(
-            lambda: self.client.claim(
-                worker_name=self.slot_name(slot),
-                campaign_id=self.settings.campaign_id,
-                request_id=request_id,
-                evaluator=self.settings.evaluator,
-                timeout_s=self.settings.request_timeout_s,
-            ),
+            claim,
             what="claim",
             backoff_max_s=self.settings.backoff_max_s,
             interrupt=self.stop.graceful,
             extra={"worker": self.slot_name(slot)},
         )
+
+    def _display(self, evaluator: TrialEvaluator) -> StatusDisplay | None:
+        return evaluator if isinstance(evaluator, StatusDisplay) else None
+
+    def _show_waiting(self, slot: int, display: StatusDisplay) -> None:
+        """The operator's waiting line: which campaign, which evaluator, skipped robots."""
+        campaign_id = self.settings.campaign_id
+        if campaign_id is None:
+            what = f"any campaign that admits {self.settings.evaluator} trials"
+        else:
+            state = ""
+            try:
+                campaign = self.client.campaign(campaign_id, timeout_s=self.settings.request_timeout_s)
+                self._campaign_name = campaign.name
+                if campaign.status != "active":
+                    state = f", which is {campaign.status}"
+            except ClientError:
+                pass  # best effort: the line still says what the worker waits for
+            what = f"campaign {self._campaign_name or campaign_id}{state} ({self.settings.evaluator})"
+        skipped = len(self.skipped[slot])
+        passed = f" · {skipped} skipped robot{'s' if skipped != 1 else ''} passed over" if skipped else ""
+        display.show_status(f"waiting for a robot of {what}…{passed} · Ctrl-C to quit")
+
+    def _pass_over(self, slot: int, claim: ClaimGranted) -> None:
+        """Give back a skipped robot an older server granted anyway (it could not exclude it)."""
+        try:
+            self.client.release(
+                claim.claim_id,
+                claim.epoch,
+                reason="skipped by the operator earlier in this session",
+                timeout_s=self.settings.request_timeout_s,
+            )
+        except ClientError as exc:
+            emit(logging.WARNING, "release_failed", worker=self.slot_name(slot), error=str(exc)[:300])
 
     def run_slot(self, slot: int) -> None:
         """Body of one slot's thread."""
@@ -523,6 +655,7 @@ class Worker:
             self._fatal(slot, exc)
             return
         failures_in_a_row = 0
+        display = self._display(evaluator)
         try:
             while not self.stop.graceful.is_set():
                 try:
@@ -542,10 +675,15 @@ class Worker:
                 except (Unauthorized, Forbidden, RequestRejected, NotFound, ProtocolError) as exc:
                     self._fatal(slot, exc)
                     break
+                if claim is not None and claim.robot.id in self.skipped[slot]:
+                    self._pass_over(slot, claim)
+                    claim = None
                 if claim is None:
                     emit(logging.DEBUG, "idle", worker=self.slot_name(slot))
                     if self.settings.once:
                         break
+                    if display is not None:
+                        self._show_waiting(slot, display)
                     self._idle(self.settings.idle_s)
                     continue
                 stats.claims += 1
@@ -561,6 +699,8 @@ class Worker:
                     stats=stats,
                 ).run()
                 stats.robots[outcome.value] += 1
+                if outcome is RobotOutcome.SKIPPED:
+                    self.skipped[slot].add(claim.robot.id)
                 if self.settings.once:
                     break
                 failures_in_a_row = failures_in_a_row + 1 if outcome is RobotOutcome.EVALUATION_FAILED else 0
@@ -580,6 +720,8 @@ class Worker:
                     self.stop.graceful.wait(wait_s)
                 elif outcome is RobotOutcome.RELEASED:
                     self._idle(self.settings.idle_s)  # do not hot-loop on a robot handed back
+                elif outcome is RobotOutcome.SKIPPED and not self._server_excludes:
+                    self._idle(self.settings.idle_s)
         finally:
             try:
                 evaluator.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import os
@@ -18,6 +19,9 @@ from workers.evaluators import (
     CommandEvaluator,
     EvaluationFailed,
     ManualEvaluator,
+    OperatorQuit,
+    RobotReportedBroken,
+    RobotSkipped,
     TrialAborted,
     TrialOutcome,
     TrialSpec,
@@ -158,7 +162,8 @@ def _manual(lines: str) -> tuple[ManualEvaluator, io.StringIO, int]:
 
 
 def test_manual_shows_the_parameters_and_validates_input() -> None:
-    evaluator, out, write_fd = _manual("abc\n1e9\n nan \n0,42\n-0.1\n")
+    # typos, then 0.42 m and -0.1 m drift, confirmed (Enter) and sent (Enter)
+    evaluator, out, write_fd = _manual("abc\n1e9\n nan \n0,42\n-0.1\n\n\n")
     os.close(write_fd)
     result = evaluator.evaluate(TRIAL, cancel=threading.Event())
     text = out.getvalue()
@@ -166,21 +171,42 @@ def test_manual_shows_the_parameters_and_validates_input() -> None:
     assert (
         "cpg_freq" in text and "rad/s" in text and "leg_scale_mid" in text and "range -3.142 .. 3.142" in text
     )
+    assert "campaign 1 · robot 7" in text  # an older server sent no campaign name, wafer index or slot
     assert text.count("not a number") == 1 and text.count("out of range") == 2  # abc; 1e9 and nan
+    assert "reward 0.41 m" in text and "NOT sent yet" in text
     assert result.reward == pytest.approx(0.42 - 0.1 * 0.1)
-    assert result.metrics == {"dx": 0.42, "dy": -0.1}
+    assert result.metrics == {"dx": 0.42, "dy": -0.1, "episode_s": pytest.approx(20.05)}
     assert result.provenance.kind == "real" and result.provenance.operator == "bo"
 
 
-def test_manual_q_aborts_and_eof_aborts() -> None:
-    evaluator, _, write_fd = _manual("q\n")
-    with pytest.raises(TrialAborted, match="abandoned"):
-        evaluator.evaluate(TRIAL, cancel=threading.Event())
+def test_manual_shows_the_parts_label_and_the_episode_to_run() -> None:
+    evaluator, out, write_fd = _manual("0.5\n\nr\n0.6\n\ny\nu\n0.7\n0.2\n\n\n")
     os.close(write_fd)
-    evaluator, _, write_fd = _manual("0.3\n")
-    os.close(write_fd)  # the lateral drift is never typed: input ends
-    with pytest.raises(TrialAborted, match="ended"):
-        evaluator.evaluate(TRIAL, cancel=threading.Event())
+    evaluator.episode_s = 15.0
+    trial = dataclasses.replace(TRIAL, campaign_name="hexa-2", wafer_index=1, slot=3)
+    result = evaluator.evaluate(trial, cancel=threading.Event())
+    text = out.getvalue()
+    assert "=== hexa-2 · wafer 1 · slot 3: trial 4 of 10" in text and "Run the gait for 15 s" in text
+    assert "amp_vert" in text and "m of stroke" in text and "factor" in text
+    # 0.5 re-typed, 0.6 undone: only the last figures count
+    assert text.count("undone") == 1 and result.metrics["dx"] == 0.7
+    assert result.reward == pytest.approx(0.7 - 0.02)
+
+
+def test_manual_commands_and_eof() -> None:
+    for typed, error, match in (
+        ("q\n", OperatorQuit, "quit"),
+        ("s\n", RobotSkipped, "skipped"),
+        ("?\nb\nleg off\ny\n", RobotReportedBroken, "leg off"),
+        ("f\n\ny\n", EvaluationFailed, "failed run"),
+        ("0.3\n", OperatorQuit, "ended"),  # the lateral drift is never typed: input ends
+    ):
+        evaluator, out, write_fd = _manual(typed)
+        os.close(write_fd)
+        with pytest.raises(error, match=match):
+            evaluator.evaluate(TRIAL, cancel=threading.Event())
+        assert issubclass(error, TrialAborted) or error is EvaluationFailed
+    assert "commands: s skip" in out.getvalue()
 
 
 def test_manual_wait_is_cancellable() -> None:

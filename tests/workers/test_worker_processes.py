@@ -373,8 +373,9 @@ def test_manual_evaluator_driven_through_stdin(tmp_path: Path) -> None:
             stdin=subprocess.PIPE,
         )
         assert worker.popen is not None and worker.popen.stdin is not None
-        # trial 1: a typo, then 0.5 m forward and 0.1 m drift; trial 2: 0.7 m, no drift typed.
-        worker.popen.stdin.write(b"half a metre\n0.5\n0.1\n0.7\n\n")
+        # trial 1: a typo, then 0.5 m forward and 0.1 m drift; trial 2: 0.7 m, no drift typed. Each is
+        # confirmed (Enter) and then sent (Enter).
+        worker.popen.stdin.write(b"half a metre\n0.5\n0.1\n\n\n0.7\n\n\n\n")
         worker.popen.stdin.close()
         assert worker.wait(timeout_s=60) == 0
         out = (tmp_path / "stand.out").read_text()

@@ -2,6 +2,10 @@
 
 from workers.evaluators.base import (
     EvaluationFailed,
+    OperatorQuit,
+    RobotReportedBroken,
+    RobotSkipped,
+    StatusDisplay,
     TrialAborted,
     TrialEvaluator,
     TrialOutcome,
@@ -15,6 +19,10 @@ __all__ = [
     "CommandEvaluator",
     "EvaluationFailed",
     "ManualEvaluator",
+    "OperatorQuit",
+    "RobotReportedBroken",
+    "RobotSkipped",
+    "StatusDisplay",
     "TrialAborted",
     "TrialEvaluator",
     "TrialOutcome",

@@ -13,7 +13,7 @@ import math
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from service.schemas import METRICS_MAX, REWARD_BOUND, ParamSpec, Provenance
 
@@ -24,6 +24,45 @@ class TrialAborted(Exception):
 
 class EvaluationFailed(Exception):
     """The evaluation ran but produced no usable reward (program crashed, timed out, printed garbage)."""
+
+
+class RobotSkipped(TrialAborted):
+    """The operator skipped the robot: give it back uncounted and do not take it again this session."""
+
+
+class RobotReportedBroken(TrialAborted):
+    """The operator reports the robot broken: give it back as ``failed`` (no more trials), with ``reason``."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(f"the operator marked the robot broken: {reason}")
+        self.reason = reason
+
+
+class OperatorQuit(TrialAborted):
+    """The operator quit: give the robot back uncounted and stop the worker (no further claim)."""
+
+
+@runtime_checkable
+class StatusDisplay(Protocol):
+    """An evaluator that owns a terminal the worker may write its state to (the manual evaluator)."""
+
+    def show_status(self, text: str) -> None:
+        """Show ``text`` as the one refreshed status line (e.g. waiting for a robot)."""
+        ...
+
+    def show_notice(self, text: str) -> None:
+        """Print ``text`` as a line of its own (ends a status line first)."""
+        ...
+
+
+def part_label(
+    *, campaign_id: int, campaign_name: str | None, wafer_index: int | None, slot: int | None, robot_id: int
+) -> str:
+    """What is written on the part: ``hexa-2 · wafer 1 · slot 3`` (ids where an older server sent no name)."""
+    campaign = campaign_name or f"campaign {campaign_id}"
+    if wafer_index is None or slot is None:
+        return f"{campaign} · robot {robot_id}"
+    return f"{campaign} · wafer {wafer_index} · slot {slot}"
 
 
 @dataclass(frozen=True)
@@ -39,6 +78,9 @@ class TrialSpec:
         controller: ``(d_c,)`` physical values, ``controller_space`` order.
         morphology_space: Names, bounds and units of the morphology parameters.
         controller_space: Names, bounds and units of the controller parameters.
+        campaign_name: The campaign's name (``None`` from servers that do not send it).
+        wafer_index: Index of the robot's wafer in its campaign (``None`` likewise).
+        slot: The robot's slot on its wafer (``None`` likewise).
     """
 
     campaign_id: int
@@ -49,6 +91,19 @@ class TrialSpec:
     controller: tuple[float, ...]
     morphology_space: tuple[ParamSpec, ...]
     controller_space: tuple[ParamSpec, ...]
+    campaign_name: str | None = None
+    wafer_index: int | None = None
+    slot: int | None = None
+
+    def label(self) -> str:
+        """The part as the lab knows it, e.g. ``hexa-2 · wafer 1 · slot 3``."""
+        return part_label(
+            campaign_id=self.campaign_id,
+            campaign_name=self.campaign_name,
+            wafer_index=self.wafer_index,
+            slot=self.slot,
+            robot_id=self.robot_id,
+        )
 
     def named_morphology(self) -> dict[str, float]:
         """``{name: value}`` of the morphology."""
