@@ -5,7 +5,7 @@ Heavy libraries (numpy, pybullet, sqlalchemy) are imported inside command bodies
 
 import typer
 
-from fabloop.cli import bench, demo, serve, sim, worker
+from fabloop.cli import bench, campaign, demo, robot, serve, sim, tokens, wafer, worker
 
 app = typer.Typer(
     name="fabloop",
@@ -15,7 +15,11 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-serve.register(app)  # serve, db, token, campaign
+serve.register(app)  # serve, db
+app.add_typer(tokens.app, name="token")
+app.add_typer(campaign.app, name="campaign")
+app.add_typer(wafer.app, name="wafer")
+app.add_typer(robot.app, name="robot")
 worker.register(app)  # worker
 demo.register(app)  # demo
 app.add_typer(
