@@ -97,6 +97,19 @@ class Terminal:
         os.close(self.master)
 
 
+class _OlderServer(httpx.HTTPTransport):
+    """The real server as one from before ``exclude_robot_ids``: a claim naming it is a 422."""
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/claims") and b"exclude_robot_ids" in request.content:
+            body = {
+                "code": "validation_error",
+                "message": "exclude_robot_ids: extra inputs are not permitted",
+            }
+            return httpx.Response(422, json=body)
+        return super().handle_request(request)
+
+
 class Lab:
     """The real app on SQLite with staff and worker tokens, and a manual worker on a pty."""
 
@@ -149,7 +162,7 @@ class Lab:
         assert r.status_code == 201, r.text
         return dict(r.json())
 
-    def start_worker(self, campaign_id: int) -> Terminal:
+    def start_worker(self, campaign_id: int, *, older_server: bool = False) -> Terminal:
         self.terminal = terminal = Terminal()
         settings = WorkerSettings(
             server_url=self.url,
@@ -164,7 +177,11 @@ class Lab:
             shutdown_grace_s=5.0,
             progress=False,
         )
-        client = ServiceClient.connect(self.url, self.worker_token, timeout_s=10)
+        if older_server:
+            http = httpx.Client(base_url=self.url, transport=_OlderServer(), timeout=10)
+            client = ServiceClient(http, token=self.worker_token, timeout_s=10)
+        else:
+            client = ServiceClient.connect(self.url, self.worker_token, timeout_s=10)
         self._stack.callback(client.close)
         self.worker = Worker(
             client,
@@ -413,3 +430,21 @@ def test_a_failed_run_counts_against_the_failure_budget(lab: Lab) -> None:
     kinds = [k for k, _ in lab.events(robot["id"])]
     assert "evaluation_failed" in kinds
     assert lab.trials() == []
+
+
+def test_against_an_older_server_a_skipped_robot_is_given_back_at_once(lab: Lab) -> None:
+    """A server that does not know ``exclude_robot_ids`` refuses it (422): the worker claims without it
+    and gives a skipped robot straight back instead of showing it to the operator again."""
+    campaign = lab.campaign(robots=1, trials=1)
+    (robot,) = lab.robots(campaign["id"])
+    t = lab.start_worker(campaign["id"], older_server=True)
+    t.expect("Forward distance along the heading, m: ")
+    t.type("s")
+    t.expect("skipped hexa-2 · wafer 0 · slot 0")
+    t.expect("waiting for a robot of campaign hexa-2 (manual)… · 1 skipped robot passed over")
+    for _ in range(3):
+        t.expect("checked ")
+    assert "trial 1 of 1" not in t.text[t.text.index("skipped hexa-2") :]
+    assert lab.claims_of(robot["id"]) >= 2  # claimed and given back: the older server cannot exclude it
+    assert lab.robots(campaign["id"])[0]["status"] in ("ready", "claimed")
+    assert lab.worker is not None and lab.worker.summary()["robots"]["skipped"] == 1
