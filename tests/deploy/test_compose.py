@@ -37,6 +37,7 @@ SECRETS = {"POSTGRES_PASSWORD": "s3cret-pw", "FABLOOP_WORKER_TOKEN": "fbl_" + "x
 #: Services built from our image (their command is a ``fabloop`` sub-command: ENTRYPOINT ["fabloop"]).
 FABLOOP_SERVICES = ("migrate", "api", "worker")
 RUNBOOK = ROOT / "docs" / "runbook.md"
+README = ROOT / "README.md"
 
 
 @functools.cache
@@ -222,9 +223,9 @@ def test_dockerfile_builds_every_package_and_runs_fabloop() -> None:
     assert re.search(r"^USER (?!root)\S+", text, re.M), "the image must not run as root"
 
 
-def _runbook_fabloop_commands() -> list[list[str]]:
-    """Every ``fabloop …`` command line in the runbook's shell blocks (continuations joined)."""
-    text = RUNBOOK.read_text()
+def _runbook_fabloop_commands(doc: Path = RUNBOOK) -> list[list[str]]:
+    """Every ``fabloop …`` command line in a document's shell blocks (continuations joined)."""
+    text = doc.read_text()
     blocks = re.findall(r"```bash\n(.*?)```", text, re.S)
     out = []
     for block in blocks:
@@ -246,12 +247,13 @@ def _runbook_fabloop_commands() -> list[list[str]]:
     return out
 
 
-def test_runbook_commands_exist_with_their_options() -> None:
-    commands = _runbook_fabloop_commands()
+@pytest.mark.parametrize("doc", [RUNBOOK, README], ids=["runbook", "readme"])
+def test_documented_commands_exist_with_their_options(doc: Path) -> None:
+    commands = _runbook_fabloop_commands(doc)
     assert len(commands) >= 10
     for args in commands:
         path, options = command_path(args)
         code, text = fabloop_help(*path)
-        assert code == 0, f"runbook: `fabloop {' '.join(path)} --help` exited {code}:\n{text[-1500:]}"
+        assert code == 0, f"{doc.name}: `fabloop {' '.join(path)} --help` exited {code}:\n{text[-1500:]}"
         for option in options:
-            assert option in text, f"runbook: `fabloop {' '.join(path)}` has no option {option}"
+            assert option in text, f"{doc.name}: `fabloop {' '.join(path)}` has no option {option}"
