@@ -74,12 +74,18 @@ def create(
         body["evaluators"] = [k.strip() for k in evaluators.split(",") if k.strip()]
     with client(server, token) as c:
         camp = answer(c.post("/api/v1/campaigns", json=body))
+    if as_json:
+        typer.echo(json.dumps(camp))
+        return
     typer.echo(
-        json.dumps(camp)
-        if as_json
-        else f"campaign {camp['id']} '{camp['name']}' created ({camp['status']}; evaluators "
+        f"campaign {camp['id']} '{camp['name']}' created ({camp['status']}; evaluators "
         f"{', '.join(camp['evaluators'])})"
     )
+    if not camp["auto_fabricate"]:
+        typer.echo(
+            f"next: review wafer 0's order sheet (fabloop wafer sheet {camp['name']} 0), then place the order "
+            f"(fabloop wafer order {camp['name']} 0 --notes 'PO ...')"
+        )
 
 
 @app.command("list")

@@ -18,7 +18,7 @@ import pytest
 from service_helpers import Api, run_worker, small_campaign
 from typer.testing import CliRunner
 
-from fabloop.cli import app, confirm
+from fabloop.cli import app, confirm, names
 from fabloop.local import free_port, serve_in_thread
 
 NAME = "hexa-2"
@@ -214,6 +214,44 @@ def test_wafer_commands_refuse_bad_input_and_change_nothing(api: Api, url: str) 
     assert (statuses(api, campaign), len(events(api, campaign))) == before
 
 
+def test_campaign_create_and_list_every_page(api: Api, url: str, monkeypatch) -> None:
+    r = run(
+        api,
+        url,
+        "campaign",
+        "create",
+        "--name",
+        "stand-1",
+        "--trials-per-robot",
+        "3",
+        "--n-init-controllers",
+        "2",
+    )
+    assert r.exit_code == 0, r.output
+    assert "next: review wafer 0's order sheet (fabloop wafer sheet stand-1 0)" in r.output
+    physical(api, name="stand-2")
+    physical(api, name="stand-3")
+    monkeypatch.setattr(names, "PAGE", 2)  # three campaigns: two pages
+    r = run(api, url, "campaign", "list")
+    assert r.exit_code == 0, r.output
+    assert [ln.split()[-1] for ln in r.output.splitlines()] == ["stand-3", "stand-2", "stand-1"]
+    assert run(api, url, "wafer", "order", "stand-1", "0").exit_code == 0  # found on the second page
+    one_line(
+        run(api, url, "campaign", "create", "--name", "x", "--wafer-budget", "0"),
+        1,
+        "the server refused: 422",
+    )
+    assert len(api.get("/api/v1/campaigns").json()["items"]) == 3
+
+
+def test_no_token_is_one_line(api: Api, url: str) -> None:
+    campaign = physical(api)
+    r = CliRunner().invoke(app, ["wafer", "order", NAME, "0", "--server", url], env={"FABLOOP_TOKEN": ""})
+    one_line(r, 2, "a staff token is needed: --token or FABLOOP_TOKEN")
+    one_line(run(api, url, "wafer", "order", NAME, "0", role="worker"), 1, "403")
+    assert wafer(api, campaign)["status"] == "proposed"
+
+
 def test_two_campaigns_with_one_name_are_named_by_id(api: Api, url: str) -> None:
     first = physical(api)
     second = physical(api)
@@ -354,6 +392,26 @@ def test_token_list_and_revoke(api: Api, url: str, db_url: str) -> None:
     assert staff["revoked_at"] and "token" not in staff
     r = runner.invoke(app, ["token", "revoke", f"#{staff['id']}", "--db", db_url])
     assert r.exit_code == 0 and "already revoked" in r.output, r.output
+    # two live tokens with one name: named by id
+    for _ in range(2):
+        assert (
+            runner.invoke(
+                app, ["token", "create", "--role", "worker", "--name", "rig", "--db", db_url]
+            ).exit_code
+            == 0
+        )
+    one_line(
+        runner.invoke(app, ["token", "revoke", "rig", "--db", db_url]), 2, "2 live tokens are named 'rig'"
+    )
+    rows = json.loads(runner.invoke(app, ["token", "list", "--db", db_url, "--json"]).stdout)
+    assert [t["revoked_at"] for t in rows if t["name"] == "rig"] == [None, None]
+
+
+def test_token_commands_on_a_database_that_is_not_there(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'never-migrated.db'}"
+    for argv in (["list"], ["revoke", "alice"], ["create", "--role", "staff"]):
+        r = CliRunner().invoke(app, ["token", *argv, "--db", url])
+        one_line(r, 1, "cannot use the database sqlite", "fabloop db upgrade")
 
 
 # ----------------------------------------------------------------------------- no server
