@@ -43,6 +43,7 @@ from service.schemas import (
     TrialPublic,
     TrialReport,
     TrialsPage,
+    WafersPublic,
 )
 
 API = "/api/v1"
@@ -265,6 +266,15 @@ class ServiceClient:
         """
         response = self._request("GET", f"/campaigns/{campaign_id}", timeout_s=timeout_s)
         return self._parse(CampaignPublic, response)
+
+    def wafers(self, campaign_id: int, *, timeout_s: float | None = None) -> WafersPublic:
+        """``GET /campaigns/{id}/wafers``: the campaign's wafers and robots (why nothing is ready).
+
+        Raises:
+            NotFound, ServerUnavailable, Unauthorized, Forbidden, ProtocolError.
+        """
+        response = self._request("GET", f"/campaigns/{campaign_id}/wafers", timeout_s=timeout_s)
+        return self._parse(WafersPublic, response)
 
     def heartbeat(self, claim_id: int, epoch: int, *, timeout_s: float | None = None) -> LeaseStatus:
         """``POST /claims/{id}/heartbeat``: extend the lease.

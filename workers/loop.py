@@ -553,6 +553,8 @@ class Worker:
         #: False once the server refused ``exclude_robot_ids`` (an older server): skip on this side.
         self._server_excludes = True
         self._campaign_name: str | None = None
+        #: The operators' terminals of the slots (told when the worker is asked to stop).
+        self._displays: list[StatusDisplay] = []
 
     def slot_name(self, slot: int) -> str:
         """Worker name of ``slot`` as sent with claims."""
@@ -562,10 +564,24 @@ class Worker:
         """SIGTERM and SIGINT request a graceful stop (twice: abandon the current trials)."""
 
         def handler(signum: int, _frame: object) -> None:
-            self.stop.request(signal.Signals(signum).name)
+            self.request_stop(signal.Signals(signum).name)
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
+
+    def request_stop(self, reason: str) -> None:
+        """A stop request (a signal): graceful the first time, then abandon; an operator is told which."""
+        forcing = self.stop.graceful.is_set()
+        self.stop.request(reason)
+        if forcing:
+            text = "\n! stopping now: a trial in progress is abandoned, nothing more is sent"
+        else:
+            text = (
+                f"\n! stopping ({reason}): finish and send the trial in progress within "
+                f"{self.stop.grace_s:g} s to keep it, or press Ctrl-C again to abandon it"
+            )
+        for display in list(self._displays):
+            display.show_notice(text)
 
     def _fatal(self, slot: int, exc: Exception) -> None:
         emit(logging.ERROR, "worker_fatal", worker=self.slot_name(slot), error=str(exc)[:500])
@@ -627,12 +643,37 @@ class Worker:
                 self._campaign_name = campaign.name
                 if campaign.status != "active":
                     state = f", which is {campaign.status}"
+                else:
+                    state = self._wafer_state(campaign_id)
             except ClientError:
                 pass  # best effort: the line still says what the worker waits for
-            what = f"campaign {self._campaign_name or campaign_id}{state} ({self.settings.evaluator})"
+            what = f"campaign {self._campaign_name or campaign_id} ({self.settings.evaluator}){state}"
         skipped = len(self.skipped[slot])
         passed = f" · {skipped} skipped robot{'s' if skipped != 1 else ''} passed over" if skipped else ""
         display.show_status(f"waiting for a robot of {what}…{passed} · Ctrl-C to quit")
+
+    def _wafer_state(self, campaign_id: int) -> str:
+        """Why nothing is ready, from the campaign's newest wafer (``"; wafer 1 ordered, not fabricated"``).
+
+        Raises:
+            ClientError: the wafers could not be read.
+        """
+        wafers = self.client.wafers(campaign_id, timeout_s=self.settings.request_timeout_s).items
+        if not wafers:
+            return ""
+        wafer = max(wafers, key=lambda w: w.index)
+        waiting = {
+            "proposed": "proposed, not ordered yet",
+            "ordered": "ordered, not fabricated yet",
+            "complete": "complete, the next one not proposed yet",
+            "cancelled": "cancelled",
+        }
+        if wafer.status in waiting:
+            return f"; wafer {wafer.index} {waiting[wafer.status]}"
+        counts: dict[str, int] = {}
+        for robot in wafer.robots:
+            counts[robot.status.replace("_", " ")] = counts.get(robot.status.replace("_", " "), 0) + 1
+        return f"; wafer {wafer.index}: " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
 
     def _pass_over(self, slot: int, claim: ClaimGranted) -> None:
         """Give back a skipped robot an older server granted anyway (it could not exclude it)."""
@@ -656,6 +697,8 @@ class Worker:
             return
         failures_in_a_row = 0
         display = self._display(evaluator)
+        if display is not None:
+            self._displays.append(display)
         try:
             while not self.stop.graceful.is_set():
                 try:

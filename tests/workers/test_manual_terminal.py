@@ -162,7 +162,7 @@ class Lab:
         assert r.status_code == 201, r.text
         return dict(r.json())
 
-    def start_worker(self, campaign_id: int, *, older_server: bool = False) -> Terminal:
+    def start_worker(self, campaign_id: int, *, older_server: bool = False, grace_s: float = 5.0) -> Terminal:
         self.terminal = terminal = Terminal()
         settings = WorkerSettings(
             server_url=self.url,
@@ -174,7 +174,7 @@ class Lab:
             campaign_id=campaign_id,
             idle_s=0.05,
             backoff_max_s=0.2,
-            shutdown_grace_s=5.0,
+            shutdown_grace_s=grace_s,
             progress=False,
         )
         if older_server:
@@ -319,7 +319,7 @@ def test_the_terminal_shows_the_part_units_and_episode_and_sends_only_confirmed_
 def test_an_idle_worker_shows_what_it_waits_for_then_takes_the_robot(lab: Lab) -> None:
     campaign = lab.campaign(robots=1, trials=1, auto_fabricate=False)
     t = lab.start_worker(campaign["id"])
-    t.expect("waiting for a robot of campaign hexa-2 (manual)…")
+    t.expect("waiting for a robot of campaign hexa-2 (manual); wafer 0 proposed, not ordered yet…")
     line = t.expect("Ctrl-C to quit · checked ")
     assert re.search(r"checked \d\d:\d\d:\d\d", t.text)
     t.expect("checked ")  # refreshed in place: a carriage return, no new line
@@ -328,6 +328,7 @@ def test_an_idle_worker_shows_what_it_waits_for_then_takes_the_robot(lab: Lab) -
 
     wafer = lab.staff.get(f"/api/v1/campaigns/{campaign['id']}/wafers").json()["items"][0]
     assert lab.staff.post(f"/api/v1/wafers/{wafer['id']}/order", json={}).status_code == 200
+    t.expect("waiting for a robot of campaign hexa-2 (manual); wafer 0 ordered, not fabricated yet…")
     assert lab.staff.post(f"/api/v1/wafers/{wafer['id']}/fabricated", json={}).status_code == 200
     t.expect("claimed hexa-2 · wafer 0 · slot 0: 0 of 1 trials already posted")
     t.expect("Forward distance along the heading, m: ")
@@ -368,7 +369,9 @@ def test_a_skipped_robot_alone_is_passed_over_while_the_worker_waits(lab: Lab) -
     t.expect("Forward distance along the heading, m: ")
     t.type("skip")
     t.expect("skipped hexa-2 · wafer 0 · slot 0")
-    t.expect("waiting for a robot of campaign hexa-2 (manual)… · 1 skipped robot passed over")
+    t.expect(
+        "waiting for a robot of campaign hexa-2 (manual); wafer 0: 1 ready… · 1 skipped robot passed over"
+    )
     for _ in range(3):  # the worker asked again three times and was given nothing
         t.expect("checked ")
     assert lab.claims_of(robot["id"]) == 1
@@ -400,7 +403,7 @@ def test_mark_broken_asks_a_reason_and_a_confirmation_and_ends_with_the_robot_fa
     t.expect("Sure? [y/N]: ")
     t.type("y")
     t.expect("hexa-2 · wafer 0 · slot 0 marked broken (robot now failed): front-left leg snapped")
-    t.expect("waiting for a robot of campaign hexa-2")
+    t.expect("waiting for a robot of campaign hexa-2 (manual); wafer 0 complete")  # its one robot is out
 
     assert lab.robots(campaign["id"])[0]["status"] == "failed"
     assert lab.read(lambda s: s.get(Robot, robot["id"]).status) == "failed"
@@ -441,10 +444,31 @@ def test_against_an_older_server_a_skipped_robot_is_given_back_at_once(lab: Lab)
     t.expect("Forward distance along the heading, m: ")
     t.type("s")
     t.expect("skipped hexa-2 · wafer 0 · slot 0")
-    t.expect("waiting for a robot of campaign hexa-2 (manual)… · 1 skipped robot passed over")
+    t.expect(
+        "waiting for a robot of campaign hexa-2 (manual); wafer 0: 1 ready… · 1 skipped robot passed over"
+    )
     for _ in range(3):
         t.expect("checked ")
     assert "trial 1 of 1" not in t.text[t.text.index("skipped hexa-2") :]
     assert lab.claims_of(robot["id"]) >= 2  # claimed and given back: the older server cannot exclude it
     assert lab.robots(campaign["id"])[0]["status"] in ("ready", "claimed")
     assert lab.worker is not None and lab.worker.summary()["robots"]["skipped"] == 1
+
+
+def test_a_stop_request_at_the_prompt_tells_the_operator_and_keeps_the_trial_if_sent(lab: Lab) -> None:
+    campaign = lab.campaign(robots=1, trials=2)
+    t = lab.start_worker(campaign["id"], grace_s=60.0)
+    t.expect("Forward distance along the heading, m: ")
+    assert lab.worker is not None
+    lab.worker.request_stop("SIGINT")  # what Ctrl-C does
+    t.expect("! stopping (SIGINT): finish and send the trial in progress within 60 s to keep it")
+    t.type("0.25")  # the prompt above still waits
+    t.expect("Sideways drift, m (Enter for 0): ")
+    t.type("")
+    t.type("")
+    t.expect("u = undo trial 1]: ")
+    t.type("")
+    t.expect("sent: trial 1 of 2")
+    lab.wait_worker()  # released after the trial, no further trial or claim
+    assert [(i, r) for _, i, r, _ in lab.trials()] == [(0, 0.25)]
+    assert lab.claims_of() == 1 and lab.robots(campaign["id"])[0]["status"] == "ready"
