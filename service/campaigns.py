@@ -109,6 +109,8 @@ def _campaign_row(body: CampaignCreate) -> Campaign:
         max_attempts=body.max_attempts,
         evaluators=list(body.evaluators or []),
         max_failures=body.max_failures,
+        nominal_dimensions_mm=dict(body.nominal_dimensions_mm or {}),
+        fabrication_precision_mm=body.fabrication_precision_mm,
         notes=body.notes,
         code_version=code_version(),
     )

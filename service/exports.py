@@ -33,6 +33,7 @@ from service.context import ServiceContext
 from service.errors import ImportInvalid, InvalidInput
 from service.models import Campaign, Claim, ControllerTrial, Event, Robot, Wafer
 from service.schemas import (
+    DEFAULT_PRECISION_MM,
     EVALUATOR_KINDS,
     CampaignCreate,
     CampaignPublic,
@@ -107,6 +108,8 @@ class WaferExport(BaseModel):
     index: int = Field(ge=0, le=100_000)
     status: WaferStatus
     notes: str = Field(max_length=100_000)
+    #: Absent from an export made before purchase orders: none.
+    po: str = Field(default="", max_length=64)
     proposed_at: datetime
     ordered_at: datetime | None
     fabricated_at: datetime | None
@@ -170,6 +173,9 @@ class CampaignConfigExport(BaseModel):
     #: Absent from an export made before evaluator policies: every kind (what such a campaign admitted).
     evaluators: list[EvaluatorKind] | None = None
     max_failures: Positive32 = 3
+    #: Absent from an export made before fabrication settings: the defaults of its morphology space.
+    nominal_dimensions_mm: dict[str, float] | None = None
+    fabrication_precision_mm: float = DEFAULT_PRECISION_MM
     notes: str
     code_version: str
     created_at: datetime
@@ -268,6 +274,7 @@ def _csv_level(doc: CampaignExport, level: str) -> str:
                 {
                     "wafer_index": w.index,
                     "status": w.status.value,
+                    "po": w.po,
                     "robots": len(w.robots),
                     "proposed_at": w.proposed_at.isoformat(),
                     "completed_at": w.completed_at.isoformat() if w.completed_at else "",
@@ -354,11 +361,15 @@ def export_campaign(session: Session, campaign_id: int, *, fmt: str, level: str)
 # ----------------------------------------------------------------------------- import
 
 
-def _check_document(doc: CampaignExport) -> None:
-    """Domain checks an export document must pass before anything is written."""
+def _check_document(doc: CampaignExport) -> CampaignCreate:
+    """Domain checks an export document must pass before anything is written.
+
+    Returns:
+        The campaign's settings as a new campaign would have them (fabrication defaults filled in).
+    """
     c = doc.campaign
     try:
-        CampaignCreate(
+        settings = CampaignCreate(
             name=c.name,
             strategy=c.strategy,
             morphology_space=c.morphology_space,
@@ -375,6 +386,8 @@ def _check_document(doc: CampaignExport) -> None:
             max_attempts=c.max_attempts,
             evaluators=c.evaluators or list(EVALUATOR_KINDS),
             max_failures=c.max_failures,
+            nominal_dimensions_mm=c.nominal_dimensions_mm,
+            fabrication_precision_mm=c.fabrication_precision_mm,
             notes=c.notes,
         )
     except ValidationError as exc:
@@ -408,13 +421,20 @@ def _check_document(doc: CampaignExport) -> None:
             raise ImportInvalid(f"event of unknown robot {list(e.robot_at)}")
         if e.wafer_index is not None and e.wafer_index not in set(indices):
             raise ImportInvalid(f"event of unknown wafer {e.wafer_index}")
+    return settings
 
 
-def _write_import(session: Session, doc: CampaignExport) -> int:
+def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreate) -> int:
     c = doc.campaign
     evaluators = c.evaluators or list(EVALUATOR_KINDS)
     campaign = Campaign(
-        **c.model_dump(exclude={"id"}) | {"status": c.status.value, "evaluators": list(evaluators)}
+        **c.model_dump(exclude={"id"})
+        | {
+            "status": c.status.value,
+            "evaluators": list(evaluators),
+            "nominal_dimensions_mm": dict(settings.nominal_dimensions_mm or {}),
+            "fabrication_precision_mm": settings.fabrication_precision_mm,
+        }
     )
     session.add(campaign)
     session.flush()
@@ -498,12 +518,12 @@ def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Princip
         ImportInvalid: if the document is inconsistent, breaks a database constraint or holds a value
             the database cannot store.
     """
-    _check_document(doc)
+    settings = _check_document(doc)
 
     def write(session: Session) -> CampaignPublic:
         try:
             with session.begin_nested():
-                campaign_id = _write_import(session, doc)
+                campaign_id = _write_import(session, doc, settings)
         except (IntegrityError, DataError) as exc:
             # DataError: a value the column cannot hold (an integer above INTEGER, a NUL in text on
             # PostgreSQL) is the document's fault, not the server's

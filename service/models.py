@@ -111,6 +111,7 @@ class Campaign(Base):
         CheckConstraint("max_attempts >= 1", name="max_attempts"),
         CheckConstraint("max_failures >= 1", name="max_failures"),
         CheckConstraint("lease_s > 0", name="lease_s"),
+        CheckConstraint("fabrication_precision_mm > 0", name="fabrication_precision_mm"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -133,6 +134,10 @@ class Campaign(Base):
     evaluators: Mapped[list[str]] = mapped_column(JSON)
     #: Evaluation failures a robot may have before it becomes ``needs_attention``.
     max_failures: Mapped[int] = mapped_column(Integer, default=3)
+    #: mm per unit ratio of each morphology parameter that has a nominal size (``service.order_sheet``).
+    nominal_dimensions_mm: Mapped[dict[str, float]] = mapped_column(JSON, default=dict)
+    #: What the fab resolves, mm; the order sheet rounds absolute dimensions to it.
+    fabrication_precision_mm: Mapped[float] = mapped_column(Float, default=0.01)
     notes: Mapped[str] = mapped_column(Text, default="")
     code_version: Mapped[str] = mapped_column(String(64), default="")
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
@@ -168,6 +173,8 @@ class Wafer(Base):
     index: Mapped[int] = mapped_column(Integer)
     status: Mapped[str] = mapped_column(String(16), default=WaferStatus.PROPOSED.value)
     notes: Mapped[str] = mapped_column(Text, default="")
+    #: The purchase-order reference given when it was ordered ("" if none).
+    po: Mapped[str] = mapped_column(String(64), default="")
     proposed_at: Mapped[datetime] = mapped_column(UtcDateTime)
     ordered_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
     fabricated_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
@@ -177,11 +184,12 @@ class Wafer(Base):
     campaign: Mapped[Campaign] = relationship(back_populates="wafers")
     robots: Mapped[list[Robot]] = relationship(back_populates="wafer", order_by="Robot.slot")
 
-    def order(self, now: datetime, notes: str = "") -> None:
-        """proposed → ordered (staff placed the order)."""
+    def order(self, now: datetime, notes: str = "", po: str = "") -> None:
+        """proposed → ordered (staff placed the order, under purchase order ``po``)."""
         _transition(f"wafer {self.id}", self.status, WaferStatus.ORDERED, {WaferStatus.PROPOSED})
         self.status = WaferStatus.ORDERED.value
         self.ordered_at = now
+        self.po = po
         if notes:
             self.notes = _join_notes(self.notes, notes)
 

@@ -227,6 +227,91 @@ PAPER_MORPHOLOGY_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_MORPHOLOGY_SPA
 #: The paper's controller space: the 8 CPG parameters (docs/algorithm.md §1).
 PAPER_CONTROLLER_SPEC: tuple[ParamSpec, ...] = tuple(_specs(PAPER_CONTROLLER_SPACE))
 
+# --------------------------------------------------------------------------------------------- fabrication
+
+#: The paper microrobot's nominal leg length, mm: the authors' scene is 100 times the microrobot and has
+#: 0.37 m legs (docs/algorithm.md §7). A leg-scale ratio of 1.0 is a leg of this length.
+PAPER_NOMINAL_LEG_MM = 3.7
+#: The nominal size of each of the paper's morphology parameters (each scales one leg pair), mm.
+PAPER_NOMINAL_DIMENSIONS_MM: dict[str, float] = {p.name: PAPER_NOMINAL_LEG_MM for p in PAPER_MORPHOLOGY_SPEC}
+#: Units of a morphology parameter that is a dimensionless scale of a nominal length (a nominal size
+#: applies to it); any other unit is already absolute or not a length.
+SCALE_UNITS = ("ratio", "")
+#: Largest nominal size, mm (a 10 m part is no microrobot's).
+NOMINAL_MM_MAX = 10_000.0
+#: The fabrication precision's range, mm: 0.1 µm (finer than any lithography) to 1 mm; it is a multiple
+#: of the finest, so the order sheet prints it and the dimensions rounded to it exactly.
+PRECISION_MM_MIN = 0.0001
+PRECISION_MM_MAX = 1.0
+#: The precision a campaign fabricates to when it says none, mm.
+DEFAULT_PRECISION_MM = 0.01
+#: Longest purchase-order reference.
+PO_MAX = 64
+
+NominalMm = Annotated[
+    float, BeforeValidator(_json_number), Field(gt=0, le=NOMINAL_MM_MAX, allow_inf_nan=False)
+]
+PrecisionMm = Annotated[
+    float,
+    BeforeValidator(_json_number),
+    Field(ge=PRECISION_MM_MIN, le=PRECISION_MM_MAX, allow_inf_nan=False),
+]
+#: A purchase-order reference (``PO-4711``): short, one line.
+PurchaseOrder = Annotated[str, Field(max_length=PO_MAX, pattern=r"^[^\x00-\x1f\x7f]*$")]
+
+
+def default_nominal_dimensions(space: Iterable[ParamSpec | Mapping[str, Any]]) -> dict[str, float]:
+    """The nominal sizes a campaign gets when it states none: the paper robot's leg for each of the
+    paper's leg-scale parameters the space has (as a dimensionless scale); none for any other."""
+    out: dict[str, float] = {}
+    for p in space:
+        name, unit = (p.name, p.unit) if isinstance(p, ParamSpec) else (p["name"], p.get("unit", ""))
+        if name in PAPER_NOMINAL_DIMENSIONS_MM and unit in SCALE_UNITS:
+            out[name] = PAPER_NOMINAL_DIMENSIONS_MM[name]
+    return out
+
+
+def check_fabrication(
+    space: Sequence[ParamSpec], nominal: Mapping[str, float] | None, precision_mm: float
+) -> tuple[dict[str, float], float]:
+    """A campaign's fabrication settings checked against its morphology space.
+
+    Returns:
+        ``(nominal sizes, in space order, precision)``: the paper robot's sizes when ``nominal`` is
+        ``None``, and the precision on its 0.0001 mm grid.
+
+    Raises:
+        ValueError: a name that is not a morphology parameter, a parameter that is not a dimensionless
+            scale (a length in mm is already absolute, an angle is no length) or whose range reaches 0 or
+            below (no length), or a precision off the 0.0001 mm grid (each message names it).
+    """
+    steps = precision_mm / PRECISION_MM_MIN
+    if abs(steps - round(steps)) > 1e-6:
+        raise ValueError(
+            f"fabrication_precision_mm must be a multiple of {PRECISION_MM_MIN} mm, got {precision_mm}"
+        )
+    precision_mm = round(round(steps) * PRECISION_MM_MIN, 4)
+    if nominal is None:
+        return default_nominal_dimensions(space), precision_mm
+    by_name = {p.name: p for p in space}
+    for name in nominal:
+        p = by_name.get(name)
+        if p is None:
+            raise ValueError(
+                f"nominal_dimensions_mm names {name!r}, which is not a morphology parameter "
+                f"(they are {', '.join(by_name)})"
+            )
+        if p.unit not in SCALE_UNITS:
+            raise ValueError(
+                f"nominal_dimensions_mm: parameter {name!r} is in {p.unit!r}, not a ratio; a nominal size "
+                "scales only a dimensionless ratio"
+            )
+        if p.low <= 0:
+            raise ValueError(
+                f"nominal_dimensions_mm: parameter {name!r} reaches {p.low}; a length ratio must be positive"
+            )
+    return {p.name: float(nominal[p.name]) for p in space if p.name in nominal}, precision_mm
+
 
 def _check_unique_names(space: list[ParamSpec], label: str) -> list[ParamSpec]:
     names = [p.name for p in space]
@@ -347,6 +432,14 @@ class CampaignCreate(_Request):
     #: Evaluation failures (a driver's error or timeout, an operator's "broken") a robot may have before
     #: it becomes ``needs_attention``.
     max_failures: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
+    #: The length, mm, that a ratio of 1.0 of each named morphology parameter stands for: the order
+    #: sheet's absolute dimension is ratio x nominal. When not given: the paper robot's 3.7 mm leg for
+    #: each of the paper's leg-scale parameters (``PAPER_NOMINAL_DIMENSIONS_MM``).
+    nominal_dimensions_mm: (
+        Annotated[dict[Annotated[str, Field(max_length=64)], NominalMm], Field(max_length=SPACE_MAX)] | None
+    ) = None
+    #: What the fab resolves, mm: the order sheet rounds every absolute dimension to it.
+    fabrication_precision_mm: PrecisionMm = DEFAULT_PRECISION_MM
     notes: Notes = ""
 
     model_config = _examples(
@@ -365,6 +458,12 @@ class CampaignCreate(_Request):
                 "max_attempts": 3,
                 "evaluators": ["sim"],
                 "max_failures": 3,
+                "nominal_dimensions_mm": {
+                    "leg_scale_front": 3.7,
+                    "leg_scale_mid": 3.7,
+                    "leg_scale_rear": 3.7,
+                },
+                "fabrication_precision_mm": 0.01,
                 "notes": "paper settings",
             }
         ]
@@ -394,6 +493,9 @@ class CampaignCreate(_Request):
         if len(set(self.evaluators)) != len(self.evaluators):
             raise ValueError("evaluators must not repeat a kind")
         self.evaluators = [k for k in EVALUATOR_KINDS if k in self.evaluators]
+        self.nominal_dimensions_mm, self.fabrication_precision_mm = check_fabrication(
+            self.morphology_space, self.nominal_dimensions_mm, self.fabrication_precision_mm
+        )
         return self
 
 
@@ -437,6 +539,11 @@ class CampaignPublic(_Response):
     #: The evaluator kinds whose trials the campaign admits.
     evaluators: list[EvaluatorKind]
     max_failures: int
+    #: mm per unit ratio of each morphology parameter that has a nominal size (the order sheet's
+    #: absolute dimension is ratio x nominal).
+    nominal_dimensions_mm: dict[str, float] = Field(default_factory=dict)
+    #: The order sheet rounds absolute dimensions to this, mm.
+    fabrication_precision_mm: float = DEFAULT_PRECISION_MM
     notes: str
     best: BestRobot | None = None
     counts: CampaignCounts = Field(default_factory=CampaignCounts)
@@ -503,6 +610,8 @@ class WaferPublic(_Response):
     status: WaferStatus
     robots: list[RobotPublic]
     notes: str = ""
+    #: The purchase-order reference staff gave when they ordered it ("" if none).
+    po: str = ""
     proposed_at: datetime
     ordered_at: datetime | None = None
     fabricated_at: datetime | None = None
@@ -518,11 +627,13 @@ class WafersPublic(_Response):
 
 
 class WaferOrder(_Request):
-    """Staff place the order of a proposed wafer."""
+    """Staff place the order of a proposed wafer, with the purchase order's reference."""
 
+    #: The purchase order (printed on the order sheet).
+    po: PurchaseOrder = ""
     notes: Notes = ""
 
-    model_config = _examples([{"notes": "PO 4411, fab run 17"}])
+    model_config = _examples([{"po": "PO-4411", "notes": "fab run 17"}])
 
 
 class FabricationReport(_Request):

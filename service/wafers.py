@@ -1,4 +1,5 @@
-"""Use cases of wafers: read, order, record fabrication, cancel, the order sheet, and completion.
+"""Use cases of wafers: read, order, record fabrication, cancel, and completion (the order sheet is
+``service.order_sheet``'s).
 
 This module is the one owner of a wafer's transitions after its proposal (``service.planning`` writes a
 proposed wafer): ``proposed → ordered → fabricated → testing → complete``, or ``cancelled``. A claim
@@ -10,9 +11,6 @@ transaction, and then wakes the planner, which proposes the next wafer off the r
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 from datetime import datetime
 
 from sqlalchemy.orm import Session
@@ -20,7 +18,7 @@ from sqlalchemy.orm import Session
 from service import repository, views
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import CampaignClosed, InvalidInput, InvalidTransition, SlotOutOfRange
+from service.errors import CampaignClosed, InvalidTransition, SlotOutOfRange
 from service.models import Campaign, Wafer
 from service.schemas import (
     CampaignStatus,
@@ -33,7 +31,6 @@ from service.schemas import (
     WafersPublic,
     WaferStatus,
 )
-from service.spreadsheet import cell
 
 # ----------------------------------------------------------------------------- reads
 
@@ -58,52 +55,6 @@ def list_wafers(session: Session, campaign_id: int) -> WafersPublic:
     wafers = repository.list_wafers(session, campaign_id)
     robots = repository.robots_of_wafers(session, [w.id for w in wafers])
     return WafersPublic(items=[views.wafer_public(w, robots[w.id]) for w in wafers])
-
-
-def order_sheet(session: Session, wafer_id: int, fmt: str) -> tuple[str, str]:
-    """The order sheet of a wafer: one row per slot, morphology in physical units.
-
-    Returns:
-        ``(body, media_type)``: CSV (``text/csv``) or JSON.
-
-    Raises:
-        WaferNotFound, InvalidInput.
-    """
-    wafer = repository.get(session, Wafer, wafer_id)
-    campaign = repository.get(session, Campaign, wafer.campaign_id)
-    robots = repository.robots_of_wafers(session, [wafer.id])[wafer.id]
-    params = campaign.morphology_space
-    if fmt == "json":
-        doc = {
-            "campaign_id": campaign.id,
-            "campaign_name": campaign.name,
-            "wafer_id": wafer.id,
-            "wafer_index": wafer.index,
-            "status": wafer.status,
-            "parameters": params,
-            "robots": [
-                {
-                    "slot": r.slot,
-                    "robot_id": r.id,
-                    "status": r.status,
-                    "morphology": {p["name"]: float(v) for p, v in zip(params, r.morphology)},
-                }
-                for r in robots
-            ],
-        }
-        return json.dumps(doc, indent=2), "application/json"
-    if fmt != "csv":
-        raise InvalidInput(f"format must be csv or json, got {fmt!r}", code="invalid_format")
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    header = ["campaign_id", "wafer_index", "slot", "robot_id", "status"]
-    header += [f"{p['name']} [{p['unit']}]" if p.get("unit") else p["name"] for p in params]
-    writer.writerow([cell(h) for h in header])
-    for r in robots:
-        writer.writerow(
-            [campaign.id, wafer.index, r.slot, r.id, r.status, *(repr(float(v)) for v in r.morphology)]
-        )
-    return buf.getvalue(), "text/csv"
 
 
 # ----------------------------------------------------------------------------- transitions (caller's transaction)
@@ -167,9 +118,9 @@ def order_wafer(ctx: ServiceContext, wafer_id: int, body: WaferOrder, principal:
     def write(session: Session) -> WaferPublic:
         now = ctx.clock.now()
         wafer = lock_for_staff(session, wafer_id)
-        wafer.order(now, body.notes)
+        wafer.order(now, body.notes, body.po)
         repository.add_wafer_event(
-            session, wafer, "wafer_ordered", at=now, actor=principal.actor, notes=body.notes
+            session, wafer, "wafer_ordered", at=now, actor=principal.actor, notes=body.notes, po=body.po
         )
         return wafer_public(session, wafer_id)
 

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 from fastapi import APIRouter, Response
 
 from service import wafers
 from service.api.deps import AnyRole, CtxDep, StaffRole, WaferId, errors
+from service.order_sheet import SheetFormat, render_order_sheet
 from service.schemas import FabricationAmend, FabricationReport, WaferCancel, WaferOrder, WaferPublic
 
 router = APIRouter(prefix="/api/v1/wafers", tags=["wafers"])
@@ -53,12 +52,14 @@ def cancel_wafer(
 
 @router.get(
     "/{wafer_id}/order-sheet",
-    responses={**errors(404), 200: {"content": {"text/csv": {}, "application/json": {}}}},
+    responses={
+        **errors(404),
+        200: {"content": {"text/csv": {}, "application/json": {}, "text/html": {}}},
+    },
 )
-def order_sheet(
-    wafer_id: WaferId, ctx: CtxDep, _: AnyRole, format: Literal["csv", "json"] = "csv"
-) -> Response:
-    """The wafer's order sheet: one row per slot, morphology in physical units."""
-    body, media_type = ctx.db.read(lambda s: wafers.order_sheet(s, wafer_id, format))
-    headers = {"Content-Disposition": f'attachment; filename="wafer-{wafer_id}.{format}"'}
-    return Response(content=body, media_type=media_type, headers=headers)
+def order_sheet(wafer_id: WaferId, ctx: CtxDep, _: AnyRole, format: SheetFormat = "csv") -> Response:
+    """The wafer's order sheet: per slot its label, ratios and absolute dimensions (mm, rounded to the
+    campaign's fabrication precision), with the campaign, wafer index, PO and dates; CSV, JSON or a
+    printable HTML page, named after the campaign and the wafer index."""
+    sheet = ctx.db.read(lambda s: render_order_sheet(s, wafer_id, format, ctx.clock.now()))
+    return Response(content=sheet.body, media_type=sheet.media_type, headers=sheet.headers)

@@ -25,7 +25,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
-from service import exports, wafers
+from service import exports
 from service.api.deps import CampaignId, CtxDep, RobotId, WaferId
 from service.dashboard import actions, api, attachments, sessions, viewmodel
 from service.dashboard.errors import SignInRequired
@@ -41,6 +41,7 @@ from service.dashboard.schemas import (
 from service.dashboard.security import IMAGE_CSP, secure
 from service.dashboard.sessions import COOKIE_NAME, DashboardUser
 from service.errors import FabloopError
+from service.order_sheet import render_order_sheet
 from service.schemas import ROW_ID_MAX
 
 log = logging.getLogger(__name__)
@@ -337,8 +338,8 @@ def export_csv(
 @pages.get("/dashboard/wafers/{wafer_id}/order-sheet.{fmt}")
 def order_sheet(wafer_id: WaferId, fmt: Literal["csv", "json"], ctx: CtxDep, _: UserDep) -> Response:
     """A wafer's order sheet (one row per slot, morphology in physical units)."""
-    body, media_type = ctx.db.read(lambda s: wafers.order_sheet(s, wafer_id, fmt))
-    return _download(body, media_type, f"wafer-{wafer_id}-order-sheet.{fmt}")
+    sheet = ctx.db.read(lambda s: render_order_sheet(s, wafer_id, fmt, ctx.clock.now()))
+    return _download(sheet.body, sheet.media_type, sheet.filename)
 
 
 @pages.get("/dashboard/robots/{robot_id}/gait")

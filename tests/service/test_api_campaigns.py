@@ -132,11 +132,12 @@ def test_order_sheet_csv_and_json(api: Api) -> None:
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     rows = list(csv.DictReader(io.StringIO(r.text)))
     assert len(rows) == 3 and [int(x["slot"]) for x in rows] == [0, 1, 2]
-    assert float(rows[0]["leg_scale_front [ratio]"]) == w0["robots"][0]["morphology"][0]
+    assert float(rows[0]["leg_scale_front [ratio]"]) == pytest.approx(
+        w0["robots"][0]["morphology"][0], rel=1e-5
+    )
     j = api.get(f"/api/v1/wafers/{w0['id']}/order-sheet?format=json").json()
-    assert (
-        j["wafer_index"] == 0
-        and j["robots"][2]["morphology"]["leg_scale_rear"] == w0["robots"][2]["morphology"][2]
+    assert j["wafer_index"] == 0 and j["slots"][2]["values"]["leg_scale_rear"] == pytest.approx(
+        w0["robots"][2]["morphology"][2], rel=1e-5
     )
     assert api.get(f"/api/v1/wafers/{w0['id']}/order-sheet?format=xml").status_code == 422
 

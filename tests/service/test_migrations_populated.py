@@ -45,6 +45,15 @@ NEW_COLUMNS: dict[tuple[str, str], Any] = {
     ("campaign", "evaluators"): ["sim", "manual", "command"],  # any worker took any robot
     ("campaign", "max_failures"): 3,
     ("robot", "failures"): 0,  # no failure was counted before
+    # what a new campaign of the same space gets: the paper robot's 3.7 mm leg per paper leg scale
+    ("campaign", "nominal_dimensions_mm"): lambda old: {
+        p["name"]: 3.7
+        for p in old["morphology_space"]
+        if p["name"] in ("leg_scale_front", "leg_scale_mid", "leg_scale_rear")
+        and p.get("unit", "") in ("ratio", "")
+    },
+    ("campaign", "fabrication_precision_mm"): 0.01,
+    ("wafer", "po"): "",  # no purchase order was recorded (the notes keep what staff wrote)
 }
 #: Tables a migration created and filled from existing rows (none so far): table -> expected row count
 #: as a function of the fixture. Any other new table must come out empty.
