@@ -59,3 +59,10 @@ class ActionNotAllowed(Conflict):
     """A staff action that does not apply to the chosen row (e.g. a manual trial on a defective robot)."""
 
     code = "action_not_allowed"
+
+
+class ConfirmRequired(Conflict):
+    """A staff action that spends a wafer (cancelling it, or recording every slot defective) sent
+    without its confirmation; the message says what it would do."""
+
+    code = "confirm_required"

@@ -20,31 +20,40 @@ from typing import Annotated, Any, Literal
 from urllib.parse import quote
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
-from service import exports
-from service.api.deps import CampaignId, CtxDep, RobotId, WaferId
+from service import exports, order_sheet
+from service.api.deps import CampaignId, CtxDep, RobotId
 from service.dashboard import actions, api, attachments, sessions, viewmodel
 from service.dashboard.errors import SignInRequired
+from service.dashboard.lab_names import wafer_at
 from service.dashboard.schemas import (
     ActionResult,
+    AmendFabricationForm,
     CancelCampaignForm,
     CancelWaferForm,
     FabricationForm,
     LoginRequest,
     ManualTrialForm,
     OrderForm,
+    RobotReasonForm,
 )
 from service.dashboard.security import IMAGE_CSP, secure
 from service.dashboard.sessions import COOKIE_NAME, DashboardUser
 from service.errors import FabloopError
-from service.order_sheet import render_order_sheet
 from service.schemas import ROW_ID_MAX
 
 log = logging.getLogger(__name__)
+
+#: A wafer's index in its campaign and a robot's slot on its wafer: the lab's names in URLs.
+WaferIndex = Annotated[
+    int, PathParam(ge=0, le=ROW_ID_MAX, description="Wafer index in its campaign (0, 1, ...)")
+]
+Slot = Annotated[int, PathParam(ge=0, le=ROW_ID_MAX, description="Slot of the robot on its wafer")]
 
 _HERE = Path(__file__).resolve().parent
 STATIC_DIR = _HERE / "static"
@@ -335,11 +344,23 @@ def export_csv(
     return _download(body, media_type, f"campaign-{campaign_id}-{level}.csv")
 
 
-@pages.get("/dashboard/wafers/{wafer_id}/order-sheet.{fmt}")
-def order_sheet(wafer_id: WaferId, fmt: Literal["csv", "json"], ctx: CtxDep, _: UserDep) -> Response:
-    """A wafer's order sheet (one row per slot, morphology in physical units)."""
-    sheet = ctx.db.read(lambda s: render_order_sheet(s, wafer_id, fmt, ctx.clock.now()))
-    return _download(sheet.body, sheet.media_type, sheet.filename)
+@pages.get("/dashboard/campaigns/{campaign_id}/wafers/{index}/order-sheet.{fmt}")
+def order_sheet_file(
+    campaign_id: CampaignId, index: WaferIndex, fmt: Literal["csv", "json", "html"], ctx: CtxDep, _: UserDep
+) -> Response:
+    """A wafer's order sheet (``service.order_sheet``: one row per slot, absolute dimensions), by its
+    campaign and wafer index; the printable HTML page opens in the browser, CSV and JSON download."""
+
+    def read(session: Any) -> order_sheet.SheetFile:
+        wafer = wafer_at(session, campaign_id, index)
+        return order_sheet.render_order_sheet(session, wafer.wafer_id, fmt, ctx.clock.now())
+
+    sheet = ctx.db.read(read)
+    return Response(
+        sheet.body,
+        media_type=sheet.media_type,
+        headers={**sheet.headers, "Cache-Control": "private, no-store"},
+    )
 
 
 @pages.get("/dashboard/robots/{robot_id}/gait")
@@ -371,24 +392,79 @@ def static_file(name: str, request: Request, v: str = "") -> Response:
 # ----------------------------------------------------------------------------- staff actions
 
 
-@pages.post("/dashboard/api/wafers/{wafer_id}/order", response_model=ActionResult)
-def order_wafer(wafer_id: WaferId, body: OrderForm, ctx: CtxDep, user: PostUserDep) -> ActionResult:
-    """Place the order of a proposed wafer."""
-    return actions.order(ctx, user, wafer_id, body)
+_WAFER = "/dashboard/api/campaigns/{campaign_id}/wafers/{index}"
+_ROBOT = _WAFER + "/robots/{slot}"
 
 
-@pages.post("/dashboard/api/wafers/{wafer_id}/fabricated", response_model=ActionResult)
-def record_fabrication(
-    wafer_id: WaferId, body: FabricationForm, ctx: CtxDep, user: PostUserDep
+@pages.post(f"{_WAFER}/order", response_model=ActionResult)
+def order_wafer(
+    campaign_id: CampaignId, index: WaferIndex, body: OrderForm, ctx: CtxDep, user: PostUserDep
 ) -> ActionResult:
-    """Record an ordered wafer's arrival with its defective slots."""
-    return actions.fabricated(ctx, user, wafer_id, body)
+    """Place the order of a proposed wafer."""
+    return actions.order(ctx, user, campaign_id, index, body)
 
 
-@pages.post("/dashboard/api/wafers/{wafer_id}/cancel", response_model=ActionResult)
-def cancel_wafer(wafer_id: WaferId, body: CancelWaferForm, ctx: CtxDep, user: PostUserDep) -> ActionResult:
-    """Cancel a wafer that is not complete."""
-    return actions.cancel_wafer(ctx, user, wafer_id, body)
+@pages.post(f"{_WAFER}/fabricated", response_model=ActionResult)
+def record_fabrication(
+    campaign_id: CampaignId, index: WaferIndex, body: FabricationForm, ctx: CtxDep, user: PostUserDep
+) -> ActionResult:
+    """Record an ordered wafer's arrival with its defective slots (every slot defective: confirm)."""
+    return actions.fabricated(ctx, user, campaign_id, index, body)
+
+
+@pages.post(f"{_WAFER}/fabrication", response_model=ActionResult)
+def amend_fabrication(
+    campaign_id: CampaignId, index: WaferIndex, body: AmendFabricationForm, ctx: CtxDep, user: PostUserDep
+) -> ActionResult:
+    """Correct a wafer's fabrication record while none of its robots has a trial."""
+    return actions.amend_fabrication(ctx, user, campaign_id, index, body)
+
+
+@pages.post(f"{_WAFER}/cancel", response_model=ActionResult)
+def cancel_wafer(
+    campaign_id: CampaignId, index: WaferIndex, body: CancelWaferForm, ctx: CtxDep, user: PostUserDep
+) -> ActionResult:
+    """Cancel a wafer that is not complete (confirm)."""
+    return actions.cancel_wafer(ctx, user, campaign_id, index, body)
+
+
+@pages.post(f"{_ROBOT}/return", response_model=ActionResult)
+def return_robot(
+    campaign_id: CampaignId,
+    index: WaferIndex,
+    slot: Slot,
+    body: RobotReasonForm,
+    ctx: CtxDep,
+    user: PostUserDep,
+) -> ActionResult:
+    """Return a robot that needs attention to service."""
+    return actions.return_robot(ctx, user, campaign_id, index, slot, body)
+
+
+@pages.post(f"{_ROBOT}/broken", response_model=ActionResult)
+def mark_broken(
+    campaign_id: CampaignId,
+    index: WaferIndex,
+    slot: Slot,
+    body: RobotReasonForm,
+    ctx: CtxDep,
+    user: PostUserDep,
+) -> ActionResult:
+    """Mark a robot of a wafer under test broken."""
+    return actions.mark_broken(ctx, user, campaign_id, index, slot, body)
+
+
+@pages.post(f"{_ROBOT}/trials", response_model=ActionResult)
+def manual_trial(
+    campaign_id: CampaignId,
+    index: WaferIndex,
+    slot: Slot,
+    body: ManualTrialForm,
+    ctx: CtxDep,
+    user: PostUserDep,
+) -> ActionResult:
+    """Enter a trial run by hand on a real test stand."""
+    return actions.manual_trial(ctx, user, campaign_id, index, slot, body)
 
 
 @pages.post("/dashboard/api/campaigns/{campaign_id}/cancel", response_model=ActionResult)
@@ -397,12 +473,6 @@ def cancel_campaign(
 ) -> ActionResult:
     """Cancel the campaign."""
     return actions.cancel_campaign(ctx, user, campaign_id, body)
-
-
-@pages.post("/dashboard/api/robots/{robot_id}/trials", response_model=ActionResult)
-def manual_trial(robot_id: RobotId, body: ManualTrialForm, ctx: CtxDep, user: PostUserDep) -> ActionResult:
-    """Enter a trial run by hand on a real test stand."""
-    return actions.manual_trial(ctx, user, robot_id, body)
 
 
 #: Everything the dashboard adds to the app (``service.main`` includes it).

@@ -52,14 +52,32 @@ class OrderForm(_Body):
 
 
 class FabricationForm(_Body):
-    """Record an ordered wafer's arrival; ``defective_slots`` as typed, e.g. ``"1, 3"`` (blank: none)."""
+    """Record an ordered wafer's arrival; ``defective_slots`` as typed, e.g. ``"1, 3"`` (blank: none).
+    ``confirm`` must be set when every slot is defective (that spends the wafer)."""
 
     defective_slots: _FormShort = ""
     notes: _FormText = ""
+    confirm: bool = False
+
+
+class AmendFabricationForm(_Body):
+    """Correct a wafer's fabrication record (its defective slots, as typed) before any trial, saying why;
+    ``confirm`` must be set when every slot is defective."""
+
+    defective_slots: _FormShort = ""
+    reason: _FormText = ""
+    confirm: bool = False
 
 
 class CancelWaferForm(_Body):
-    """Cancel a wafer that is not complete."""
+    """Cancel a wafer that is not complete (``confirm`` must be set: it gives the wafer up)."""
+
+    reason: _FormText = ""
+    confirm: bool = False
+
+
+class RobotReasonForm(_Body):
+    """Return a robot to service, or mark it broken, saying why."""
 
     reason: _FormText = ""
 

@@ -19,6 +19,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service import repository
+from service.dashboard import todo
 from service.dashboard.attachments import cross_public, gait_url
 from service.dashboard.gp_slices import SLICES, SliceCache
 from service.errors import CampaignNotFound
@@ -26,16 +27,13 @@ from service.models import Campaign, ControllerTrial, CrossEvaluation, Event, Ro
 from service.schemas import RobotStatus, WaferStatus
 
 #: Bumped when the data's layout changes (part of the ETag, so browsers drop old copies).
-DATA_FORMAT = 1
+DATA_FORMAT = 2
 #: Learning curves of at most this many robots (the newest) are sent.
 CURVE_ROBOTS_MAX = 240
-#: Robots a manual trial may be entered for (the service refuses the others).
-TESTABLE = frozenset(
-    s.value for s in (RobotStatus.READY, RobotStatus.DONE, RobotStatus.FAILED, RobotStatus.NEEDS_ATTENTION)
-)
-OPEN_WAFERS = frozenset(
-    s.value for s in (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
-)
+#: The unit of a reward: a distance walked along the heading, ``dx - 0.1 |dy|`` (docs/algorithm.md §2).
+REWARD_UNIT = "m"
+#: Events that put a robot in ``needs_attention`` (their ``reason`` says why).
+_ATTENTION_EVENTS = ("robot_needs_attention", "claim_expired", "claim_quarantined")
 _DONE = RobotStatus.DONE.value
 _CANCELLED = WaferStatus.CANCELLED.value
 _COMPLETE = WaferStatus.COMPLETE.value
@@ -200,8 +198,9 @@ def _running_best(values: Sequence[tuple[int, float]]) -> list[list[float]]:
 def campaign_data(
     session: Session, campaign_id: int, *, tag: str, slices: SliceCache = SLICES, gp_wait_s: float = 0.0
 ) -> dict[str, Any]:
-    """Everything the campaign page draws: wafer cards, Fig. 3 curves, Fig. 4 slices, learning curves,
-    the best robot's gait, Table I, the order sheet and the choices of the staff forms.
+    """Everything the campaign page draws: the to-do strip, wafer cards, Fig. 3 curves, Fig. 4 slices,
+    learning curves, the best robot (its gait and controller), Table I, the order sheet and the choices
+    of the staff forms (the last three and the counters from :mod:`service.dashboard.todo`).
 
     Raises:
         CampaignNotFound.
@@ -234,6 +233,8 @@ def campaign_data(
             Robot.best_reward,
             Robot.best_reward_any,
             Robot.attempts,
+            Robot.failures,
+            Robot.best_trial_id,
             Robot.done_at,
         )
         .where(Robot.campaign_id == campaign_id)
@@ -259,7 +260,8 @@ def campaign_data(
     }
     cross = session.get(CrossEvaluation, campaign_id)
 
-    wafer_index = {w.id: w.index for w in wafers}
+    # ``Row.index`` is also the tuple method, so the column is read by name.
+    wafer_index: dict[int, int] = {w.id: int(w._mapping["index"]) for w in wafers}
     by_wafer: dict[int, list[Any]] = defaultdict(list)
     for r in robots:
         by_wafer[r.wafer_id].append(r)
@@ -276,6 +278,8 @@ def campaign_data(
             "best_reward": _f(r.best_reward),
             "best_reward_any": _f(r.best_reward_any),
             "attempts": r.attempts,
+            "failures": r.failures,
+            "label": todo.robot_label(wafer_index[r.wafer_id], r.slot),
             "gait_url": f"{gait_url(r.id)}?v={gaits[r.id].sha256[:12]}" if r.id in gaits else None,
         }
 
@@ -291,8 +295,9 @@ def campaign_data(
             "completed_at": _iso(w.completed_at),
             "cancelled_at": _iso(w.cancelled_at),
             "robots": [robot_json(r) for r in sorted(by_wafer[w.id], key=lambda r: r.slot)],
-            "order_sheet_csv": f"/dashboard/wafers/{w.id}/order-sheet.csv",
-            "order_sheet_json": f"/dashboard/wafers/{w.id}/order-sheet.json",
+            "order_sheet_csv": f"/dashboard/campaigns/{campaign_id}/wafers/{w.index}/order-sheet.csv",
+            "order_sheet_json": f"/dashboard/campaigns/{campaign_id}/wafers/{w.index}/order-sheet.json",
+            "order_sheet_html": f"/dashboard/campaigns/{campaign_id}/wafers/{w.index}/order-sheet.html",
         }
         for w in wafers
     ]
@@ -346,6 +351,8 @@ def campaign_data(
             **robot_json(best_robot),
             "wafer_index": wafer_index.get(best_robot.wafer_id),
             "reward": _f(best_robot.best_reward),
+            "reward_unit": REWARD_UNIT,
+            "controller": _controller(session, best_robot.best_trial_id, c.controller_space),
         }
 
     cross_json = None
@@ -361,6 +368,18 @@ def campaign_data(
     counts: defaultdict[str, int] = defaultdict(int)
     for r in robots:
         counts[r.status] += 1
+    wafer_rows = [todo.WaferRow(index=wafer_index[w.id], status=w.status) for w in wafers]
+    attention = _attention_reasons(session, [r.id for r in robots if r.status == RobotStatus.NEEDS_ATTENTION])
+    robot_rows = [
+        todo.RobotRow(
+            wafer_index=wafer_index[r.wafer_id],
+            slot=r.slot,
+            status=r.status,
+            n_trials=r.n_trials,
+            attention=attention.get(r.id, ""),
+        )
+        for r in sorted(robots, key=lambda r: (wafer_index[r.wafer_id], r.slot))
+    ]
     return {
         "version": tag,
         "campaign": {
@@ -378,10 +397,13 @@ def campaign_data(
             "robots": len(robots),
             "robots_done": len(done),
             "robots_by_status": dict(counts),
+            "robot_counts": todo.robot_counts(wafer_rows, robot_rows),
             "trials": len(trials),
             "best": best_json,
+            "reward_unit": REWARD_UNIT,
             "completed_at": _iso(c.completed_at),
         },
+        "todo": todo.todo(c.status, wafer_rows, robot_rows),
         "wafers": wafer_cards,
         "progress": {"cycles": cycles, "morphologies": morphologies, "experiments": experiments},
         "curves": curves,
@@ -400,26 +422,50 @@ def campaign_data(
             "status": latest["status"],
             "csv_url": latest["order_sheet_csv"],
             "json_url": latest["order_sheet_json"],
+            "html_url": latest["order_sheet_html"],
             "rows": [
-                {"slot": r["slot"], "robot_id": r["id"], "status": r["status"], "morphology": r["morphology"]}
+                {"slot": r["slot"], "label": r["label"], "status": r["status"], "morphology": r["morphology"]}
                 for r in latest["robots"]
             ],
         },
-        "choices": {
-            "open_wafers": [
-                {"id": w["id"], "index": w["index"], "status": w["status"]}
-                for w in wafer_cards
-                if w["status"] in OPEN_WAFERS
-            ],
-            "testable_robots": [
-                {
-                    "id": r.id,
-                    "wafer_index": wafer_index.get(r.wafer_id),
-                    "slot": r.slot,
-                    "status": r.status,
-                }
-                for r in robots
-                if r.status in TESTABLE
-            ][-500:],
-        },
+        "choices": todo.choices(c.status, wafer_rows, robot_rows),
     }
+
+
+def _controller(session: Session, trial_id: Any, space: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The controller of a trial as ``{name, value, unit}`` per parameter (``[]`` if not found)."""
+    if trial_id is None:
+        return []
+    trial = repository.find_trial(session, trial_id)
+    if trial is None:
+        return []
+    return [
+        {"name": p["name"], "value": _f(float(v)), "unit": p.get("unit", "")}
+        for p, v in zip(space, trial.controller, strict=False)
+    ]
+
+
+def _attention_reasons(session: Session, robot_ids: Sequence[int]) -> dict[int, str]:
+    """Why each of these ``needs_attention`` robots needs attention (its latest such event's reason)."""
+    if not robot_ids:
+        return {}
+    rows = session.execute(
+        select(Event.robot_id, Event.kind, Event.data)
+        .where(Event.robot_id.in_(list(robot_ids)), Event.kind.in_(_ATTENTION_EVENTS))
+        .order_by(Event.id)
+    ).all()
+    out: dict[int, str] = {}
+    for robot_id, kind, data in rows:
+        data = data or {}
+        if kind == "claim_expired" and data.get("requeued_as") != RobotStatus.NEEDS_ATTENTION.value:
+            continue
+        reason = str(data.get("reason") or "")
+        if kind == "robot_needs_attention":
+            failures = data.get("failures")
+            tail = f" ({failures} failed evaluations)" if failures else ""
+            out[robot_id] = f"{reason or 'its evaluations failed'}{tail}"
+        elif kind == "claim_expired":
+            out[robot_id] = f"its lease lapsed {data.get('attempts', 'too many')} times"
+        else:
+            out[robot_id] = reason or "its claim was quarantined"
+    return out

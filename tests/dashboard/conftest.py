@@ -12,11 +12,13 @@ import os
 import shutil
 import subprocess
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pg
 import pytest
 from fastapi.testclient import TestClient
 
@@ -81,18 +83,52 @@ class Dash:
         return {"Authorization": f"Bearer {self.tokens[role]}"}
 
 
-@pytest.fixture
-def dash(dash_db_url: str) -> Iterator[Dash]:
-    """The app on a fresh database and a fake clock (no reaper or planner thread)."""
+@contextmanager
+def _dash_on(db_url: str) -> Iterator[Dash]:
     SLICES.clear()
     clock = FakeClock()
-    app = create_app(
-        Settings(database_url=dash_db_url, reaper_enabled=False, planner_enabled=False), clock=clock
-    )
-    tokens = role_tokens(dash_db_url, clock.now())
+    app = create_app(Settings(database_url=db_url, reaper_enabled=False, planner_enabled=False), clock=clock)
+    tokens = role_tokens(db_url, clock.now())
     with TestClient(app, base_url="http://127.0.0.1") as client:
         yield Dash(client=client, app=app, clock=clock, tokens=tokens)
     SLICES.clear()
+
+
+@pytest.fixture
+def dash(dash_db_url: str) -> Iterator[Dash]:
+    """The app on a fresh database and a fake clock (no reaper or planner thread)."""
+    with _dash_on(dash_db_url) as d:
+        yield d
+
+
+@pytest.fixture(scope="session")
+def dash_pg_template() -> Iterator[str]:
+    """A migrated PostgreSQL database, the template of each test's (skips when PostgreSQL is down)."""
+    pg.require_pg()
+    name = pg.unique_name("fabloop_dash_tmpl")
+    url = pg.create_database(name)
+    try:
+        upgrade(url)
+        yield name
+    finally:
+        pg.drop_database(name)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def dash_any(request: pytest.FixtureRequest, dash_db_url: str) -> Iterator[Dash]:
+    """:func:`dash` on SQLite, then on PostgreSQL (for the bad-input tests of the dashboard's routes)."""
+    if request.param == "sqlite":
+        with _dash_on(dash_db_url) as d:
+            yield d
+        return
+    template = request.getfixturevalue("dash_pg_template")
+    name = pg.unique_name()
+    url = pg.create_database(name, template=template)
+    try:
+        with _dash_on(url) as d:
+            yield d
+    finally:
+        pg.drop_database(name)
 
 
 # ----------------------------------------------------------------------------- a live server

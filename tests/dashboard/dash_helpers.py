@@ -50,6 +50,8 @@ class ScriptedWorker:
     plan: Callable[[], int] | None = None
     wait_s: float = 0.0
     grant: dict[str, Any] | None = None
+    #: The evaluator kind it claims as (the campaign must admit it).
+    evaluator: str = "sim"
     posted: int = 0
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
@@ -60,7 +62,7 @@ class ScriptedWorker:
     def claim(self, campaign_id: int) -> dict[str, Any] | None:
         r = self.client.post(
             "/api/v1/claims",
-            json={"worker_name": self.name, "campaign_id": campaign_id},
+            json={"worker_name": self.name, "campaign_id": campaign_id, "evaluator": self.evaluator},
             headers=self.headers,
         )
         if r.status_code == 204:
@@ -72,7 +74,11 @@ class ScriptedWorker:
                     time.sleep(0.05)
                     r = self.client.post(
                         "/api/v1/claims",
-                        json={"worker_name": self.name, "campaign_id": campaign_id},
+                        json={
+                            "worker_name": self.name,
+                            "campaign_id": campaign_id,
+                            "evaluator": self.evaluator,
+                        },
                         headers=self.headers,
                     )
             if r.status_code == 204:
@@ -93,7 +99,11 @@ class ScriptedWorker:
             "controller": controller_at(self.grant["campaign"], u),
             "reward": reward_of(self.grant["robot"]["morphology"], u, index),
             "phase": "init" if index < self.grant["campaign"]["n_init_controllers"] else "bo",
-            "provenance": {"kind": "sim", "config_hash": "dashboard-test"},
+            "provenance": (
+                {"kind": "sim", "config_hash": "dashboard-test"}
+                if self.evaluator == "sim"
+                else {"kind": "real", "station": "stand-1", "operator": "A. Liao"}
+            ),
             "metrics": {"dx": 0.1 * index},
             "wall_s": 0.01,
         }
@@ -180,6 +190,17 @@ def sign_in(client: Any, token: str, *, read_only: bool = False) -> str:
     found = re.search(r'<meta name="csrf-token" content="([^"]+)">', page.text)
     assert found, "no CSRF meta tag"
     return found.group(1)
+
+
+def staff_poster(dash: Any) -> Callable[[str, dict[str, Any]], Any]:
+    """Sign ``dash``'s client in as staff; ``post(path, body)`` then sends a JSON POST with the CSRF
+    header."""
+    csrf = sign_in(dash.client, dash.tokens["staff"])
+
+    def post(path: str, body: dict[str, Any]) -> Any:
+        return dash.client.post(path, json=body, headers={"X-CSRF-Token": csrf})
+
+    return post
 
 
 def wafers_of(client: Any, campaign_id: int, token: str) -> list[dict[str, Any]]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from dash_helpers import ScriptedWorker, campaign_body, sign_in, wafers_of
+from dash_helpers import ScriptedWorker, campaign_body, staff_poster, wafers_of
 
 from service.dashboard.actions import parse_numbers, parse_slots
 from service.dashboard.errors import FormInvalid
@@ -14,12 +14,7 @@ from service.dashboard.errors import FormInvalid
 @pytest.fixture
 def staff(dash: Any) -> Any:
     """(dash, post) with a signed-in staff session; ``post(path, body)`` sends the CSRF header."""
-    csrf = sign_in(dash.client, dash.tokens["staff"])
-
-    def post(path: str, body: dict[str, Any]) -> Any:
-        return dash.client.post(path, json=body, headers={"X-CSRF-Token": csrf})
-
-    return dash, post
+    return dash, staff_poster(dash)
 
 
 def _manual_campaign(dash: Any) -> tuple[int, dict[str, Any]]:
@@ -48,16 +43,21 @@ def test_parsers_say_what_is_wrong() -> None:
 def test_order_then_fabricate_with_defects(staff: Any) -> None:
     dash, post = staff
     cid, wafer = _manual_campaign(dash)
-    url = f"/dashboard/api/wafers/{wafer['id']}"
+    url = f"/dashboard/api/campaigns/{cid}/wafers/{wafer['index']}"
     r = post(f"{url}/fabricated", {"defective_slots": ""})
-    assert r.status_code == 409 and "is proposed; it cannot become fabricated" in r.json()["message"]
+    assert r.status_code == 409 and r.json()["message"] == (
+        "wafer 0 of 'dashboard test' is proposed; it can be recorded as fabricated only when ordered"
+    )
     r = post(f"{url}/order", {"notes": "PO 4411"})
-    assert r.status_code == 200 and r.json() == {"ok": True, "message": "Wafer 0 ordered."}
+    assert r.status_code == 200 and r.json() == {
+        "ok": True,
+        "message": "Wafer 0 ordered. Record its fabrication when it arrives.",
+    }
     r = post(f"{url}/order", {"notes": ""})
     assert r.status_code == 409 and r.json()["code"] == "invalid_transition"
     for slots, code, text in (
         ("0, x", "form_invalid", "whole numbers"),
-        ("7", "slot_out_of_range", "[7] are not among them"),
+        ("7", "slot_out_of_range", "wafer 0 of 'dashboard test' has slots 0, 1, 2; 7 is not among them"),
         ("1, 1", "form_invalid", "listed twice"),
     ):
         r = post(f"{url}/fabricated", {"defective_slots": slots})
@@ -74,8 +74,13 @@ def test_order_then_fabricate_with_defects(staff: Any) -> None:
 
 def test_cancel_wafer_proposes_the_next_and_cancel_campaign_needs_confirmation(staff: Any) -> None:
     dash, post = staff
-    cid, wafer = _manual_campaign(dash)
-    r = post(f"/dashboard/api/wafers/{wafer['id']}/cancel", {"reason": "fab line down"})
+    cid, _ = _manual_campaign(dash)
+    url = f"/dashboard/api/campaigns/{cid}/wafers/0/cancel"
+    r = post(url, {"reason": "fab line down"})
+    assert r.status_code == 409 and r.json()["code"] == "confirm_required"
+    assert "Cancel wafer 0? It will not be ordered" in r.json()["message"]
+    assert wafers_of(dash.client, cid, dash.tokens["staff"])[0]["status"] == "proposed"  # nothing written
+    r = post(url, {"reason": "fab line down", "confirm": True})
     assert r.status_code == 200 and "cancelled" in r.json()["message"]
     assert dash.plan() == 1
     wafers = wafers_of(dash.client, cid, dash.tokens["staff"])
@@ -102,7 +107,11 @@ def test_manual_trials_check_every_field_and_reuse_the_best_controller(staff: An
     ready = next(
         r for r in wafers_of(dash.client, cid, dash.tokens["staff"])[0]["robots"] if r["status"] == "ready"
     )
-    url = f"/dashboard/api/robots/{done['id']}/trials"
+
+    def at(robot: dict[str, Any]) -> str:
+        return f"/dashboard/api/campaigns/{cid}/wafers/0/robots/{robot['slot']}/trials"
+
+    url = at(done)
     good = {"reward": "0.41", "operator": "A. Liao", "station": "stand-2", "controller": ""}
     for body, code, text in (
         ({**good, "reward": "abc"}, "form_invalid", "reward: 'abc' is not a number"),
@@ -121,13 +130,14 @@ def test_manual_trials_check_every_field_and_reuse_the_best_controller(staff: An
             body,
             r.text,
         )
-    r = post(f"/dashboard/api/robots/{ready['id']}/trials", good)
+    r = post(at(ready), good)
     assert r.status_code == 422 and "no trial to reuse" in r.json()["message"]
+    assert f"robot 0·{ready['slot']} of 'dashboard test'" in r.json()["message"]
 
     r = post(url, good)
     assert (
         r.status_code == 200
-        and r.json()["message"] == f"Trial 3 of robot {done['id']} recorded (reward 0.41)."
+        and r.json()["message"] == f"Trial 3 of robot 0·{done['slot']} recorded (reward 0.41 m)."
     )
     trials = dash.client.get(f"/api/v1/robots/{done['id']}/trials", headers=dash.h()).json()["items"]
     best = max(trials[:3], key=lambda t: t["reward"])
@@ -140,8 +150,5 @@ def test_manual_trials_check_every_field_and_reuse_the_best_controller(staff: An
     assert robot["best_reward"] == 9.5 and robot["n_trials"] == 5
 
     worker.claim(cid)  # the other robot, now claimed: the service refuses a manual trial on it
-    r = post(
-        f"/dashboard/api/robots/{ready['id']}/trials",
-        {**good, "controller": "20 0.5 0.1 0.1 0.05 0.05 0.8 0.8"},
-    )
+    r = post(at(ready), {**good, "controller": "20 0.5 0.1 0.1 0.05 0.05 0.8 0.8"})
     assert r.status_code == 409 and "claimed by" in r.json()["message"]

@@ -152,22 +152,28 @@ def test_campaign_page_live_in_chromium(live_server: Any, browser: Any, artifact
         assert page.locator("img[src=x]").count() == 0
         assert "<b>not bold</b>" in page.text_content("#campaign-notes")
 
-        # Staff actions answer clearly on bad input, and work on good input.
-        fab = page.locator("form[data-action=fabricated]")
-        fab.locator("input[name=defective_slots]").fill("1, x")
-        fab.locator("button[type=submit]").click()
-        page.wait_for_function(
-            "() => document.querySelector('form[data-action=fabricated] .message.error')", timeout=10_000
+        # Forms offer only where they apply (no wafer to order or record here, all auto-fabricated);
+        # staff actions answer clearly on bad input, and work on good input.
+        for kind in ("order", "fabricate"):
+            form = page.locator(f"form:has(select[data-choices={kind}])")
+            assert form.locator("select option").count() == 1 and form.locator("select").input_value() == ""
+            assert form.locator("button[type=submit]").is_disabled()
+        best = state["best"]
+        target = next(
+            f"{w['index']}:{r['slot']}"
+            for w in wafers_of(http, campaign_id, live_server.tokens["staff"])
+            for r in w["robots"]
+            if r["id"] == best["robot_id"]
         )
-        assert "whole numbers" in fab.locator(".message").text_content()
-        order = page.locator("form[data-action=order]")
-        order.locator("button[type=submit]").click()
-        page.wait_for_function(
-            "() => document.querySelector('form[data-action=order] .message.error')", timeout=10_000
-        )
-        assert "cannot become ordered" in order.locator(".message").text_content()
         trial = page.locator("form[data-action=trial]")
-        trial.locator("select[name=robot_id]").select_option(str(state["best"]["robot_id"]))
+        trial.locator("select[name=target]").select_option(target)
+        trial.locator("input[name=reward]").fill("abc")
+        trial.locator("input[name=operator]").fill("A. Liao")
+        trial.locator("button[type=submit]").click()
+        page.wait_for_function(
+            "() => document.querySelector('form[data-action=trial] .message.error')", timeout=10_000
+        )
+        assert "'abc' is not a number" in trial.locator(".message").text_content()
         trial.locator("input[name=reward]").fill("0.5")
         trial.locator("input[name=operator]").fill("A. Liao")
         trial.locator("button[type=submit]").click()

@@ -15,6 +15,7 @@ from dash_helpers import ScriptedWorker, campaign_body, sign_in, wafers_of
 
 from optimizer.gp import GaussianProcess
 from optimizer.space import Space
+from service import order_sheet
 from service.dashboard import routes
 from service.dashboard.gp_slices import GRID, SLICES
 
@@ -40,11 +41,11 @@ def test_cards_follow_the_worker_and_mark_defective_slots(dash: Any) -> None:
     assert [r["status"] for r in wafer["robots"]] == ["awaiting_fabrication"] * 3
     post = {"X-CSRF-Token": csrf}
     assert (
-        dash.client.post(f"/dashboard/api/wafers/{wafer['id']}/order", json={}, headers=post).status_code
+        dash.client.post(f"/dashboard/api/campaigns/{cid}/wafers/0/order", json={}, headers=post).status_code
         == 200
     )
     r = dash.client.post(
-        f"/dashboard/api/wafers/{wafer['id']}/fabricated", json={"defective_slots": "1"}, headers=post
+        f"/dashboard/api/campaigns/{cid}/wafers/0/fabricated", json={"defective_slots": "1"}, headers=post
     )
     assert r.status_code == 200 and "defective: slot 1" in r.json()["message"]
 
@@ -217,9 +218,18 @@ def test_downloads_reuse_the_service_exports(dash: Any) -> None:
     assert len(rows) == 2
     assert dash.client.get(f"/dashboard/campaigns/{cid}/export.csv?level=bogus").status_code == 422
     wafer = wafers_of(dash.client, cid, dash.tokens["staff"])[0]["id"]
-    sheet = dash.client.get(f"/dashboard/wafers/{wafer}/order-sheet.csv")
-    assert sheet.status_code == 200 and sheet.text.startswith("campaign_id,wafer_index,slot")
-    assert dash.client.get(f"/dashboard/wafers/{wafer}/order-sheet.json").json()["wafer_id"] == wafer
+    sheet = dash.client.get(f"/dashboard/campaigns/{cid}/wafers/0/order-sheet.csv")
+    assert sheet.status_code == 200 and sheet.headers["content-type"].startswith("text/csv")
+    name = order_sheet.file_name("dashboard test", 0, "csv")
+    assert f'attachment; filename="{name}"' == sheet.headers["content-disposition"]
+    sheet_json = dash.client.get(f"/dashboard/campaigns/{cid}/wafers/0/order-sheet.json")
+    assert sheet_json.status_code == 200 and sheet_json.json()["wafer_id"] == wafer
+    printable = dash.client.get(f"/dashboard/campaigns/{cid}/wafers/0/order-sheet.html")
+    assert printable.status_code == 200 and printable.headers["content-type"].startswith("text/html")
+    assert printable.headers["content-security-policy"].startswith("default-src 'none'")
+    assert dash.client.get(f"/dashboard/campaigns/{cid}/wafers/0/order-sheet.pdf").status_code == 422
+    missing = dash.client.get(f"/dashboard/campaigns/{cid}/wafers/9/order-sheet.csv")
+    assert missing.status_code == 404 and "has no wafer 9 (it has wafers 0–" in missing.text
     missing = dash.client.get("/dashboard/campaigns/999/export.json")
     assert missing.status_code == 404 and "campaign 999 does not exist" in missing.text
     assert missing.headers["content-type"].startswith("text/html")

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import markupsafe
-from dash_helpers import ScriptedWorker, campaign_body, sign_in, wafers_of
+from dash_helpers import ScriptedWorker, campaign_body, sign_in
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -65,25 +65,17 @@ def test_hostile_strings_render_as_text(
     r = dash.client.post("/api/v1/campaigns", json=body, headers=dash.h())
     assert r.status_code == 201, r.text
     cid = r.json()["id"]
-    wafer = wafers_of(dash.client, cid, dash.tokens["staff"])[0]["id"]
+    wafer = f"/dashboard/api/campaigns/{cid}/wafers/0"
     csrf = sign_in(dash.client, dash.tokens["staff"])
     post = {"X-CSRF-Token": csrf}
-    assert (
-        dash.client.post(
-            f"/dashboard/api/wafers/{wafer}/order", json={"notes": wafer_notes}, headers=post
-        ).status_code
-        == 200
-    )
-    assert (
-        dash.client.post(f"/dashboard/api/wafers/{wafer}/fabricated", json={}, headers=post).status_code
-        == 200
-    )
+    assert dash.client.post(f"{wafer}/order", json={"notes": wafer_notes}, headers=post).status_code == 200
+    assert dash.client.post(f"{wafer}/fabricated", json={}, headers=post).status_code == 200
     worker = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan, name=worker_name)
     done = worker.tune(cid, 2)
     worker.claim(cid)
     worker.post_trial()
     r = dash.client.post(
-        f"/dashboard/api/robots/{done['id']}/trials",
+        f"{wafer}/robots/{done['slot']}/trials",
         json={"reward": "0.3", "operator": operator, "notes": notes},
         headers=post,
     )

@@ -102,7 +102,7 @@ def test_state_changing_requests_need_the_csrf_token_and_this_origin(dash: Any) 
     cid = _campaign(dash, auto_fabricate=False)
     wafer = dash.client.get(f"/api/v1/campaigns/{cid}/wafers", headers=dash.h()).json()["items"][0]["id"]
     csrf = sign_in(dash.client, dash.tokens["staff"])
-    url = f"/dashboard/api/wafers/{wafer}/order"
+    url = f"/dashboard/api/campaigns/{cid}/wafers/0/order"
     refused = [
         {},
         {"X-CSRF-Token": "wrong"},
@@ -127,13 +127,13 @@ def test_state_changing_requests_need_the_csrf_token_and_this_origin(dash: Any) 
 
 def test_read_only_sessions_see_but_cannot_act(dash: Any) -> None:
     cid = _campaign(dash, auto_fabricate=False)
-    wafer = dash.client.get(f"/api/v1/campaigns/{cid}/wafers", headers=dash.h()).json()["items"][0]["id"]
     csrf = sign_in(dash.client, dash.tokens["staff"], read_only=True)
     page = dash.client.get(f"/dashboard/campaigns/{cid}")
     assert page.status_code == 200
     assert "read-only" in page.text and 'id="staff-actions"' not in page.text
+    assert 'id="todo"' in page.text and 'data-can-act="0"' in page.text  # the strip, without its forms
     r = dash.client.post(
-        f"/dashboard/api/wafers/{wafer}/order", json={"notes": ""}, headers={"X-CSRF-Token": csrf}
+        f"/dashboard/api/campaigns/{cid}/wafers/0/order", json={"notes": ""}, headers={"X-CSRF-Token": csrf}
     )
     assert r.status_code == 403 and r.json()["code"] == "read_only_session"
     assert dash.client.get(f"/dashboard/api/campaigns/{cid}/data").status_code == 200

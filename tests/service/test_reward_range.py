@@ -129,7 +129,9 @@ def test_the_dashboard_form_accepts_the_bound_and_refuses_beyond_it(api: Api) ->
             "controller": " ".join(map(str, controller_for(c, 0.3))),
         }
         return api.client.post(
-            f"/dashboard/api/robots/{robot_id}/trials", json=form, headers={"X-CSRF-Token": csrf.group(1)}
+            f"/dashboard/api/campaigns/{c['id']}/wafers/0/robots/0/trials",  # the lab's names: robot 0·0
+            json=form,
+            headers={"X-CSRF-Token": csrf.group(1)},
         )
 
     before = _rows(api)

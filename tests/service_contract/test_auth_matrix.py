@@ -190,6 +190,19 @@ def _robot_needing_attention(ctx: Ctx) -> dict[str, Any]:
     return {"robot_id": grant["robot"]["id"]}
 
 
+def _dash_wafer(ctx: Ctx) -> str:
+    """The dashboard's path of wafer 0 of the prepared campaign (the lab's names: campaign, index)."""
+    return f"/dashboard/api/campaigns/{ctx.extra['campaign']['id']}/wafers/0"
+
+
+def _dashboard_robot(ctx: Ctx, robot_id: int) -> dict[str, Any]:
+    """The dashboard's path of a robot: its campaign, wafer index and slot."""
+    robot = ctx.api.get(f"/api/v1/robots/{robot_id}").json()
+    wafer = ctx.api.get(f"/api/v1/wafers/{robot['wafer_id']}").json()
+    path = f"/dashboard/api/campaigns/{robot['campaign_id']}/wafers/{wafer['index']}/robots/{robot['slot']}"
+    return {"robot_id": robot_id, "robot_path": path}
+
+
 def _export(ctx: Ctx) -> dict[str, Any]:
     r = ctx.api.get(f"/api/v1/campaigns/{ctx.seeded.auto_campaign['id']}/export")
     assert r.status_code == 200, r.text
@@ -467,8 +480,9 @@ ROUTES: dict[tuple[str, str], Rule] = {
         Access.SESSION_PAGE,
         _get(lambda ctx: f"/dashboard/campaigns/{ctx.seeded.auto_campaign['id']}/export.csv", level="trials"),
     ),
-    ("GET", "/dashboard/wafers/{wafer_id}/order-sheet.{fmt}"): Rule(
-        Access.SESSION_PAGE, _get(lambda ctx: f"/dashboard/wafers/{ctx.seeded.wafer_id}/order-sheet.csv")
+    ("GET", "/dashboard/campaigns/{campaign_id}/wafers/{index}/order-sheet.{fmt}"): Rule(
+        Access.SESSION_PAGE,
+        _get(lambda ctx: f"/dashboard/campaigns/{ctx.seeded.manual_campaign['id']}/wafers/0/order-sheet.csv"),
     ),
     ("GET", "/dashboard/robots/{robot_id}/gait"): Rule(
         Access.SESSION_PAGE,
@@ -479,28 +493,38 @@ ROUTES: dict[tuple[str, str], Rule] = {
         Access.SESSION_API,
         _get(lambda ctx: f"/dashboard/api/campaigns/{ctx.seeded.auto_campaign['id']}/data"),
     ),
-    ("POST", "/dashboard/api/wafers/{wafer_id}/order"): Rule(
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/order"): Rule(
         Access.SESSION_API,
-        _post(
-            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/order", lambda ctx, n: {"notes": "x"}
-        ),
+        _post(lambda ctx: _dash_wafer(ctx) + "/order", lambda ctx, n: {"notes": "x"}),
         prepare=lambda ctx: _fresh_campaign(ctx, auto_fabricate=False),
     ),
-    ("POST", "/dashboard/api/wafers/{wafer_id}/fabricated"): Rule(
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/fabricated"): Rule(
         Access.SESSION_API,
-        _post(
-            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/fabricated",
-            lambda ctx, n: {"defective_slots": "1"},
-        ),
+        _post(lambda ctx: _dash_wafer(ctx) + "/fabricated", lambda ctx, n: {"defective_slots": "1"}),
         prepare=_ordered_wafer,
     ),
-    ("POST", "/dashboard/api/wafers/{wafer_id}/cancel"): Rule(
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/fabrication"): Rule(
         Access.SESSION_API,
         _post(
-            lambda ctx: f"/dashboard/api/wafers/{ctx.extra['wafer_id']}/cancel",
-            lambda ctx, n: {"reason": "x"},
+            lambda ctx: _dash_wafer(ctx) + "/fabrication",
+            lambda ctx, n: {"defective_slots": "1", "reason": "typo"},
         ),
+        prepare=_fabricated_wafer,
+    ),
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/cancel"): Rule(
+        Access.SESSION_API,
+        _post(lambda ctx: _dash_wafer(ctx) + "/cancel", lambda ctx, n: {"reason": "x", "confirm": True}),
         prepare=lambda ctx: _fresh_campaign(ctx, auto_fabricate=False),
+    ),
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/robots/{slot}/return"): Rule(
+        Access.SESSION_API,
+        _post(lambda ctx: ctx.extra["robot_path"] + "/return", lambda ctx, n: {"reason": "fixed"}),
+        prepare=lambda ctx: _dashboard_robot(ctx, _robot_needing_attention(ctx)["robot_id"]),
+    ),
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/robots/{slot}/broken"): Rule(
+        Access.SESSION_API,
+        _post(lambda ctx: ctx.extra["robot_path"] + "/broken", lambda ctx, n: {"reason": "leg off"}),
+        prepare=lambda ctx: _dashboard_robot(ctx, _ready_robot_of_a_fabricated_wafer(ctx)["robot_id"]),
     ),
     ("POST", "/dashboard/api/campaigns/{campaign_id}/cancel"): Rule(
         Access.SESSION_API,
@@ -510,17 +534,17 @@ ROUTES: dict[tuple[str, str], Rule] = {
         ),
         prepare=_fresh_campaign,
     ),
-    ("POST", "/dashboard/api/robots/{robot_id}/trials"): Rule(
+    ("POST", "/dashboard/api/campaigns/{campaign_id}/wafers/{index}/robots/{slot}/trials"): Rule(
         Access.SESSION_API,
         _post(
-            lambda ctx: f"/dashboard/api/robots/{ctx.extra['robot_id']}/trials",
+            lambda ctx: ctx.extra["robot_path"] + "/trials",
             lambda ctx, n: {
                 "controller": ", ".join(str(v) for v in controller_for(ctx.seeded.grant["campaign"], 0.4)),
                 "reward": "0.5",
                 "operator": "A. Liao",
             },
         ),
-        prepare=lambda ctx: {"robot_id": _ready_robot(ctx)},
+        prepare=lambda ctx: _dashboard_robot(ctx, _ready_robot(ctx)),
     ),
     ("POST", "/dashboard/logout"): Rule(
         Access.SESSION_API,
@@ -752,7 +776,7 @@ def test_dashboard_sign_in_and_session_rules(api: Api) -> None:
     r = api.post("/api/v1/tokens", {"role": "staff", "name": "browser"}, role="admin")
     token = r.json()
     session = sign_in(api, token["token"])
-    wafer = f"/dashboard/api/wafers/{seeded.wafer_id}/order"
+    wafer = f"/dashboard/api/campaigns/{seeded.manual_campaign['id']}/wafers/0/order"
     cookie = {"Cookie": f"{COOKIE_NAME}={session.cookie}"}
     before = db_snapshot(api)
     for extra in (

@@ -8,6 +8,10 @@ const main = document.getElementById("main");
 const dataUrl = main.dataset.dataUrl;
 const placeholder = main.dataset.placeholder;
 const live = document.getElementById("live-status");
+const campaignId = main.dataset.campaignId;
+const canAct = main.dataset.canAct === "1";
+let rewardUnit = "m";
+let latestData = null;
 
 let etag = null;
 let timer = null;
@@ -23,6 +27,16 @@ function morphologyText(values) {
   return values.map((v) => fmt(v, 3)).join(" · ");
 }
 
+/** A reward for people, with its unit ("0.4123 m"). */
+function reward(value) {
+  return value === null || value === undefined ? "—" : `${fmt(value)} ${rewardUnit}`;
+}
+
+/** A reward axis title with its unit. */
+function rewardAxis(name) {
+  return `${name} [${rewardUnit}]`;
+}
+
 // ----------------------------------------------------------------------------- summary and cards
 
 function renderSummary(data) {
@@ -31,9 +45,16 @@ function renderSummary(data) {
   status.textContent = c.status;
   status.className = `badge status-${c.status}`;
   byId("stat-wafers").textContent = `${c.wafers_complete} / ${c.wafer_budget}`;
-  byId("stat-robots").textContent = `${c.robots_done} of ${c.robots}`;
+  const rc = c.robot_counts;
+  byId("stat-robots").textContent = `${rc.tuned} of ${rc.tunable}`;
+  const notes = [];
+  if (rc.defective) notes.push(`${rc.defective} defective`);
+  if (rc.broken) notes.push(`${rc.broken} broken`);
+  if (rc.needs_attention) notes.push(`${rc.needs_attention} need attention`);
+  if (rc.awaiting_fabrication) notes.push(`${rc.awaiting_fabrication} awaiting fabrication`);
+  byId("stat-robots-note").textContent = notes.join(" · ");
   byId("stat-trials").textContent = String(c.trials);
-  byId("stat-best").textContent = c.best ? `${fmt(c.best.reward)} (robot ${c.best.id})` : "—";
+  byId("stat-best").textContent = c.best ? `${reward(c.best.reward)} (robot ${c.best.wafer_index}·${c.best.slot})` : "—";
 }
 
 function robotRow(robot, trialsPerRobot, bestId) {
@@ -41,12 +62,14 @@ function robotRow(robot, trialsPerRobot, bestId) {
   const row = el("tr", {
     class: `robot status-${robot.status}${robot.id === bestId ? " best" : ""}`,
     "data-robot-id": robot.id,
-    title: `robot ${robot.id}`,
+    title: `robot ${robot.label}`,
   });
+  const status = el("td", {}, el("span", { class: `badge status-${robot.status}` }, defective ? "defective ✕" : robot.status.replace("_", " ")));
+  if (robot.failures) status.append(el("span", { class: "failures", title: "failed evaluations (driver errors, timeouts, operator 'broken')" }, ` ⚠ ${robot.failures} failed`));
   row.append(
     el("td", { class: "num" }, String(robot.slot)),
     el("td", { class: "morph" }, morphologyText(robot.morphology)),
-    el("td", {}, el("span", { class: `badge status-${robot.status}` }, defective ? "defective ✕" : robot.status.replace("_", " "))),
+    status,
     el("td", { class: "worker" }, el("span", { title: robot.claimed_by || "" }, robot.claimed_by || (robot.status === "claimed" ? "?" : ""))),
     el(
       "td",
@@ -62,7 +85,7 @@ function robotRow(robot, trialsPerRobot, bestId) {
 function waferCard(wafer, data) {
   const c = data.campaign;
   const bestId = c.best ? c.best.id : null;
-  const card = el("article", { class: `card wafer status-${wafer.status}`, "data-wafer-id": wafer.id, id: `wafer-${wafer.id}` });
+  const card = el("article", { class: `card wafer status-${wafer.status}`, "data-wafer-index": wafer.index, id: `wafer-${wafer.index}` });
   const defective = wafer.robots.filter((r) => r.status === "defective").length;
   card.append(
     el(
@@ -74,10 +97,10 @@ function waferCard(wafer, data) {
     ),
   );
   const head = el("tr", {});
-  for (const name of ["slot", "morphology", "status", "worker", "trials", "best"]) head.append(el("th", {}, name));
+  for (const name of ["slot", "morphology", "status", "worker", "trials", `best [${rewardUnit}]`]) head.append(el("th", {}, name));
   const body = el("tbody", {});
   for (const robot of wafer.robots) body.append(robotRow(robot, c.trials_per_robot, bestId));
-  card.append(el("table", { class: "robots" }, el("thead", {}, head), body));
+  card.append(el("div", { class: "scroll-x" }, el("table", { class: "robots" }, el("thead", {}, head), body)));
   const foot = el("footer", {});
   if (wafer.notes) foot.append(el("p", { class: "notes" }, wafer.notes));
   foot.append(el("a", { href: wafer.order_sheet_csv, download: true }, "order sheet (CSV)"));
@@ -99,7 +122,7 @@ function renderCards(data) {
 
 function renderProgress(data) {
   const p = data.progress;
-  const common = { yLabel: "best reward", integerX: true };
+  const common = { yLabel: rewardAxis("best reward"), integerX: true };
   lineChart(byId("chart-cycles"), {
     ...common,
     xLabel: "fabrication cycles",
@@ -134,9 +157,9 @@ function renderCurves(data) {
     color: waferColor(c.wafer_index, count),
     width: c.wafer_index === newest ? 2.2 : 1.2,
     opacity: c.wafer_index === newest ? 1 : 0.55,
-    title: `robot ${c.robot_id} · wafer ${c.wafer_index} slot ${c.slot} (${c.status})`,
+    title: `robot ${c.wafer_index}·${c.slot} · wafer ${c.wafer_index} slot ${c.slot} (${c.status})`,
   }));
-  lineChart(byId("chart-curves"), { series, xLabel: "trial index", yLabel: "best reward", integerX: true, empty: "no trial yet", xMin: 0 });
+  lineChart(byId("chart-curves"), { series, xLabel: "trial index", yLabel: rewardAxis("best reward"), integerX: true, empty: "no trial yet", xMin: 0 });
   const legend = byId("curves-legend");
   const items = [];
   for (const index of wafers) {
@@ -158,13 +181,13 @@ function renderGp(data) {
   }
   const params = gp.params;
   const stale = gp.fresh === false ? " · updating…" : "";
-  note.textContent = `GP fitted on ${gp.n} tuned robots (morphology → best reward); best morphology ${morphologyText(gp.best)} with reward ${fmt(gp.best_reward)}${stale}`;
+  note.textContent = `GP fitted on ${gp.n} tuned robots (morphology → best reward); best morphology ${morphologyText(gp.best)} with reward ${reward(gp.best_reward)}${stale}`;
   if (gp.line) {
     const l = gp.line;
     const svg = svgEl("svg", { class: "chart", viewBox: "0 0 360 240", role: "img", "aria-label": "GP mean" });
     lineChart(svg, {
       xLabel: paramName(params[0]),
-      yLabel: "reward",
+      yLabel: rewardAxis("reward"),
       series: [
         { points: l.xs.map((x, k) => [x, l.mean[k] + 2 * l.std[k]]), color: "#94a3b8", width: 1, step: false },
         { points: l.xs.map((x, k) => [x, l.mean[k]]), color: "#2563eb", width: 2, step: false },
@@ -198,7 +221,8 @@ function renderGp(data) {
         rampName,
         points: kind === "mean" ? s.points : [],
         best: s.best,
-        title: `posterior ${kind}`,
+        title: `posterior ${kind} [${rewardUnit}]`,
+        unit: rewardUnit,
       });
       figures.push(el("figure", { class: "chart-box" }, svg, el("figcaption", {}, fixed ? `${kind} · ${fixed}` : kind)));
     }
@@ -208,21 +232,35 @@ function renderGp(data) {
 
 // ----------------------------------------------------------------------------- best robot, Table I, order sheet
 
+function paramTable(title, rows) {
+  const body = el("tbody", {});
+  for (const r of rows) body.append(el("tr", {}, el("th", {}, r.name), el("td", { class: "num" }, fmt(r.value, 5)), el("td", { class: "unit" }, r.unit || "—")));
+  return el("table", { class: "table params" }, el("caption", {}, title), el("thead", {}, el("tr", {}, el("th", {}, "parameter"), el("th", { class: "num" }, "value"), el("th", {}, "unit"))), body);
+}
+
 function renderBest(data) {
   const best = data.campaign.best;
   const img = byId("gait-img");
   const caption = byId("best-caption");
+  const params = byId("best-params");
   if (!best) {
     caption.textContent = "no robot tuned yet";
     if (img.getAttribute("src") !== placeholder) img.setAttribute("src", placeholder);
     img.setAttribute("alt", "no gait image yet");
+    params.replaceChildren();
     return;
   }
+  const label = `${best.wafer_index}·${best.slot}`;
   const url = data.gait && data.gait.url;
   const target = url && url.startsWith("/") ? url : placeholder;
   if (img.getAttribute("src") !== target) img.setAttribute("src", target);
-  img.setAttribute("alt", url ? `gait of robot ${best.id}` : `no gait image posted for robot ${best.id}`);
-  caption.textContent = `robot ${best.id} · wafer ${best.wafer_index} slot ${best.slot} · reward ${fmt(best.reward)} · morphology ${morphologyText(best.morphology)}${url ? "" : " · no gait image posted yet"}`;
+  img.setAttribute("alt", url ? `gait of robot ${label}` : `no gait image posted for robot ${label}`);
+  caption.textContent = `robot ${label} · wafer ${best.wafer_index}, slot ${best.slot} · reward ${reward(best.reward)}${url ? "" : " · no gait image posted yet"}`;
+  const morphology = data.campaign.morphology_space.map((p, k) => ({ name: p.name, value: best.morphology[k], unit: p.unit }));
+  const tables = [paramTable("morphology", morphology)];
+  if (best.controller && best.controller.length) tables.push(paramTable("controller (its best trial)", best.controller));
+  else tables.push(el("p", { class: "muted small" }, "the best trial's controller is not stored"));
+  params.replaceChildren(...tables);
 }
 
 function renderCross(data) {
@@ -249,7 +287,7 @@ function renderCross(data) {
   });
   const foot = [el("p", { class: "muted small" }, `Diagonal: own reward. Off-diagonal: 100·(R(m_j, c_i) − R(m_j, c_j)) / |R(m_j, c_j)|. Recorded by ${x.uploaded_by}.`)];
   if (x.notes) foot.push(el("p", { class: "notes" }, x.notes));
-  box.replaceChildren(el("table", { class: "table cross" }, el("thead", {}, head), body), ...foot);
+  box.replaceChildren(el("div", { class: "scroll-x" }, el("table", { class: "table cross" }, el("thead", {}, head), body)), ...foot);
 }
 
 function renderOrderSheet(data) {
@@ -267,96 +305,218 @@ function renderOrderSheet(data) {
   for (const p of params) head.append(el("th", { class: "num" }, paramName(p)));
   const body = el("tbody", {});
   for (const r of sheet.rows) {
-    const tr = el("tr", { class: `status-${r.status}` }, el("td", { class: "num" }, String(r.slot)), el("td", { class: "num" }, String(r.robot_id)), el("td", {}, r.status));
+    const tr = el("tr", { class: `status-${r.status}` }, el("td", { class: "num" }, String(r.slot)), el("td", {}, r.label), el("td", {}, r.status.replace("_", " ")));
     for (const v of r.morphology) tr.append(el("td", { class: "num" }, fmt(v, 5)));
     body.append(tr);
   }
   box.replaceChildren(
-    el("table", { class: "table" }, el("thead", {}, head), body),
-    el("p", { class: "buttons" }, el("a", { class: "button", href: sheet.csv_url, download: true }, "Order sheet (CSV)"), el("a", { class: "button", href: sheet.json_url, download: true }, "Order sheet (JSON)")),
+    el("div", { class: "scroll-x" }, el("table", { class: "table" }, el("thead", {}, head), body)),
+    el("p", { class: "buttons" }, el("a", { class: "button", href: sheet.csv_url, download: true }, "Order sheet (CSV)"), el("a", { class: "button", href: sheet.json_url, download: true }, "Order sheet (JSON)"), el("a", { class: "button", href: sheet.html_url, target: "_blank" }, "Printable order sheet")),
   );
 }
 
+// ----------------------------------------------------------------------------- the to-do strip
+
+function todoForm(item) {
+  const action = { order: "order", fabricate: "fabricated", attend: "attend" }[item.kind];
+  const form = el("form", { class: "form action todo-form", "data-action": action, novalidate: true });
+  const target = item.kind === "attend" ? `${item.wafer_index}:${item.slot}` : String(item.wafer_index);
+  form.append(el("input", { type: "hidden", name: "target", value: target }));
+  if (item.kind === "order") {
+    form.append(el("label", {}, "PO / notes", el("input", { name: "notes", type: "text", maxlength: 4000, placeholder: "PO number, fab run…" })));
+    form.append(el("button", { type: "submit", class: "primary" }, `Place the order for wafer ${item.wafer_index}`));
+  } else if (item.kind === "fabricate") {
+    form.append(el("label", {}, "Defective slots", el("input", { name: "defective_slots", type: "text", maxlength: 2000, placeholder: "e.g. 3 (blank: all good)" })));
+    form.append(el("label", {}, "Notes", el("input", { name: "notes", type: "text", maxlength: 4000 })));
+    form.append(confirmBox());
+    form.append(el("button", { type: "submit", class: "primary" }, `Record fabrication of wafer ${item.wafer_index}`));
+  } else {
+    form.append(el("label", {}, "Reason", el("input", { name: "reason", type: "text", maxlength: 4000, placeholder: "what was found, what was done" })));
+    const buttons = el("div", { class: "buttons" });
+    if (item.can_return) buttons.append(el("button", { type: "submit", class: "primary", name: "do", value: "return" }, "Return to service"));
+    buttons.append(el("button", { type: "submit", class: "danger", name: "do", value: "broken" }, "Mark broken"));
+    form.append(buttons);
+  }
+  form.append(el("p", { class: "message", role: "status", "aria-live": "polite" }));
+  return form;
+}
+
+function confirmBox() {
+  const box = el("div", { class: "confirm", hidden: true });
+  box.append(el("label", { class: "check" }, el("input", { type: "checkbox", name: "confirm" }), " ", el("span", { class: "confirm-text" })));
+  return box;
+}
+
+function todoItem(item) {
+  const li = el("li", { class: `todo-item kind-${item.kind}`, "data-key": item.key });
+  const text = el("div", { class: "todo-text" }, el("h3", { class: "todo-title" }, item.title), el("p", { class: "todo-detail" }, item.detail));
+  li.append(text);
+  if (item.kind === "order") {
+    const sheet = latestData.wafers.find((w) => w.index === item.wafer_index);
+    if (sheet) text.append(el("p", { class: "small" }, "Order sheet: ", el("a", { href: sheet.order_sheet_html, target: "_blank" }, "printable"), " · ", el("a", { href: sheet.order_sheet_csv, download: true }, "CSV"), " · ", el("a", { href: sheet.order_sheet_json, download: true }, "JSON")));
+  }
+  if (canAct) li.append(todoForm(item));
+  return li;
+}
+
+function renderTodo(data) {
+  latestData = data;
+  const list = byId("todo-items");
+  const idle = byId("todo-idle");
+  const items = data.todo.items;
+  idle.textContent = data.todo.idle || "";
+  idle.hidden = !data.todo.idle;
+  byId("todo").classList.toggle("has-items", items.length > 0);
+  const existing = new Map([...list.children].map((li) => [li.dataset.key, li]));
+  const nodes = items.map((item) => {
+    const li = existing.get(item.key);
+    if (!li) return todoItem(item);
+    li.querySelector(".todo-title").textContent = item.title;
+    li.querySelector(".todo-detail").textContent = item.detail;
+    return li;
+  });
+  const same = nodes.length === list.children.length && nodes.every((n, k) => list.children[k] === n);
+  if (!same) list.replaceChildren(...nodes);
+}
+
 // ----------------------------------------------------------------------------- staff forms
+
+const EMPTY = {
+  order: "no proposed wafer",
+  fabricate: "no ordered wafer",
+  amend: "no wafer whose record can be corrected",
+  cancel: "no open wafer",
+  return: "no robot needs attention",
+  broken: "no robot under test",
+  trial: "no testable robot",
+};
 
 function renderChoices(data) {
   for (const select of document.querySelectorAll("select[data-choices]")) {
     const kind = select.dataset.choices;
     const previous = select.value;
-    const options = [];
-    if (kind === "open_wafers") {
-      const want = select.dataset.want;
-      const wafers = data.choices.open_wafers;
-      const sorted = want ? [...wafers.filter((w) => w.status === want), ...wafers.filter((w) => w.status !== want)] : wafers;
-      for (const w of sorted) options.push(el("option", { value: w.id }, `wafer ${w.index} (${w.status})`));
-      if (!options.length) options.push(el("option", { value: "" }, "no open wafer"));
-    } else {
-      const robots = [...data.choices.testable_robots].reverse();
-      for (const r of robots) options.push(el("option", { value: r.id }, `robot ${r.id} · wafer ${r.wafer_index} slot ${r.slot} (${r.status})`));
-      if (!options.length) options.push(el("option", { value: "" }, "no testable robot"));
-    }
+    const list = data.choices[kind] || [];
+    const options = list.map((c) => el("option", { value: c.value ?? String(c.index) }, c.label));
+    if (!options.length) options.push(el("option", { value: "" }, EMPTY[kind] || "nothing to act on"));
     select.replaceChildren(...options);
     if ([...select.options].some((o) => o.value === previous)) select.value = previous;
+    const form = select.closest("form");
+    form.classList.toggle("empty", !list.length);
+    form.querySelector("button[type=submit]").disabled = !list.length;
+  }
+  const note = byId("trial-note");
+  if (note) {
+    const finished = data.campaign.status !== "active";
+    note.hidden = !finished;
+    note.textContent = finished ? `The campaign is ${data.campaign.status}: a trial entered now can change its result (best robot).` : "";
   }
 }
 
+function wafer(f) {
+  return `/dashboard/api/campaigns/${campaignId}/wafers/${encodeURIComponent(f.get("target"))}`;
+}
+
+function robot(f) {
+  const [index, slot] = String(f.get("target")).split(":");
+  return `/dashboard/api/campaigns/${campaignId}/wafers/${encodeURIComponent(index)}/robots/${encodeURIComponent(slot)}`;
+}
+
+const text = (f, name) => f.get(name) || "";
+const confirmed = (f) => f.get("confirm") === "on";
+
 const ACTIONS = {
-  order: (f) => [`/dashboard/api/wafers/${f.get("wafer_id")}/order`, { notes: f.get("notes") || "" }],
-  fabricated: (f) => [`/dashboard/api/wafers/${f.get("wafer_id")}/fabricated`, { defective_slots: f.get("defective_slots") || "", notes: f.get("notes") || "" }],
-  "cancel-wafer": (f) => [`/dashboard/api/wafers/${f.get("wafer_id")}/cancel`, { reason: f.get("reason") || "" }],
-  "cancel-campaign": (f, form) => [`/dashboard/api/campaigns/${form.dataset.campaignId}/cancel`, { confirm: f.get("confirm") === "on" }],
+  order: (f) => [`${wafer(f)}/order`, { notes: text(f, "notes") }],
+  fabricated: (f) => [`${wafer(f)}/fabricated`, { defective_slots: text(f, "defective_slots"), notes: text(f, "notes"), confirm: confirmed(f) }],
+  amend: (f) => [`${wafer(f)}/fabrication`, { defective_slots: text(f, "defective_slots"), reason: text(f, "reason"), confirm: confirmed(f) }],
+  "cancel-wafer": (f) => [`${wafer(f)}/cancel`, { reason: text(f, "reason"), confirm: confirmed(f) }],
+  return: (f) => [`${robot(f)}/return`, { reason: text(f, "reason") }],
+  broken: (f) => [`${robot(f)}/broken`, { reason: text(f, "reason") }],
+  "cancel-campaign": (f, form) => [`/dashboard/api/campaigns/${form.dataset.campaignId}/cancel`, { confirm: confirmed(f) }],
   trial: (f) => [
-    `/dashboard/api/robots/${f.get("robot_id")}/trials`,
+    `${robot(f)}/trials`,
     {
-      reward: f.get("reward") || "",
-      controller: f.get("controller") || "",
+      reward: text(f, "reward"),
+      controller: text(f, "controller"),
       phase: f.get("phase") || "bo",
-      operator: f.get("operator") || "",
-      station: f.get("station") || "",
-      notes: f.get("notes") || "",
+      operator: text(f, "operator"),
+      station: text(f, "station"),
+      notes: text(f, "notes"),
     },
   ],
 };
 
-function setUpForms() {
-  for (const form of document.querySelectorAll("form.action")) {
-    form.addEventListener("submit", async (event) => {
-      event.preventDefault();
-      const message = form.querySelector(".message");
-      const fields = new FormData(form);
-      const select = form.querySelector("select[data-choices]");
-      message.className = "message";
-      if (select && !select.value) {
-        message.textContent = select.dataset.choices === "open_wafers" ? "There is no open wafer to act on." : "There is no robot to enter a trial for.";
-        message.classList.add("error");
-        return;
-      }
-      const [url, body] = ACTIONS[form.dataset.action](fields, form);
-      const button = form.querySelector("button[type=submit]");
-      button.disabled = true;
-      message.textContent = "working…";
-      try {
-        const answer = await postJson(url, body);
-        message.textContent = answer.message;
-        message.classList.add("ok");
-        form.querySelectorAll("textarea, input[type=text]").forEach((input) => {
-          input.value = "";
-        });
-        refreshNow();
-      } catch (error) {
-        message.textContent = error.status === 401 ? "Your session ended; sign in again." : error.message;
-        message.classList.add("error");
-      } finally {
-        button.disabled = false;
-      }
+function resetConfirm(form) {
+  const box = form.querySelector(".confirm");
+  if (!box) return;
+  box.hidden = true;
+  box.querySelector("input[type=checkbox]").checked = false;
+}
+
+async function submitAction(form, submitter) {
+  const message = form.querySelector(".message");
+  const fields = new FormData(form);
+  message.className = "message";
+  if (!fields.get("target") && form.dataset.action !== "cancel-campaign") {
+    message.textContent = "There is nothing here this action applies to.";
+    message.classList.add("error");
+    return;
+  }
+  const action = form.dataset.action === "attend" ? submitter && submitter.value : form.dataset.action;
+  const [url, body] = ACTIONS[action](fields, form);
+  const buttons = [...form.querySelectorAll("button[type=submit]")];
+  buttons.forEach((b) => {
+    b.disabled = true;
+  });
+  message.textContent = "working…";
+  try {
+    const answer = await postJson(url, body);
+    message.textContent = answer.message;
+    message.classList.add("ok");
+    form.querySelectorAll("textarea, input[type=text]").forEach((input) => {
+      input.value = "";
+    });
+    resetConfirm(form);
+    if (form.classList.contains("todo-form")) {
+      const strip = byId("todo-message");
+      strip.textContent = answer.message;
+      strip.className = "message ok";
+    }
+    refreshNow();
+  } catch (error) {
+    const box = form.querySelector(".confirm");
+    if (error.code === "confirm_required" && box) {
+      box.querySelector(".confirm-text").textContent = error.message;
+      box.hidden = false;
+      message.textContent = "Confirm above, then submit again.";
+    } else {
+      message.textContent = error.status === 401 ? "Your session ended; sign in again." : error.message;
+    }
+    message.classList.add("error");
+  } finally {
+    buttons.forEach((b) => {
+      b.disabled = false;
     });
   }
+}
+
+function setUpForms() {
+  document.addEventListener("submit", (event) => {
+    const form = event.target;
+    if (!(form instanceof HTMLFormElement) || !form.classList.contains("action")) return;
+    event.preventDefault();
+    submitAction(form, event.submitter);
+  });
+  document.addEventListener("change", (event) => {
+    const form = event.target.closest && event.target.closest("form.action");
+    if (form && event.target.name !== "confirm") resetConfirm(form);
+  });
 }
 
 // ----------------------------------------------------------------------------- polling
 
 function render(data) {
-  const steps = [renderSummary, renderCards, renderProgress, renderGp, renderCurves, renderBest, renderCross, renderOrderSheet, renderChoices];
+  rewardUnit = data.campaign.reward_unit || "m";
+  const steps = [renderSummary, renderTodo, renderCards, renderProgress, renderGp, renderCurves, renderBest, renderCross, renderOrderSheet, renderChoices];
   for (const step of steps) {
     try {
       step(data);

@@ -150,9 +150,9 @@ export function ramp(name, t) {
 
 /**
  * A heatmap of grid[iy][ix] over xs × ys, with optional scatter points and a best-point marker.
- * domain: [lo, hi] of the colour scale (shared between slices).
+ * domain: [lo, hi] of the colour scale (shared between slices); unit: the colour scale's unit (e.g. "m").
  */
-export function heatmap(svg, { grid, xs, ys, xLabel, yLabel, domain, rampName = "viridis", points = [], best = null, title = "" }) {
+export function heatmap(svg, { grid, xs, ys, xLabel, yLabel, domain, rampName = "viridis", points = [], best = null, title = "", unit = "" }) {
   const { width: W, height: H } = viewBox(svg);
   const frame = { left: 46, top: 18, width: W - 104, height: H - 60 };
   const xDomain = [xs[0], xs[xs.length - 1]];
@@ -192,6 +192,7 @@ export function heatmap(svg, { grid, xs, ys, xLabel, yLabel, domain, rampName = 
   }
   bar.append(svgEl("text", { class: "tick", x: bx + 13, y: frame.top + 8 }, label(hi)));
   bar.append(svgEl("text", { class: "tick", x: bx + 13, y: frame.top + frame.height }, label(lo)));
+  if (unit) bar.append(svgEl("text", { class: "tick unit", x: bx + 13, y: frame.top + frame.height / 2 + 3 }, unit));
   const heading = svgEl("text", { class: "chart-title", x: frame.left, y: 12 }, title);
   svg.replaceChildren(cells, g, marks, bar, heading);
   return nx * ny;

@@ -25,6 +25,7 @@ export async function postJson(url, body) {
     const message = data && typeof data.message === "string" ? data.message : `request failed (HTTP ${response.status})`;
     const error = new Error(message);
     error.status = response.status;
+    error.code = data && typeof data.code === "string" ? data.code : "";
     throw error;
   }
   return data;
