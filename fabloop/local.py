@@ -246,6 +246,7 @@ class ProcessGroup:
         log_path: File receiving stderr, and stdout unless ``stdout_path`` is given.
         env: Extra environment variables, on top of this process's environment and :data:`THREAD_ENV`.
         stdout_path: A separate file for stdout.
+        stdout_fd: A descriptor for stdout instead (a pseudo-terminal's slave end), taking precedence.
         stdin: The child's stdin (``subprocess.PIPE`` to drive it through ``popen.stdin``).
         cwd: Working directory (default: this process's).
         die_with_parent: On Linux, have the kernel SIGKILL the child when the thread that started it
@@ -260,6 +261,7 @@ class ProcessGroup:
         *,
         env: Mapping[str, str] | None = None,
         stdout_path: Path | None = None,
+        stdout_fd: int | None = None,
         stdin: int | None = subprocess.DEVNULL,
         cwd: Path | None = None,
         die_with_parent: bool = False,
@@ -268,6 +270,7 @@ class ProcessGroup:
         self.argv = argv
         self.log_path = log_path
         self.stdout_path = stdout_path
+        self.stdout_fd = stdout_fd
         self.env = {**os.environ, **THREAD_ENV, **(env or {})}
         self.stdin = stdin
         self.cwd = cwd
@@ -282,7 +285,11 @@ class ProcessGroup:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with contextlib.ExitStack() as files:
             log: IO[bytes] = files.enter_context(open(self.log_path, "ab"))
-            out = files.enter_context(open(self.stdout_path, "ab")) if self.stdout_path else log
+            out: IO[bytes] | int = log
+            if self.stdout_fd is not None:
+                out = self.stdout_fd
+            elif self.stdout_path:
+                out = files.enter_context(open(self.stdout_path, "ab"))
             self.popen = subprocess.Popen(
                 self.argv,
                 stdout=out,

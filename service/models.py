@@ -201,10 +201,12 @@ class Wafer(Base):
         if notes:
             self.notes = _join_notes(self.notes, notes)
 
-    def reopen(self) -> None:
-        """complete → fabricated (its fabrication record was amended before any trial)."""
-        _transition(f"wafer {self.id}", self.status, WaferStatus.FABRICATED, {WaferStatus.COMPLETE})
-        self.status = WaferStatus.FABRICATED.value
+    def reopen(self, *, tested: bool) -> None:
+        """complete → testing (a robot of it was claimed) or → fabricated (none was), for a staff
+        correction: its fabrication record amended, or a robot returned to service."""
+        target = WaferStatus.TESTING if tested else WaferStatus.FABRICATED
+        _transition(f"wafer {self.id}", self.status, target, {WaferStatus.COMPLETE})
+        self.status = target.value
         self.completed_at = None
 
     def start_testing(self) -> None:

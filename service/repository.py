@@ -376,6 +376,12 @@ def next_wafer_index(session: Session, campaign_id: int) -> int:
     return 0 if top is None else int(top) + 1
 
 
+def wafer_was_claimed(session: Session, wafer_id: int) -> bool:
+    """Whether any robot of the wafer was ever claimed (the wafer went to ``testing``)."""
+    stmt = select(Claim.id).join(Robot, Robot.id == Claim.robot_id).where(Robot.wafer_id == wafer_id).limit(1)
+    return session.scalar(stmt) is not None
+
+
 def unfinished_robot_count(session: Session, wafer_id: int) -> int:
     """Robots of the wafer that are not in a terminal state."""
     stmt = select(func.count()).where(

@@ -15,11 +15,10 @@ from sqlalchemy.orm import Session
 from service import repository, trials, views, wafers
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import CampaignClosed, InvalidTransition, RobotNotTestable, lab_named
+from service.errors import InvalidTransition, RobotNotTestable, lab_named
 from service.models import Campaign, Robot, Wafer
 from service.schemas import (
     PAGE_MAX,
-    CampaignStatus,
     ManualTrial,
     RobotBroken,
     RobotPublic,
@@ -148,32 +147,47 @@ def return_to_service(
     """Return a ``needs_attention`` robot to ``ready`` with fresh attempt and failure counts, recorded
     as a ``robot_returned`` event with who and why.
 
-    Only while its wafer is still being tested: once the wafer completed, the next wafer was planned
-    without this robot (its result can still be added as a manual trial).
+    If that robot was the last one its wafer waited for, the wafer had completed and the next wafer was
+    proposed without it: as long as that next wafer is not ordered, the proposal is withdrawn and the
+    wafer reopens (see :func:`service.wafers.reopen`). Once a later wafer is ordered, the robot's result
+    can still be added as a manual trial.
 
     Raises:
-        RobotNotFound, InvalidTransition (not ``needs_attention``, or its wafer ended), CampaignClosed.
+        RobotNotFound, CampaignClosed, InvalidTransition (not ``needs_attention``; code
+        ``wafer_not_testing``: a later wafer was ordered without it).
     """
 
     def write(session: Session) -> RobotPublic:
         now = ctx.clock.now()
+        wafer = wafers.lock_for_staff(session, repository.get(session, Robot, robot_id).wafer_id)
         robot = repository.get(session, Robot, robot_id, lock=True)
-        campaign = repository.get(session, Campaign, robot.campaign_id)
-        if campaign.status != CampaignStatus.ACTIVE.value:
-            raise CampaignClosed(f"campaign {campaign.name!r} is {campaign.status}")
-        wafer = repository.get(session, Wafer, robot.wafer_id)
-        if robot.status == RobotStatus.NEEDS_ATTENTION.value and wafer.status != WaferStatus.TESTING.value:
-            raise InvalidTransition(
-                f"wafer {wafer.index} of {campaign.name!r} is {wafer.status}: the next wafer was planned "
-                "without this robot; add its result as a manual trial instead",
-                detail={"wafer_index": wafer.index, "wafer_status": wafer.status},
-                code="wafer_not_testing",
-            )
-        before = {"attempts": robot.attempts, "failures": robot.failures}
-        with lab_named(f"robot {robot.id}", robot_label(session, robot)):
+        label = robot_label(session, robot)
+        withdrawn: list[int] = []
+        with lab_named(f"robot {robot.id}", label):
+            if (
+                robot.status == RobotStatus.NEEDS_ATTENTION.value
+                and wafer.status == WaferStatus.COMPLETE.value
+            ):
+                wafers.check_reopenable(
+                    session,
+                    wafer,
+                    what=f"{label} cannot be returned; add its result as a manual trial instead",
+                    code="wafer_not_testing",
+                )
+                withdrawn = wafers.reopen(
+                    session, wafer, now, f"{label} was returned to service", principal.actor
+                )
+            before = {"attempts": robot.attempts, "failures": robot.failures}
             robot.return_to_service(now)
         repository.add_robot_event(
-            session, robot, "robot_returned", at=now, actor=principal.actor, reason=body.reason, **before
+            session,
+            robot,
+            "robot_returned",
+            at=now,
+            actor=principal.actor,
+            reason=body.reason,
+            withdrawn_wafers=withdrawn,
+            **before,
         )
         return views.robot_public(robot)
 

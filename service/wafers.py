@@ -11,6 +11,7 @@ transaction, and then wakes the planner, which proposes the next wafer off the r
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from datetime import datetime
 
 from sqlalchemy.orm import Session
@@ -18,7 +19,7 @@ from sqlalchemy.orm import Session
 from service import repository, views
 from service.auth import Principal
 from service.context import ServiceContext
-from service.errors import CampaignClosed, InvalidTransition, SlotOutOfRange
+from service.errors import CampaignClosed, InvalidTransition, SlotOutOfRange, lab_named
 from service.models import Campaign, Wafer
 from service.schemas import (
     CampaignStatus,
@@ -69,8 +70,18 @@ def lock_for_staff(session: Session, wafer_id: int) -> Wafer:
     campaign_id = repository.get(session, Wafer, wafer_id).campaign_id
     campaign = repository.get(session, Campaign, campaign_id, lock=True)
     if campaign.status != CampaignStatus.ACTIVE.value:
-        raise CampaignClosed(f"campaign {campaign_id} is {campaign.status}")
+        raise CampaignClosed(f"campaign {campaign.name!r} is {campaign.status}")
     return repository.get(session, Wafer, wafer_id, lock=True)
+
+
+def wafer_label(session: Session, wafer: Wafer) -> str:
+    """The lab's name of a wafer: ``wafer 2 of 'hexa-2'``."""
+    return f"wafer {wafer.index} of {repository.get(session, Campaign, wafer.campaign_id).name!r}"
+
+
+def _named(session: Session, wafer: Wafer) -> AbstractContextManager[None]:
+    """:func:`lab_named` for the wafer's transitions."""
+    return lab_named(f"wafer {wafer.id}", wafer_label(session, wafer))
 
 
 def complete_if_finished(session: Session, wafer_id: int, now: datetime, actor: str) -> bool:
@@ -105,6 +116,43 @@ def cancel_rows(session: Session, wafer: Wafer, now: datetime, reason: str, acto
     repository.add_wafer_event(session, wafer, "wafer_cancelled", at=now, actor=actor, reason=reason)
 
 
+def check_reopenable(session: Session, wafer: Wafer, *, what: str, code: str) -> None:
+    """Refuse to reopen ``wafer`` for a correction once a later wafer was ordered from the data without
+    it (a proposed one can still be withdrawn).
+
+    Raises:
+        InvalidTransition: with ``code``, naming the ordered wafer.
+    """
+    settled = (WaferStatus.PROPOSED.value, WaferStatus.CANCELLED.value)
+    ordered = [
+        w.index
+        for w in repository.list_wafers(session, wafer.campaign_id)
+        if w.index > wafer.index and w.status not in settled
+    ]
+    if ordered:
+        campaign = repository.get(session, Campaign, wafer.campaign_id)
+        raise InvalidTransition(
+            f"wafer {ordered[0]} of {campaign.name!r} was already ordered from the data without "
+            f"wafer {wafer.index}; {what} is final",
+            detail={"wafer_index": wafer.index, "later_wafers": ordered},
+            code=code,
+        )
+
+
+def reopen(session: Session, wafer: Wafer, now: datetime, why: str, actor: str) -> list[int]:
+    """Reopen a completed wafer for a staff correction (caller's transaction, after
+    :func:`check_reopenable`): the later wafers proposed from the data without it are withdrawn
+    (cancelled, so they do not count against the budget; the planner proposes again when this wafer
+    completes). Returns the withdrawn wafers' indices."""
+    withdrawn = []
+    for later in repository.list_wafers(session, wafer.campaign_id):
+        if later.index > wafer.index and later.status == WaferStatus.PROPOSED.value:
+            cancel_rows(session, later, now, f"withdrawn: {why}", actor)
+            withdrawn.append(later.index)
+    wafer.reopen(tested=repository.wafer_was_claimed(session, wafer.id))
+    return withdrawn
+
+
 # ----------------------------------------------------------------------------- staff actions
 
 
@@ -118,7 +166,8 @@ def order_wafer(ctx: ServiceContext, wafer_id: int, body: WaferOrder, principal:
     def write(session: Session) -> WaferPublic:
         now = ctx.clock.now()
         wafer = lock_for_staff(session, wafer_id)
-        wafer.order(now, body.notes, body.po)
+        with _named(session, wafer):
+            wafer.order(now, body.notes, body.po)
         repository.add_wafer_event(
             session, wafer, "wafer_ordered", at=now, actor=principal.actor, notes=body.notes, po=body.po
         )
@@ -146,10 +195,11 @@ def record_fabrication(
         unknown = sorted(set(body.defective_slots) - slots)
         if unknown:
             raise SlotOutOfRange(
-                f"wafer {wafer_id} has slots {sorted(slots)}; {unknown} are not among them",
+                f"{wafer_label(session, wafer)} has slots {sorted(slots)}; {unknown} are not among them",
                 detail={"unknown_slots": unknown},
             )
-        wafer.fabricate(now, body.notes)
+        with _named(session, wafer):
+            wafer.fabricate(now, body.notes)
         for robot in robots:
             robot.fabricate(now, defective=robot.slot in body.defective_slots)
         repository.add_wafer_event(
@@ -190,8 +240,7 @@ def amend_fabrication(
     def write(session: Session) -> tuple[WaferPublic, bool]:
         now = ctx.clock.now()
         wafer = lock_for_staff(session, wafer_id)
-        campaign = repository.get(session, Campaign, wafer.campaign_id)
-        label = f"wafer {wafer.index} of {campaign.name!r}"
+        label = wafer_label(session, wafer)
         amendable = (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value, WaferStatus.COMPLETE.value)
         if wafer.status not in amendable:
             raise InvalidTransition(
@@ -215,16 +264,7 @@ def amend_fabrication(
                 detail={"wafer_index": wafer.index, "tested_slots": tested},
                 code="fabrication_final",
             )
-        later = [w for w in repository.list_wafers(session, wafer.campaign_id) if w.index > wafer.index]
-        settled = (WaferStatus.PROPOSED.value, WaferStatus.CANCELLED.value)
-        ordered = [w.index for w in later if w.status not in settled]
-        if ordered:
-            raise InvalidTransition(
-                f"wafer {ordered[0]} of {campaign.name!r} was already ordered from the data without "
-                f"wafer {wafer.index}; the fabrication record of wafer {wafer.index} is final",
-                detail={"wafer_index": wafer.index, "later_wafers": ordered},
-                code="fabrication_final",
-            )
+        check_reopenable(session, wafer, what="its fabrication record", code="fabrication_final")
         before = sorted(r.slot for r in robots if r.status == RobotStatus.DEFECTIVE.value)
         revived = [r for r in robots if r.slot in before and r.slot not in body.defective_slots]
         for robot in robots:
@@ -234,13 +274,9 @@ def amend_fabrication(
                 if claim is not None:
                     claim.release(now, "fabrication record amended: the robot is defective")
             robot.amend_fabrication(now, defective=defective)
-        withdrawn = []
+        withdrawn: list[int] = []
         if wafer.status == WaferStatus.COMPLETE.value and revived:
-            for nxt in later:
-                if nxt.status == WaferStatus.PROPOSED.value:
-                    cancel_rows(session, nxt, now, f"withdrawn: {label} was amended", principal.actor)
-                    withdrawn.append(nxt.index)
-            wafer.reopen()
+            withdrawn = reopen(session, wafer, now, f"{label} was amended", principal.actor)
         repository.add_wafer_event(
             session,
             wafer,
@@ -272,7 +308,8 @@ def cancel_wafer(ctx: ServiceContext, wafer_id: int, body: WaferCancel, principa
 
     def write(session: Session) -> WaferPublic:
         wafer = lock_for_staff(session, wafer_id)
-        cancel_rows(session, wafer, ctx.clock.now(), body.reason, principal.actor)
+        with _named(session, wafer):
+            cancel_rows(session, wafer, ctx.clock.now(), body.reason, principal.actor)
         return wafer_public(session, wafer_id)
 
     wafer = ctx.db.write(write)

@@ -318,6 +318,7 @@ class Deployment:
         idle_s: float = 0.3,
         env: dict[str, str] | None = None,
         stdin: int | None = subprocess.DEVNULL,
+        stdout_fd: int | None = None,
         token: str | None = None,
         server: ServerProc | None = None,
     ) -> WorkerProc:
@@ -329,6 +330,7 @@ class Deployment:
             self.workdir / f"{name}.log",
             stdin=stdin,
             stdout_path=self.workdir / f"{name}.out",
+            stdout_fd=stdout_fd,
             cwd=ROOT,
             env={
                 "FABLOOP_WORKER_TOKEN": token or self.tokens["worker"],

@@ -203,12 +203,30 @@ def test_staff_return_a_robot_to_service_while_its_wafer_is_tested(api: Api) -> 
     assert _claim(api, "manual", campaign_id=campaign["id"]).json()["robot"]["id"] == grant["robot"]["id"]
 
 
-def test_a_robot_of_a_finished_wafer_is_not_returned(api: Api) -> None:
+def test_returning_the_robot_a_finished_wafer_waited_for_withdraws_the_early_proposal(api: Api) -> None:
     campaign = _physical(api, max_failures=1, wafer_capacity=1, wafer_budget=2)
     grant = _claim(api, "command", campaign_id=campaign["id"]).json()
     _fail(api, grant, "driver exited 4")  # its wafer's only robot: the wafer completes
+    assert api.plan() == 1  # wafer 1 is proposed from the data without it
+    r = api.post(f"/api/v1/robots/{grant['robot']['id']}/return", {"reason": "driver fixed"})
+    assert r.status_code == 200 and r.json()["status"] == "ready", r.text
+    wafers = api.get(f"/api/v1/campaigns/{campaign['id']}/wafers").json()["items"]
+    assert [w["status"] for w in wafers] == ["testing", "cancelled"]
+    (returned,) = [e for e in _events(api, campaign["id"]) if e.kind == "robot_returned"]
+    assert returned.data["withdrawn_wafers"] == [1]
+    assert api.plan() == 0  # nothing new until wafer 0 is tested
+
+
+def test_a_robot_is_not_returned_once_the_next_wafer_was_ordered(api: Api) -> None:
+    campaign = _physical(api, max_failures=1, wafer_capacity=1, wafer_budget=2)
+    grant = _claim(api, "command", campaign_id=campaign["id"]).json()
+    _fail(api, grant, "driver exited 4")
+    assert api.plan() == 1
+    nxt = api.get(f"/api/v1/campaigns/{campaign['id']}/wafers").json()["items"][1]
+    assert api.post(f"/api/v1/wafers/{nxt['id']}/order", {}).status_code == 200
     before = _counts(api)
     r = api.post(f"/api/v1/robots/{grant['robot']['id']}/return", {"reason": "fixed"})
     assert r.status_code == 409 and r.json()["code"] == "wafer_not_testing", r.text
-    assert "wafer 0" in r.json()["message"] and "manual trial" in r.json()["message"]
+    assert "wafer 1 of 'stand campaign' was already ordered" in r.json()["message"]
+    assert "manual trial" in r.json()["message"]
     assert _counts(api) == before
