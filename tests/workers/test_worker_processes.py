@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -207,8 +208,12 @@ def test_sigstopped_zombie_gets_409_changes_nothing_and_recovers(tmp_path: Path)
 
         lost = zombie.events("lease_lost")[0].data
         assert lost["claim_id"] == old_claim and "409" in lost["reason"]
+        # An ack the zombie logs after SIGCONT may be of a post the server stored before the pause (the
+        # answer arrived, or the line was written, only after it resumed, as on a loaded machine); no
+        # write of the old claim may be stored after the pause.
         late_acks = [e for e in zombie.posted() if e["claim_id"] == old_claim and e["ts"] > resumed_at]
-        assert not late_acks, late_acks
+        stored_before = {str(uuid.UUID(str(t))) for t in rows_before}
+        assert {e["trial_id"] for e in late_acks} <= stored_before, (late_acks, stored_before)
         rows_after = {r["trial_id"] for r in d.trial_rows() if r["claim_id"] == old_claim}
         assert rows_after == rows_before  # its late writes changed nothing
         rejected = zombie.events("trial_rejected")
