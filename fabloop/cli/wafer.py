@@ -98,6 +98,9 @@ def _record(
 def order(
     campaign: CampaignArg,
     index: IndexArg,
+    po: Annotated[
+        str, typer.Option("--po", help="Purchase order reference (printed on the order sheet).")
+    ] = "",
     notes: NotesOption = "",
     server: ServerOption = DEFAULT_SERVER,
     token: TokenOption = None,
@@ -106,7 +109,7 @@ def order(
     """Place the order of a proposed wafer (after reviewing its order sheet)."""
     with client(server, token) as c:
         camp, waf = _locate(c, campaign, index)
-        waf = answer(c.post(f"/api/v1/wafers/{waf['id']}/order", json={"notes": notes}))
+        waf = answer(c.post(f"/api/v1/wafers/{waf['id']}/order", json={"po": po, "notes": notes}))
     _done(
         camp,
         waf,

@@ -167,7 +167,9 @@ def order(
     """Place the order of a proposed wafer."""
     principal = user.require_staff()
     wafer = _wafer(ctx, campaign_id, index, todo.ORDERABLE, "ordered")
-    wafers.order_wafer(ctx, wafer.wafer_id, _build(WaferOrder, notes=form.notes), principal)
+    wafers.order_wafer(
+        ctx, wafer.wafer_id, _build(WaferOrder, po=form.po.strip(), notes=form.notes), principal
+    )
     return ActionResult(message=f"Wafer {index} ordered. Record its fabrication when it arrives.")
 
 

@@ -46,8 +46,9 @@ class ActionResult(BaseModel):
 
 
 class OrderForm(_Body):
-    """Place the order of a proposed wafer."""
+    """Place the order of a proposed wafer (the PO is printed on its order sheet)."""
 
+    po: _FormText = ""
     notes: _FormText = ""
 
 

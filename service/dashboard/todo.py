@@ -83,9 +83,17 @@ def can_amend(wafer: WaferRow, robots: Iterable[RobotRow], wafers: Iterable[Wafe
     return all(w.status in UNORDERED for w in wafers if w.index > wafer.index)
 
 
-def can_return(robot: RobotRow, wafer_status: str) -> bool:
-    """Whether a robot may be returned to service (``needs_attention`` on a wafer being tested)."""
-    return robot.status == _R.NEEDS_ATTENTION.value and wafer_status == _W.TESTING.value
+def can_return(robot: RobotRow, wafers: Iterable[WaferRow]) -> bool:
+    """Whether a robot may be returned to service: ``needs_attention`` on a wafer under test, or on a
+    wafer that completed waiting for it while no later wafer was ordered (the server then withdraws
+    the early proposal; ``wafers``: all of the campaign's)."""
+    if robot.status != _R.NEEDS_ATTENTION.value:
+        return False
+    status = {w.index: w.status for w in wafers}
+    if status.get(robot.wafer_index) in IN_TEST:
+        return True
+    later = [s for i, s in status.items() if i > robot.wafer_index]
+    return status.get(robot.wafer_index) == _W.COMPLETE.value and all(s in UNORDERED for s in later)
 
 
 def can_break(robot: RobotRow, wafer_status: str) -> bool:
@@ -129,7 +137,7 @@ def choices(campaign_status: str, wafers: Sequence[WaferRow], robots: Sequence[R
         "fabricate": [_wafer_choice(w) for w in wafers if w.status in RECORDABLE],
         "amend": [_wafer_choice(w) for w in wafers if can_amend(w, robots, wafers)],
         "cancel": [_wafer_choice(w) for w in wafers if w.status in CANCELLABLE],
-        "return": [_robot_choice(r) for r in robots if can_return(r, status_of.get(r.wafer_index, ""))],
+        "return": [_robot_choice(r) for r in robots if can_return(r, wafers)],
         "broken": [_robot_choice(r) for r in robots if can_break(r, status_of.get(r.wafer_index, ""))],
         "trial": trial,
     }
@@ -191,17 +199,15 @@ def todo(campaign_status: str, wafers: Sequence[WaferRow], robots: Sequence[Robo
                     f"(slots {_slots_text(mine)}; blank if all are good).",
                 }
             )
-    status_of = {w.index: w.status for w in wafers}
     for r in robots:
-        wafer_status = status_of.get(r.wafer_index, "")
-        if r.status == _R.NEEDS_ATTENTION.value and wafer_status in IN_TEST:
+        if can_return(r, wafers):
             items.append(
                 {
                     "kind": "attend",
                     "key": f"attend:{r.wafer_index}:{r.slot}",
                     "wafer_index": r.wafer_index,
                     "slot": r.slot,
-                    "can_return": can_return(r, wafer_status),
+                    "can_return": True,
                     "title": f"Attend robot {robot_label(r.wafer_index, r.slot)}",
                     "detail": f"Wafer {r.wafer_index}, slot {r.slot} needs attention"
                     f"{': ' + r.attention if r.attention else ''}. Fix it and return it to service, "

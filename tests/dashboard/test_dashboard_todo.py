@@ -62,9 +62,14 @@ def test_todo_attends_robots_and_names_them_by_wafer_and_slot() -> None:
     assert item["kind"] == "attend" and item["title"] == "Attend robot 1·1"
     assert (item["wafer_index"], item["slot"], item["can_return"]) == (1, 1, True)
     assert "driver exited with code 3" in item["detail"]
-    # A needs_attention robot of a wafer that completed cannot be acted on: nothing to attend.
-    done = todo.todo("active", [WaferRow(0, "complete"), WaferRow(1, "complete")], robots)
-    assert done["items"] == [] and "being proposed" in done["idle"]
+    # A wafer that completed waiting for it: it can be returned while the next wafer is only proposed
+    # (the server withdraws that proposal), not once the next wafer was ordered.
+    waiting = [WaferRow(0, "complete"), WaferRow(1, "complete"), WaferRow(2, "proposed")]
+    items = todo.todo("active", waiting, robots)["items"]
+    assert [i["key"] for i in items] == ["order:2", "attend:1:1"]
+    ordered = [WaferRow(0, "complete"), WaferRow(1, "complete"), WaferRow(2, "ordered")]
+    assert [i["key"] for i in todo.todo("active", ordered, robots)["items"]] == ["fabricate:2"]
+    assert todo.choices("active", ordered, robots)["return"] == []
 
 
 def test_todo_lists_every_wafer_waiting_for_staff_oldest_first() -> None:
@@ -170,7 +175,9 @@ def test_the_strip_follows_the_staff_loop_and_an_all_defective_record_needs_conf
     assert [w["index"] for w in data["choices"]["order"]] == [0] and data["choices"]["fabricate"] == []
     assert data["campaign"]["robot_counts"]["awaiting_fabrication"] == 3
 
-    assert post(f"{wafer0}/order", {"notes": "PO 7"}).status_code == 200
+    assert post(f"{wafer0}/order", {"po": "PO-7", "notes": "fab run 3"}).status_code == 200
+    (ordered, *_) = wafers_of(dash.client, cid, dash.tokens["staff"])
+    assert (ordered["po"], ordered["notes"]) == ("PO-7", "fab run 3")  # the PO goes on the order sheet
     data = _data(dash, cid)
     assert [i["title"] for i in data["todo"]["items"]] == ["Record fabrication of wafer 0"]
     assert data["choices"]["order"] == [] and [w["index"] for w in data["choices"]["fabricate"]] == [0]
@@ -286,7 +293,8 @@ def test_bad_input_to_the_staff_actions_is_refused_and_writes_nothing(staff: Any
         ),
         (f"{base}/-1/order", {}, 422, "greater_than_equal", "index"),
         (f"{base}/zero/order", {}, 422, "int_parsing", "index"),
-        (f"{base}/0/order", {"notes": "x", "po": "1"}, 422, "extra_forbidden", "po"),
+        (f"{base}/0/order", {"notes": "x", "purchase": "1"}, 422, "extra_forbidden", "purchase"),
+        (f"{base}/0/order", {"po": "P" * 65}, 422, "form_invalid", "po: String should have at most 64"),
         (f"{base}/0/fabricated", {}, 409, "invalid_transition", "wafer 0 of 'stand-A' is proposed"),
         (f"{base}/0/fabrication", {"reason": "x"}, 409, "invalid_transition", "it can be amended only when"),
         (f"{base}/0/cancel", {"reason": "fab down"}, 409, "confirm_required", "Cancel wafer 0?"),

@@ -100,11 +100,18 @@ def test_order_sheet_then_order_then_fabricated(api: Api, url: str, tmp_path: Pa
     [saved] = list((tmp_path / "sheets").glob("hexa-2-lab_wafer0*.json"))
     assert json.loads(saved.read_text()) == doc
 
-    r = run(api, url, "wafer", "order", "Hexa 2 / lab", "0", "--notes", "PO 4711")
+    before = events(api, campaign)
+    r = run(api, url, "wafer", "order", "Hexa 2 / lab", "0", "--po", "P" * 65)  # longer than a PO may be
+    assert r.exit_code == 1 and "po" in r.output.lower() and "Traceback" not in r.output, r.output
+    assert wafer(api, campaign)["status"] == "proposed" and events(api, campaign) == before
+    r = run(api, url, "wafer", "order", "Hexa 2 / lab", "0", "--po", "PO-4711", "--notes", "fab run 17")
     assert r.exit_code == 0, r.output
     assert "wafer 0 of 'Hexa 2 / lab'" in r.output and "ordered" in r.output
-    assert wafer(api, campaign)["status"] == "ordered" and wafer(api, campaign)["notes"] == "PO 4711"
+    ordered = wafer(api, campaign)
+    assert (ordered["status"], ordered["po"], ordered["notes"]) == ("ordered", "PO-4711", "fab run 17")
     assert "fabloop wafer fabricated" in r.output  # the next step
+    sheet_now = run(api, url, "wafer", "sheet", "Hexa 2 / lab", "0", "--format", "json", "--out", "-")
+    assert "PO-4711" in sheet_now.stdout
 
     r = run(api, url, "wafer", "fabricated", str(campaign["id"]), "0", "--defective", "1", "--notes", "leg")
     assert r.exit_code == 0, r.output

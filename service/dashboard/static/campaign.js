@@ -323,7 +323,8 @@ function todoForm(item) {
   const target = item.kind === "attend" ? `${item.wafer_index}:${item.slot}` : String(item.wafer_index);
   form.append(el("input", { type: "hidden", name: "target", value: target }));
   if (item.kind === "order") {
-    form.append(el("label", {}, "PO / notes", el("input", { name: "notes", type: "text", maxlength: 4000, placeholder: "PO number, fab run…" })));
+    form.append(el("label", {}, "PO", el("input", { name: "po", type: "text", maxlength: 64, placeholder: "e.g. PO-4711" })));
+    form.append(el("label", {}, "Notes", el("input", { name: "notes", type: "text", maxlength: 4000, placeholder: "fab run…" })));
     form.append(el("button", { type: "submit", class: "primary" }, `Place the order for wafer ${item.wafer_index}`));
   } else if (item.kind === "fabricate") {
     form.append(el("label", {}, "Defective slots", el("input", { name: "defective_slots", type: "text", maxlength: 2000, placeholder: "e.g. 3 (blank: all good)" })));
