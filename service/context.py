@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
+
+from sqlalchemy.orm import Session
 
 from service.clock import Clock
 from service.config import Settings
 from service.db import Database
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -33,3 +38,11 @@ class ServiceContext:
     def wake_planner(self) -> None:
         """Ask this process's planner for a pass now (the write that needs it has committed)."""
         self.planner_wakeup.set()
+
+    def write_then_plan(self, write: Callable[[Session], tuple[T, bool]]) -> T:
+        """Run a write that may end a wafer (``write`` returns its answer and whether it did); once it
+        committed, wake the planner if it did, and return the answer."""
+        answer, wafer_ended = self.db.write(write)
+        if wafer_ended:
+            self.wake_planner()
+        return answer

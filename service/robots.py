@@ -243,7 +243,4 @@ def mark_broken(ctx: ServiceContext, principal: Principal, robot_id: int, body: 
         ended = wafers.complete_if_finished(session, wafer.id, now, principal.actor)
         return views.robot_public(robot), ended
 
-    robot, ended = ctx.db.write(write)
-    if ended:
-        ctx.wake_planner()
-    return robot
+    return ctx.write_then_plan(write)

@@ -214,10 +214,7 @@ def record_fabrication(
         ended = complete_if_finished(session, wafer.id, now, principal.actor)
         return wafer_public(session, wafer_id), ended
 
-    wafer, ended = ctx.db.write(write)
-    if ended:
-        ctx.wake_planner()
-    return wafer
+    return ctx.write_then_plan(write)
 
 
 def amend_fabrication(
@@ -292,10 +289,7 @@ def amend_fabrication(
         ended = complete_if_finished(session, wafer.id, now, principal.actor)
         return wafer_public(session, wafer_id), ended
 
-    wafer, ended = ctx.db.write(write)
-    if ended:
-        ctx.wake_planner()
-    return wafer
+    return ctx.write_then_plan(write)
 
 
 def cancel_wafer(ctx: ServiceContext, wafer_id: int, body: WaferCancel, principal: Principal) -> WaferPublic:

@@ -451,3 +451,17 @@ def as_epoch_s(value: Any) -> float:
     if value.tzinfo is None:
         value = value.replace(tzinfo=UTC)
     return float(value.timestamp())
+
+
+#: A stand driver program for ``fabloop worker --evaluator command`` in process tests: ``fail`` exits 4
+#: with a message on stderr; ``ok`` answers a reward of ``amp_vert + gain_left`` (docs/driver-protocol.md).
+STAND_DRIVER = """
+import json, sys
+job = json.load(sys.stdin)
+if sys.argv[1] == "fail":
+    sys.stderr.write("motor driver not found")
+    sys.exit(4)
+c = job["controller"]
+print("homing...")
+print(json.dumps({"reward": round(c["amp_vert"] + c["gain_left"], 6), "dx": c["amp_vert"]}))
+"""

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi.testclient import TestClient
+from sqlalchemy import create_engine
+from sqlalchemy.orm import Session
 
 from fabloop.local import create_tokens
 from service.clock import FakeClock
@@ -123,10 +127,20 @@ def run_worker(api: Api, *, role: str = "worker", max_claims: int = 1000) -> int
     raise AssertionError("worker did not run out of robots")
 
 
+#: The limits off unless a test asks for them (tests/service/test_rate_limits.py): tests send requests
+#: as fast as they can, and a frozen FakeClock would never age abandoned claims out of their window.
+NO_LIMITS: dict[str, Any] = {"rate_limit_per_s": 0.0, "claim_abandon_limit": 0}
+
+
 def make_settings(db_url: str, **overrides: Any) -> Settings:
-    """Test settings: no reaper or planner thread unless asked for (tests run their passes)."""
+    """Test settings: no reaper or planner thread unless asked for (tests run their passes), and no
+    per-token rate limit or claim-abandon throttle unless asked for (``NO_LIMITS``)."""
     return Settings(
-        **({"database_url": db_url, "reaper_enabled": False, "planner_enabled": False} | overrides)
+        **(
+            {"database_url": db_url, "reaper_enabled": False, "planner_enabled": False}
+            | NO_LIMITS
+            | overrides
+        )
     )
 
 
@@ -135,3 +149,14 @@ def add_tokens(app: Any) -> dict[str, str]:
     ctx = app.state.ctx
     roles = {"admin": "admin", "staff": "staff", "worker": "worker", "worker_b": "worker"}
     return create_tokens(ctx.settings.url, {k: (r, k) for k, r in roles.items()}, now=ctx.clock.now())
+
+
+@contextmanager
+def db_session(api: Api) -> Iterator[Session]:
+    """A session on the app's database, outside the app (to look at what a request wrote)."""
+    engine = create_engine(api.ctx.settings.url)
+    try:
+        with Session(engine) as session:
+            yield session
+    finally:
+        engine.dispose()

@@ -6,9 +6,8 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from service_helpers import Api, small_campaign
-from sqlalchemy import create_engine, func, select
-from sqlalchemy.orm import Session
+from service_helpers import Api, db_session, small_campaign
+from sqlalchemy import func, select
 
 from service.models import Claim, Event
 from service.schemas import EXCLUDE_MAX
@@ -16,15 +15,11 @@ from service.schemas import EXCLUDE_MAX
 
 def _counts(api: Api) -> tuple[int, int]:
     """(claims, events) in the database."""
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return (
-                s.scalar(select(func.count()).select_from(Claim)) or 0,
-                s.scalar(select(func.count()).select_from(Event)) or 0,
-            )
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return (
+            s.scalar(select(func.count()).select_from(Claim)) or 0,
+            s.scalar(select(func.count()).select_from(Event)) or 0,
+        )
 
 
 def _campaign(api: Api) -> tuple[dict[str, Any], list[int]]:

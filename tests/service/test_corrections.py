@@ -11,35 +11,26 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from service_helpers import Api, small_campaign, trial_body, tune_robot
-from sqlalchemy import create_engine, func, select
-from sqlalchemy.orm import Session
+from service_helpers import Api, db_session, small_campaign, trial_body, tune_robot
+from sqlalchemy import func, select
 
 from service.models import Claim, ControllerTrial, Event, Robot, Wafer
 
 
 def _rows(api: Api) -> tuple[int, ...]:
     """(events, trials, claims) and every robot/wafer status, to compare before and after a refusal."""
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            counts = tuple(
-                s.scalar(select(func.count()).select_from(m)) or 0 for m in (Event, ControllerTrial, Claim)
-            )
-            robots = tuple(s.scalars(select(Robot.status).order_by(Robot.id)))
-            wafers = tuple(s.scalars(select(Wafer.status).order_by(Wafer.id)))
-            return counts + robots + wafers  # type: ignore[operator]
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        counts = tuple(
+            s.scalar(select(func.count()).select_from(m)) or 0 for m in (Event, ControllerTrial, Claim)
+        )
+        robots = tuple(s.scalars(select(Robot.status).order_by(Robot.id)))
+        wafers = tuple(s.scalars(select(Wafer.status).order_by(Wafer.id)))
+        return counts + robots + wafers  # type: ignore[operator]
 
 
 def _events(api: Api, kind: str) -> list[Event]:
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return list(s.scalars(select(Event).where(Event.kind == kind).order_by(Event.id)))
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return list(s.scalars(select(Event).where(Event.kind == kind).order_by(Event.id)))
 
 
 def _campaign(api: Api, **overrides: Any) -> dict[str, Any]:

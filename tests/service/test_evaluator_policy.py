@@ -11,34 +11,25 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from service_helpers import Api, small_campaign, trial_body
-from sqlalchemy import create_engine, func, select
-from sqlalchemy.orm import Session
+from service_helpers import Api, db_session, small_campaign, trial_body
+from sqlalchemy import func, select
 
 from service.models import Campaign, ControllerTrial, Event
 
 
 def _counts(api: Api) -> tuple[int, int, int]:
     """(campaigns, trials, events) in the database."""
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return (
-                s.scalar(select(func.count()).select_from(Campaign)) or 0,
-                s.scalar(select(func.count()).select_from(ControllerTrial)) or 0,
-                s.scalar(select(func.count()).select_from(Event)) or 0,
-            )
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return (
+            s.scalar(select(func.count()).select_from(Campaign)) or 0,
+            s.scalar(select(func.count()).select_from(ControllerTrial)) or 0,
+            s.scalar(select(func.count()).select_from(Event)) or 0,
+        )
 
 
 def _events(api: Api, campaign_id: int) -> list[Event]:
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return list(s.scalars(select(Event).where(Event.campaign_id == campaign_id).order_by(Event.id)))
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return list(s.scalars(select(Event).where(Event.campaign_id == campaign_id).order_by(Event.id)))
 
 
 def _physical(api: Api, **overrides: Any) -> dict[str, Any]:

@@ -8,9 +8,8 @@ from __future__ import annotations
 import uuid
 from typing import Any
 
-from service_helpers import Api, small_campaign
-from sqlalchemy import create_engine, func, select
-from sqlalchemy.orm import Session
+from service_helpers import Api, db_session, small_campaign
+from sqlalchemy import func, select
 
 from service.models import ControllerTrial
 from service.schemas import PAPER_CONTROLLER_SPEC, ClaimGranted, TrialPublic
@@ -43,12 +42,8 @@ def _reward(controller: list[float]) -> float:
 
 
 def _trial_count(api: Api) -> int:
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return s.scalar(select(func.count()).select_from(ControllerTrial)) or 0
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return s.scalar(select(func.count()).select_from(ControllerTrial)) or 0
 
 
 def test_the_search_stays_inside_a_narrowed_controller_box(api: Api) -> None:

@@ -17,9 +17,8 @@ from html.parser import HTMLParser
 from typing import Any
 
 import pytest
-from service_helpers import Api, small_campaign
-from sqlalchemy import create_engine, func, select
-from sqlalchemy.orm import Session
+from service_helpers import Api, db_session, small_campaign
+from sqlalchemy import func, select
 
 from service.models import Campaign, Event, Wafer
 from service.order_sheet import absolute_mm, file_name, ratio_text, slug
@@ -30,16 +29,12 @@ DAY = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 
 def _counts(api: Api) -> dict[str, Any]:
     """What a refused request must leave as it was: row counts and every wafer's status and PO."""
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            return {
-                "campaigns": s.scalar(select(func.count()).select_from(Campaign)),
-                "events": s.scalar(select(func.count()).select_from(Event)),
-                "wafers": sorted(tuple(row) for row in s.execute(select(Wafer.id, Wafer.status, Wafer.po))),
-            }
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        return {
+            "campaigns": s.scalar(select(func.count()).select_from(Campaign)),
+            "events": s.scalar(select(func.count()).select_from(Event)),
+            "wafers": sorted(tuple(row) for row in s.execute(select(Wafer.id, Wafer.status, Wafer.po))),
+        }
 
 
 def _campaign(api: Api, **overrides: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -294,15 +289,11 @@ def test_bad_po_is_refused_and_the_wafer_stays_proposed(api: Api, po: Any, said:
 def test_the_order_event_records_the_po(api: Api) -> None:
     campaign, wafer = _campaign(api)
     assert api.post(f"/api/v1/wafers/{wafer['id']}/order", {"po": "PO-1"}).status_code == 200
-    engine = create_engine(api.ctx.settings.url)
-    try:
-        with Session(engine) as s:
-            event = s.scalars(
-                select(Event).where(Event.campaign_id == campaign["id"], Event.kind == "wafer_ordered")
-            ).one()
-            assert event.data["po"] == "PO-1"
-    finally:
-        engine.dispose()
+    with db_session(api) as s:
+        event = s.scalars(
+            select(Event).where(Event.campaign_id == campaign["id"], Event.kind == "wafer_ordered")
+        ).one()
+        assert event.data["po"] == "PO-1"
 
 
 # ----------------------------------------------------------------------------- export and import

@@ -25,6 +25,7 @@ from typing import Any
 
 import httpx
 import pytest
+from harness import STAND_DRIVER as DRIVER
 from harness import Deployment, wait_for
 from terminal import Terminal
 
@@ -35,16 +36,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 NAME = "stand-e2e"
 LEASE_S = 3.0
 PROMPT = "Forward distance along the heading, m:"
-
-DRIVER = """
-import json, sys
-job = json.load(sys.stdin)
-if sys.argv[1] == "fail":
-    sys.stderr.write("stand 3: motor driver not found")
-    sys.exit(4)
-c = job["controller"]
-print(json.dumps({"reward": round(c["amp_vert"] + c["gain_left"], 6), "dx": c["amp_vert"]}))
-"""
 
 
 def _cli(d: Deployment, *args: str) -> str:

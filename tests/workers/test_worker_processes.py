@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from harness import STAND_DRIVER as DRIVER
 from harness import Deployment, WorkerProc, as_epoch_s, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
@@ -289,18 +290,6 @@ def test_sigterm_posts_the_current_trial_and_releases(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ evaluators
-
-
-DRIVER = """
-import json, sys
-job = json.load(sys.stdin)
-if sys.argv[1] == "fail":
-    sys.stderr.write("motor driver not found")
-    sys.exit(4)
-c = job["controller"]
-print("homing...")
-print(json.dumps({"reward": round(c["amp_vert"] + c["gain_left"], 6), "dx": c["amp_vert"]}))
-"""
 
 
 def test_command_evaluator_process(tmp_path: Path) -> None:
