@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from datetime import datetime, timedelta
 from typing import NamedTuple, TypeVar
 
@@ -28,6 +29,7 @@ from service.errors import (
     ClaimCapReached,
     ClaimNotActive,
     ClaimRequestEnded,
+    ClaimThrottled,
     EvaluatorNotAdmitted,
     FabloopError,
     LeaseExpired,
@@ -160,6 +162,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             ``evaluator`` (without ``campaign_id``, such campaigns are skipped).
         WorkerNameTaken: ``worker_name`` belongs to another live token.
         ClaimCapReached: the token already holds ``max_active_claims`` active claims (429).
+        ClaimThrottled: the token abandoned many claims lately (:func:`_check_abandons`, 429).
     """
     body = body or ClaimRequest()
     worker = body.worker_name or principal.name
@@ -181,6 +184,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 "finish or release one first",
                 detail={"active_claims": held, "max_active_claims": cap},
             )
+        _check_abandons(ctx, session, principal, held=held, now=now)
         admitting, kinds = repository.active_campaigns_admitting(session, body.evaluator)
         if body.campaign_id in kinds and body.campaign_id not in admitting:
             raise EvaluatorNotAdmitted(
@@ -232,6 +236,52 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
         if body.request_id is None:
             raise
         return ctx.db.write(write)  # a racing repeat committed first: its claim is found now
+
+
+def _check_abandons(
+    ctx: ServiceContext, session: Session, principal: Principal, *, held: int, now: datetime
+) -> None:
+    """Throttle a token that claims and gives back (docs/reliability.md §5).
+
+    Once a token has abandoned ``claim_abandon_limit`` claims (released without a trial, or let lapse)
+    within ``claim_abandon_window_s``, it may claim again only ``claim_throttle_base_s`` after its latest
+    abandon, doubled for each abandon beyond the limit (capped at ``claim_throttle_max_s``), and only
+    while it holds no other claim. So a token that lets every lease lapse burns at most the limit's
+    attempts quickly, then one per growing wait; its other requests (heartbeats, trials, completes) go
+    on. The count is read from the claims table, so it holds across replicas and restarts.
+
+    Raises:
+        ClaimThrottled: 429 with ``retry_after_s``.
+    """
+    settings = ctx.settings
+    limit = settings.claim_abandon_limit
+    if limit <= 0:
+        return
+    window = settings.claim_abandon_window_s
+    since = now - timedelta(seconds=window)
+    abandoned, latest = repository.abandoned_claims_of(session, principal.token_id, since=since)
+    if abandoned < limit or latest is None:
+        return
+    wait_s = min(
+        settings.claim_throttle_max_s, settings.claim_throttle_base_s * 2 ** min(abandoned - limit, 32)
+    )
+    left_s = (latest + timedelta(seconds=wait_s) - now).total_seconds()
+    if left_s <= 0 and held == 0:
+        return
+    retry = max(1, math.ceil(left_s if left_s > 0 else settings.claim_throttle_base_s))
+    then = f"it may claim again in {retry} s" if left_s > 0 else "it finishes the claim it holds first"
+    raise ClaimThrottled(
+        f"this token abandoned {abandoned} claims in the last {window:g} s (released without a trial or "
+        f"let lapse; FABLOOP_CLAIM_ABANDON_LIMIT = {limit}): {then}, and holds one robot at a time",
+        detail={
+            "abandoned_claims": abandoned,
+            "window_s": window,
+            "claim_abandon_limit": limit,
+            "active_claims": held,
+            "retry_after_s": retry,
+        },
+        retry_after_s=retry,
+    )
 
 
 def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign, *, cap: int) -> ClaimGranted:

@@ -34,6 +34,20 @@ class Settings(BaseSettings):
             beyond it is answered 429 ``claim_cap_reached`` with ``Retry-After``. On PostgreSQL the count
             is of committed claims, so simultaneous claims of one token can pass it by the number in
             flight (a token row lock made it exact but deadlocked under 16 concurrent claimers).
+        rate_limit_per_s: Requests per second one token may send to this process (a token bucket,
+            ``service.ratelimit``; ``0``: no limit); beyond it 429 ``rate_limited`` with ``Retry-After``.
+            Per process: with N replicas a token may send N times this. A worker sends about
+            ``concurrency * 3 / lease_s`` heartbeats plus one post per trial per second (under 2/s with
+            60 s leases and 16 claims; about 25/s at the cap of 16 claims with the tests' 2 s leases), so
+            the default is far above any normal worker or CLI. Dashboard sessions are not limited.
+        rate_limit_burst: Requests a token may send at once after a quiet spell (the bucket's size).
+        claim_abandon_limit: Claims a token may abandon (release without a trial, or let lapse) within
+            ``claim_abandon_window_s`` before its claims are throttled (``0``: never throttled).
+        claim_abandon_window_s: The window over which abandons are counted.
+        claim_throttle_base_s: A throttled token's first wait after its latest abandon; it doubles with
+            each abandon beyond the limit, up to ``claim_throttle_max_s``. While throttled a token holds
+            at most one claim at a time (429 ``claim_throttled`` with ``Retry-After``).
+        claim_throttle_max_s: The longest such wait.
     """
 
     model_config = SettingsConfigDict(env_prefix="FABLOOP_", extra="ignore")
@@ -50,6 +64,12 @@ class Settings(BaseSettings):
     pool_size: int = Field(default=10, ge=1, le=200)
     json_max_depth: int = Field(default=32, ge=4, le=1000)
     max_active_claims: int = Field(default=16, ge=1, le=10_000)
+    rate_limit_per_s: float = Field(default=100.0, ge=0, le=1_000_000)
+    rate_limit_burst: int = Field(default=200, ge=1, le=1_000_000)
+    claim_abandon_limit: int = Field(default=10, ge=0, le=1_000_000)
+    claim_abandon_window_s: float = Field(default=3600.0, gt=0, le=7 * 86400)
+    claim_throttle_base_s: float = Field(default=10.0, gt=0, le=86400)
+    claim_throttle_max_s: float = Field(default=600.0, gt=0, le=86400)
 
     @field_validator("database_url")
     @classmethod

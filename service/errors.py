@@ -254,3 +254,26 @@ class ClaimCapReached(FabloopError):
     status = 429
     code = "claim_cap_reached"
     retry_after_s: int = 5
+
+
+class _RetryLater(FabloopError):
+    """A 429 whose ``Retry-After`` (whole seconds, at least 1) is computed per request."""
+
+    status = 429
+
+    def __init__(self, message: str, *, retry_after_s: int, detail: Any | None = None) -> None:
+        super().__init__(message, detail=detail)
+        self.retry_after_s = max(1, int(retry_after_s))
+
+
+class RateLimited(_RetryLater):
+    """A token sent requests faster than the server's per-token rate (``service.ratelimit``)."""
+
+    code = "rate_limited"
+
+
+class ClaimThrottled(_RetryLater):
+    """A token that abandoned many claims lately (released without a trial, or let lapse) claims again
+    before its growing wait is over, or while it still holds a claim (``service.claims``)."""
+
+    code = "claim_throttled"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
@@ -32,6 +33,7 @@ from service.dashboard.routes import router as dashboard_router
 from service.db import Database
 from service.errors import FabloopError
 from service.planner import Planner
+from service.ratelimit import TokenBuckets
 from service.reaper import Reaper
 
 log = logging.getLogger(__name__)
@@ -295,18 +297,26 @@ def _install_handlers(app: FastAPI) -> None:
 # ----------------------------------------------------------------------------- factory
 
 
-def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None,
+    *,
+    clock: Clock | None = None,
+    rate_clock: Callable[[], float] | None = None,
+) -> FastAPI:
     """Build the fabloop server app.
 
     Args:
         settings: Configuration (default: read from ``FABLOOP_*`` environment variables).
         clock: Time source (default: the system clock; tests pass a ``FakeClock``).
+        rate_clock: Monotonic seconds of the per-token rate limit (default :func:`time.monotonic`;
+            tests pass their own, since lease tests freeze ``clock``).
 
     Returns:
         The ASGI app. ``app.state.ctx`` is its :class:`~service.context.ServiceContext` and
         ``app.state.reaper`` its :class:`~service.reaper.Reaper` and ``app.state.planner`` its
         :class:`~service.planner.Planner` (each running while the app is served when
-        ``settings.reaper_enabled`` / ``settings.planner_enabled``).
+        ``settings.reaper_enabled`` / ``settings.planner_enabled``); ``app.state.rate_limiter`` the
+        per-token :class:`~service.ratelimit.TokenBuckets` of this process.
     """
     settings = settings or get_settings()
     log_redaction.install()
@@ -342,6 +352,9 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.state.ctx = ctx
     app.state.reaper = reaper
     app.state.planner = planner
+    app.state.rate_limiter = TokenBuckets(
+        settings.rate_limit_per_s, settings.rate_limit_burst, clock=rate_clock or time.monotonic
+    )
     _install_handlers(app)
     for module in (health, campaigns, wafers, robots, claims, tokens):
         app.include_router(module.router)

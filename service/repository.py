@@ -432,6 +432,26 @@ def active_claims_of(session: Session, token_id: int) -> int:
     return int(session.scalar(stmt) or 0)
 
 
+def abandoned_claims_of(session: Session, token_id: int, *, since: datetime) -> tuple[int, datetime | None]:
+    """How many claims a token abandoned since ``since``, and when the latest ended.
+
+    An abandoned claim ended by lapsing (reaped; not a quarantine, which is the server's doing) or by a
+    release with no trial posted on it (looked up by the claim's robot, whose trials are indexed).
+    """
+    no_trial = ~(
+        select(ControllerTrial.id)
+        .where(ControllerTrial.robot_id == Claim.robot_id, ControllerTrial.claim_id == Claim.id)
+        .exists()
+    )
+    lapsed = (Claim.status == ClaimStatus.EXPIRED.value) & ~Claim.end_reason.startswith("quarantined")
+    released = (Claim.status == ClaimStatus.RELEASED.value) & no_trial
+    stmt = select(func.count(), func.max(Claim.ended_at)).where(
+        Claim.token_id == token_id, Claim.ended_at >= since, lapsed | released
+    )
+    count, latest = session.execute(stmt).one()
+    return int(count or 0), latest
+
+
 def latest_claim(session: Session, robot_id: int) -> Claim | None:
     """The robot's most recent claim (highest epoch), or ``None`` if it was never claimed."""
     return session.scalar(

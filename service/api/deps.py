@@ -34,12 +34,16 @@ def get_principal(
     ctx: CtxDep,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
 ) -> Principal:
-    """Authenticate the ``Authorization: Bearer`` header (401 otherwise; expiry checked at ``ctx.clock``)."""
+    """Authenticate the ``Authorization: Bearer`` header (401 otherwise; expiry checked at ``ctx.clock``),
+    then take one request from the token's bucket (429 ``rate_limited`` when it is empty:
+    ``service.ratelimit``; only authenticated tokens get a bucket)."""
     header = request.headers.get("authorization")
     now = ctx.clock.now()
-    return auth.authenticate_cached(
+    principal = auth.authenticate_cached(
         ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h, now=now)), now=now
     )
+    request.app.state.rate_limiter.check(principal.token_id)
+    return principal
 
 
 def _role(*roles: Role) -> Any:
@@ -96,7 +100,8 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         413: "Body above the size cap",
         415: "Body is not application/json",
         422: "Invalid input",
-        429: "Too many at once (the token's cap on active claims); retry after Retry-After seconds",
+        429: "Too many: the token's request rate (rate_limited), its cap on active claims "
+        "(claim_cap_reached) or its recent abandoned claims (claim_throttled); retry after Retry-After seconds",
         503: "Database or optimizer unavailable",
     }
     return {c: {"model": ErrorBody, "description": text[c]} for c in (400, 401, 422, *codes)}

@@ -1,0 +1,83 @@
+"""Per-token request rate limit: a token bucket per API token, in this server process.
+
+Each authenticated token has a bucket of ``burst`` requests that refills at ``rate_per_s``; a request
+takes one, and a request finding the bucket empty is answered 429 ``rate_limited`` with
+``Retry-After`` (whole seconds, at least 1) before its route runs, so it writes nothing. Buckets are
+created only for tokens that authenticated (an unknown or revoked token is a 401 and gets no bucket),
+so their number is bounded by the live tokens. The state is per process: with N server replicas a
+token may send N times the rate (docs/reliability.md §5).
+
+The bucket reads its own monotonic clock (injectable, so tests move time by hand instead of
+sleeping), not the service clock: lease tests freeze that one.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+
+from service.errors import RateLimited
+
+
+class TokenBuckets:
+    """Token buckets keyed by token id (thread-safe).
+
+    Args:
+        rate_per_s: Refill rate, requests per second; ``0`` turns the limit off.
+        burst: Bucket size: requests a token may send at once after a quiet spell.
+        clock: Monotonic seconds (default :func:`time.monotonic`).
+    """
+
+    def __init__(self, rate_per_s: float, burst: int, *, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self.clock = clock
+        self._lock = threading.Lock()
+        #: token id -> (tokens left, when last refilled)
+        self._buckets: dict[int, tuple[float, float]] = {}
+
+    @property
+    def enabled(self) -> bool:
+        """Whether requests are limited at all."""
+        return self.rate_per_s > 0
+
+    def take(self, token_id: int) -> float:
+        """Take one request from the token's bucket.
+
+        Returns:
+            0.0 when the request may go on, else the seconds until the bucket holds one again.
+        """
+        if not self.enabled:
+            return 0.0
+        now = self.clock()
+        with self._lock:
+            tokens, at = self._buckets.get(token_id, (float(self.burst), now))
+            tokens = min(float(self.burst), tokens + (now - at) * self.rate_per_s)
+            if tokens >= 1.0:
+                self._buckets[token_id] = (tokens - 1.0, now)
+                return 0.0
+            self._buckets[token_id] = (tokens, now)
+            return (1.0 - tokens) / self.rate_per_s
+
+    def check(self, token_id: int) -> None:
+        """:meth:`take`, raising when the bucket is empty.
+
+        Raises:
+            RateLimited: 429 ``rate_limited`` with ``retry_after_s`` (ceil of the wait, at least 1).
+        """
+        wait = self.take(token_id)
+        if wait > 0:
+            retry = max(1, math.ceil(wait))
+            raise RateLimited(
+                f"this token sent more than {self.rate_per_s:g} requests/s (bursts of {self.burst}; "
+                f"FABLOOP_RATE_LIMIT_PER_S, FABLOOP_RATE_LIMIT_BURST); retry after {retry} s",
+                detail={"rate_per_s": self.rate_per_s, "burst": self.burst, "retry_after_s": retry},
+                retry_after_s=retry,
+            )
+
+    def __len__(self) -> int:
+        """How many tokens have a bucket (only tokens that authenticated)."""
+        with self._lock:
+            return len(self._buckets)
