@@ -297,6 +297,21 @@ def _error_key(r: Any) -> str:
         return str(r.status_code)
 
 
+def trial_body(epoch: int, index: int, *, config_hash: str = "bench", wall_s: float = 0.01) -> dict[str, Any]:
+    """A simulated trial's post (a fresh ``trial_id``; reward and metric grow with the index)."""
+    return {
+        "epoch": epoch,
+        "trial_id": str(uuid.uuid4()),
+        "index": index,
+        "controller": CONTROLLER,
+        "reward": 0.001 * index,
+        "phase": "bo",
+        "provenance": {"kind": "sim", "config_hash": config_hash},
+        "metrics": {"dx": 0.001 * index},
+        "wall_s": wall_s,
+    }
+
+
 class Load:
     """The benchmark's clients: one worker token and one HTTP connection each."""
 
@@ -336,17 +351,7 @@ class Load:
             path = f"/api/v1/claims/{grant['claim_id']}/trials"
             while time.perf_counter() < deadline:
                 index = self.next_index[i]
-                payload = {
-                    "epoch": grant["epoch"],
-                    "trial_id": str(uuid.uuid4()),
-                    "index": index,
-                    "controller": CONTROLLER,
-                    "reward": 0.001 * index,
-                    "phase": "bo",
-                    "provenance": {"kind": "sim", "config_hash": "bench"},
-                    "metrics": {"dx": 0.001 * index},
-                    "wall_s": 0.01,
-                }
+                payload = trial_body(grant["epoch"], index)
                 t0 = time.perf_counter()
                 r = client.post(path, json=payload)
                 dt = (time.perf_counter() - t0) * 1000
@@ -384,7 +389,8 @@ class Load:
         return _run_clients(len(self.clients), seconds, body)
 
 
-def _create_campaign(base: str, staff: str, name: str, capacity: int) -> dict[str, Any]:
+def _create_campaign(base: str, staff: str, name: str, capacity: int, **settings: Any) -> dict[str, Any]:
+    """Create a campaign (``settings`` override the body's fields); its robots' ids in ``robot_ids``."""
     import httpx
 
     body = {
@@ -397,6 +403,7 @@ def _create_campaign(base: str, staff: str, name: str, capacity: int) -> dict[st
         "auto_fabricate": True,
         "lease_s": 3600,
         "max_attempts": 100,
+        **settings,
     }
     r = httpx.post(
         f"{base}/api/v1/campaigns", json=body, headers={"Authorization": f"Bearer {staff}"}, timeout=60

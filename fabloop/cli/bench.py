@@ -2,7 +2,7 @@
 
 import typer
 
-from fabloop.bench import compare, dashboard, optimizer, planner, service, sim, suite
+from fabloop.bench import compare, dashboard, load, optimizer, planner, service, sim, suite
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -13,3 +13,4 @@ planner.register(app)  # bench planner
 compare.register(app)  # bench compare, bench report
 dashboard.register(app)  # bench dashboard
 suite.register(app)  # bench suite
+load.register(app)  # bench load
