@@ -2,14 +2,21 @@
 
 The JSON document holds the campaign's config, seed and code version, every wafer, robot, trial and
 claim, and the event log, with rows referring to each other by position (wafer ``index``, robot
-``slot``, claim ``epoch``) rather than by database id. Importing it creates a new campaign whose export
-equals the original one except for:
+``slot``, claim ``epoch``) rather than by database id. Importing it creates a new campaign, after the
+document passed every check of :mod:`service.import_validation` as a whole (nothing is written
+otherwise). An import is a copy, not a live lease; its export equals the original one except for:
 
 - the ``id`` fields (new rows get new ids) and ``exported_at``;
 - ``trial_id``/``best_trial_id``, only when the importing database already holds those trial ids (an
-  import into the database it came from): they are then remapped with ``uuid5(original, campaign id)``.
-
-Claims are imported without their token, so an active claim of an export can only lapse and be reaped.
+  import into the database it came from): they are then remapped with ``uuid5(original, campaign id)``;
+- the robots' counts and bests, recomputed from their trials (equal, for an export of this server);
+- the leases: an active claim is imported ``released`` (``end_reason`` :data:`IMPORT_END_REASON`, ended at
+  the import), and its ``claimed`` robot ``ready`` with the attempt given back, as a release does; the
+  worker holding it on the source server cannot reach this one;
+- the events: each imported event keeps its kind, time, actor and data, and its data gains
+  ``"imported": true`` (:data:`IMPORTED_MARK`), which no event of this server's own has; and the log
+  gains one ``campaign_imported`` event by whoever imported it, naming the source campaign (name, id),
+  its export time and code version, and the leases ended.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ import uuid
 from datetime import UTC, datetime
 from typing import Annotated, Any, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.orm import Session
@@ -31,6 +38,7 @@ from service.auth import Principal
 from service.config import code_version
 from service.context import ServiceContext
 from service.errors import ImportInvalid, InvalidInput
+from service.import_validation import check_document, recounted
 from service.models import Campaign, Claim, ControllerTrial, Event, Robot, Wafer
 from service.schemas import (
     DEFAULT_PRECISION_MM,
@@ -50,6 +58,11 @@ from service.views import document
 
 EXPORT_FORMAT: Final = "fabloop-campaign"
 EXPORT_VERSION: Final = 1
+#: The key an imported event's data carries (``true``): the event was copied from an export, not made
+#: by this server.
+IMPORTED_MARK: Final = "imported"
+#: Why an imported active claim is ended (``end_reason`` of the ``released`` claim).
+IMPORT_END_REASON: Final = "imported: the lease stays with the server it was exported from"
 
 _Strict = ConfigDict(extra="forbid", allow_inf_nan=False)
 #: Every integer of a document fits the database's INTEGER (SQLite would store more, PostgreSQL not), so
@@ -361,70 +374,9 @@ def export_campaign(session: Session, campaign_id: int, *, fmt: str, level: str)
 # ----------------------------------------------------------------------------- import
 
 
-def _check_document(doc: CampaignExport) -> CampaignCreate:
-    """Domain checks an export document must pass before anything is written.
-
-    Returns:
-        The campaign's settings as a new campaign would have them (fabrication defaults filled in).
-    """
-    c = doc.campaign
-    try:
-        settings = CampaignCreate(
-            name=c.name,
-            strategy=c.strategy,
-            morphology_space=c.morphology_space,
-            controller_space=c.controller_space,
-            wafer_capacity=c.wafer_capacity,
-            wafer_budget=c.wafer_budget,
-            trials_per_robot=c.trials_per_robot,
-            n_init_controllers=c.n_init_controllers,
-            init_design=c.init_design,
-            ucb=c.ucb,
-            seed=c.seed,
-            auto_fabricate=c.auto_fabricate,
-            lease_s=c.lease_s,
-            max_attempts=c.max_attempts,
-            evaluators=c.evaluators or list(EVALUATOR_KINDS),
-            max_failures=c.max_failures,
-            nominal_dimensions_mm=c.nominal_dimensions_mm,
-            fabrication_precision_mm=c.fabrication_precision_mm,
-            notes=c.notes,
-        )
-    except ValidationError as exc:
-        raise ImportInvalid(f"campaign config is invalid: {exc.errors()[0]['msg']}") from None
-    d_m, d_c = len(c.morphology_space), len(c.controller_space)
-    indices = [w.index for w in doc.wafers]
-    if len(set(indices)) != len(indices):
-        raise ImportInvalid("wafer indices repeat")
-    slots: set[tuple[int, int]] = set()
-    trial_ids: set[uuid.UUID] = set()
-    for w in doc.wafers:
-        for r in w.robots:
-            if (w.index, r.slot) in slots:
-                raise ImportInvalid(f"wafer {w.index} repeats slot {r.slot}")
-            slots.add((w.index, r.slot))
-            if len(r.morphology) != d_m:
-                raise ImportInvalid(
-                    f"wafer {w.index} slot {r.slot}: morphology has {len(r.morphology)} values"
-                )
-            seen = set()
-            for t in r.trials:
-                if len(t.controller) != d_c or t.index in seen or t.trial_id in trial_ids:
-                    raise ImportInvalid(f"wafer {w.index} slot {r.slot}: trial {t.index} is inconsistent")
-                seen.add(t.index)
-                trial_ids.add(t.trial_id)
-    for cl in doc.claims:
-        if (cl.wafer_index, cl.slot) not in slots:
-            raise ImportInvalid(f"claim of unknown robot (wafer {cl.wafer_index}, slot {cl.slot})")
-    for e in doc.events:
-        if e.robot_at is not None and tuple(e.robot_at) not in slots:
-            raise ImportInvalid(f"event of unknown robot {list(e.robot_at)}")
-        if e.wafer_index is not None and e.wafer_index not in set(indices):
-            raise ImportInvalid(f"event of unknown wafer {e.wafer_index}")
-    return settings
-
-
-def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreate) -> int:
+def _write_import(
+    session: Session, doc: CampaignExport, settings: CampaignCreate, now: datetime, actor: str
+) -> int:
     c = doc.campaign
     evaluators = c.evaluators or list(EVALUATOR_KINDS)
     campaign = Campaign(
@@ -453,6 +405,7 @@ def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreat
 
     robot_ids: dict[tuple[int, int], int] = {}
     wafer_ids: dict[int, int] = {}
+    ended: list[tuple[int, int]] = []
     pending_trials: list[tuple[Robot, TrialExport]] = []
     for w in doc.wafers:
         wafer = Wafer(
@@ -462,12 +415,18 @@ def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreat
         session.flush()
         wafer_ids[w.index] = wafer.id
         for r in w.robots:
-            robot = Robot(
-                wafer_id=wafer.id,
-                campaign_id=campaign.id,
-                **r.model_dump(exclude={"id", "trials", "best_trial_id"}) | {"status": r.status.value},
-                best_trial_id=tid(r.best_trial_id),
-            )
+            fields = r.model_dump(exclude={"id", "trials"}) | recounted(r) | {"status": r.status.value}
+            if r.status == RobotStatus.CLAIMED:
+                # its lease stays with the source server: ready again, the attempt given back
+                fields |= {
+                    "status": RobotStatus.READY.value,
+                    "claimed_by": None,
+                    "attempts": max(0, r.attempts - 1),
+                    "ready_at": now,
+                }
+                ended.append((w.index, r.slot))
+            robot = Robot(wafer_id=wafer.id, campaign_id=campaign.id, **fields)
+            robot.best_trial_id = tid(robot.best_trial_id)
             session.add(robot)
             session.flush()
             robot_ids[(w.index, r.slot)] = robot.id
@@ -475,12 +434,10 @@ def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreat
     claim_ids: dict[tuple[int, int], int] = {}
     for cl in doc.claims:
         rid = robot_ids[(cl.wafer_index, cl.slot)]
-        claim = Claim(
-            robot_id=rid,
-            campaign_id=campaign.id,
-            token_id=None,
-            **cl.model_dump(exclude={"id", "wafer_index", "slot"}) | {"status": cl.status.value},
-        )
+        fields = cl.model_dump(exclude={"id", "wafer_index", "slot"}) | {"status": cl.status.value}
+        if cl.status == ClaimStatus.ACTIVE:
+            fields |= {"status": ClaimStatus.RELEASED.value, "ended_at": now, "end_reason": IMPORT_END_REASON}
+        claim = Claim(robot_id=rid, campaign_id=campaign.id, token_id=None, **fields)
         session.add(claim)
         session.flush()
         claim_ids[(rid, cl.epoch)] = claim.id
@@ -502,11 +459,25 @@ def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreat
                 at=e.at,
                 kind=e.kind,
                 actor=e.actor,
-                data=e.data,
+                data=e.data | {IMPORTED_MARK: True},
                 wafer_id=wafer_ids.get(e.wafer_index) if e.wafer_index is not None else None,
                 robot_id=robot_ids.get((e.robot_at[0], e.robot_at[1])) if e.robot_at is not None else None,
             )
         )
+    session.flush()
+    repository.add_event(
+        session,
+        campaign_id=campaign.id,
+        kind="campaign_imported",
+        at=now,
+        actor=actor,
+        source_campaign=c.name,
+        source_campaign_id=c.id,
+        exported_at=doc.exported_at.isoformat(),
+        code_version=doc.code_version,
+        trial_ids_remapped=clash,
+        leases_ended=[list(at) for at in ended],
+    )
     session.flush()
     return campaign.id
 
@@ -514,16 +485,20 @@ def _write_import(session: Session, doc: CampaignExport, settings: CampaignCreat
 def import_campaign(ctx: ServiceContext, doc: CampaignExport, principal: Principal) -> CampaignPublic:
     """Create a new campaign from an export document (one transaction; nothing written on error).
 
+    The document is checked as a whole first (:func:`service.import_validation.check_document`); its
+    counts and bests are recomputed, its active leases ended and its events marked imported (the
+    module's docstring).
+
     Raises:
         ImportInvalid: if the document is inconsistent, breaks a database constraint or holds a value
             the database cannot store.
     """
-    settings = _check_document(doc)
+    settings = check_document(doc)
 
     def write(session: Session) -> CampaignPublic:
         try:
             with session.begin_nested():
-                campaign_id = _write_import(session, doc, settings)
+                campaign_id = _write_import(session, doc, settings, ctx.clock.now(), principal.actor)
         except (IntegrityError, DataError) as exc:
             # DataError: a value the column cannot hold (an integer above INTEGER, a NUL in text on
             # PostgreSQL) is the document's fault, not the server's

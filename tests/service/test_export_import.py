@@ -20,6 +20,18 @@ def _strip(doc: Any) -> Any:
     return doc
 
 
+def as_imported(original: dict[str, Any], again: dict[str, Any]) -> dict[str, Any]:
+    """The export ``original`` as its import's export must read (service/exports.py): every event marked
+    imported, then the import's own ``campaign_imported`` event (taken from ``again``, checked here)."""
+    own = again["events"][-1]
+    assert own["kind"] == "campaign_imported" and own["actor"].startswith("staff:"), own
+    assert own["data"]["source_campaign"] == original["campaign"]["name"]
+    assert own["data"]["source_campaign_id"] == original["campaign"]["id"]
+    assert own["data"]["exported_at"] == original["exported_at"].replace("Z", "+00:00")
+    events = [e | {"data": e["data"] | {"imported": True}} for e in original["events"]]
+    return original | {"events": [*events, own]}
+
+
 def _finished_campaign(api: Api) -> int:
     c = api.post("/api/v1/campaigns", small_campaign(auto_fabricate=False, wafer_budget=2)).json()
     w0 = api.get(f"/api/v1/campaigns/{c['id']}/wafers").json()["items"][0]
@@ -57,7 +69,7 @@ def test_export_import_round_trip(api: Api) -> None:
     assert imported["best"]["reward"] == api.get(f"/api/v1/campaigns/{cid}").json()["best"]["reward"]
     again = api.get(f"/api/v1/campaigns/{imported['id']}/export").json()
     # same database: the trial ids clashed and were remapped; everything else is identical
-    a, b = _strip(original), _strip(again)
+    a, b = _strip(as_imported(original, again)), _strip(again)
     ids_a = [t["trial_id"] for w in a["wafers"] for r in w["robots"] for t in r["trials"]]
     ids_b = [t["trial_id"] for w in b["wafers"] for r in w["robots"] for t in r["trials"]]
     assert len(ids_a) == len(ids_b) and not set(ids_a) & set(ids_b)
@@ -86,7 +98,7 @@ def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> Non
         h = {"Authorization": f"Bearer {add_tokens(other)['staff']}"}
         new = client.post("/api/v1/campaigns/import", json=original, headers=h).json()
         again = client.get(f"/api/v1/campaigns/{new['id']}/export", headers=h).json()
-    assert _strip(original) == _strip(again)
+    assert _strip(as_imported(original, again)) == _strip(again)
 
 
 def test_import_rejects_bad_documents_and_writes_nothing(api: Api) -> None:
