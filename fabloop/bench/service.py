@@ -48,6 +48,9 @@ TARGET_GROWTH = 1.5
 PG_ADMIN_URL = os.environ.get(
     "FABLOOP_BENCH_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 )
+#: The server's per-token limits off: this benchmark measures throughput, its clients post and claim as
+#: fast as they can (``fabloop bench flood`` measures the limits).
+NO_LIMITS_ENV = {"FABLOOP_RATE_LIMIT_PER_S": "0", "FABLOOP_CLAIM_ABANDON_LIMIT": "0"}
 #: Robots of the filler campaign that receives the bulk-inserted trials.
 FILLER_ROBOTS = 64
 #: Rows per bulk-insert batch.
@@ -154,10 +157,15 @@ def bench_tokens(url: str, n_workers: int) -> tuple[str, list[str]]:
 
 @contextmanager
 def server_process(
-    url: str, log_path: Path, processes: int = 1, tree: Path | None = None
+    url: str,
+    log_path: Path,
+    processes: int = 1,
+    tree: Path | None = None,
+    env: dict[str, str] | None = None,
 ) -> Iterator[tuple[str, int]]:
     """``fabloop serve`` on 127.0.0.1 in a subprocess; yields its base URL and pid once ``/health``
-    answers. With ``tree`` the server runs from that checkout (its cwd, first on ``PYTHONPATH``)."""
+    answers. With ``tree`` the server runs from that checkout (its cwd, first on ``PYTHONPATH``);
+    ``env`` adds ``FABLOOP_*`` settings (e.g. :data:`NO_LIMITS_ENV`)."""
 
     port = free_port()
     cmd = [
@@ -178,7 +186,8 @@ def server_process(
         str(processes),
     ]
     log_path.unlink(missing_ok=True)
-    server = ProcessGroup(cmd, log_path, env=_server_env(url, tree), cwd=tree, stop_timeout_s=15.0).start()
+    server_env = _server_env(url, tree) | (env or {})
+    server = ProcessGroup(cmd, log_path, env=server_env, cwd=tree, stop_timeout_s=15.0).start()
     base = f"http://127.0.0.1:{port}"
     try:
         wait_for_health(base, timeout_s=90, alive=server.alive, log_tail=server.log_tail)
@@ -581,7 +590,7 @@ def run(
         staff, workers = bench_tokens(database.url, clients)
         log_path = Path(tmp) / "server.log"
         say(f"starting fabloop serve on {database.kind} ...")
-        with server_process(database.url, log_path, processes) as (base, pid):
+        with server_process(database.url, log_path, processes, env=NO_LIMITS_ENV) as (base, pid):
 
             def measured_window(fn: Callable[[float], Window]) -> dict[str, Any]:
                 """A window's summary plus the server's CPU milliseconds per acknowledged request (the

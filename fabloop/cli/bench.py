@@ -2,7 +2,7 @@
 
 import typer
 
-from fabloop.bench import compare, dashboard, load, optimizer, planner, service, sim, suite
+from fabloop.bench import compare, dashboard, flood, load, optimizer, planner, service, sim, suite
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -14,3 +14,4 @@ compare.register(app)  # bench compare, bench report
 dashboard.register(app)  # bench dashboard
 suite.register(app)  # bench suite
 load.register(app)  # bench load
+flood.register(app)  # bench flood
