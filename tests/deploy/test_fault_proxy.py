@@ -66,35 +66,71 @@ def _assert_no_stranded_robot(d: Deployment, campaign_id: int) -> None:
     assert all(r["attempts"] <= 1 for r in robots), [(r["id"], r["attempts"]) for r in robots]
 
 
+#: Fault schedules: the rules, and the fewest lost answers each route must have had (exact for "first").
+SCHEDULES: dict[str, tuple[list[tuple[str, str, dict[str, Any]]], dict[str, int], bool]] = {
+    # The first answer of each route lost (and a later one), a dropped and a delayed trial post.
+    "first": (
+        [
+            ("claim", "lose_answer", {"nth": [1, 3]}),
+            ("trial", "lose_answer", {"nth": [1, 9]}),
+            ("trial", "delay", {"nth": [2], "delay_s": DELAY_S}),
+            ("trial", "drop_request", {"nth": [5]}),
+            ("heartbeat", "lose_answer", {"nth": [1]}),
+            ("complete", "lose_answer", {"nth": [1, 4]}),
+        ],
+        {"claim": 2, "trial": 2, "heartbeat": 1, "complete": 2},
+        True,
+    ),
+    # Every 3rd answer of claim, trial post and complete lost, every 7th trial post dropped (6 claims,
+    # 30 trials and 6 completes at least: 2, 10 and 2 lost answers at least).
+    "every": (
+        [
+            ("claim", "lose_answer", {"every": 3}),
+            ("trial", "lose_answer", {"every": 3}),
+            ("trial", "drop_request", {"every": 7}),
+            ("trial", "delay", {"nth": [2], "delay_s": DELAY_S}),
+            ("heartbeat", "lose_answer", {"nth": [1]}),
+            ("complete", "lose_answer", {"every": 3}),
+        ],
+        {"claim": 2, "trial": 10, "heartbeat": 1, "complete": 2},
+        False,
+    ),
+}
+
+
+@pytest.mark.parametrize("schedule", sorted(SCHEDULES))
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_lost_answers_on_every_route_leave_nothing_lost_or_stranded(tmp_path: Path, backend: str) -> None:
+def test_lost_answers_on_every_route_leave_nothing_lost_or_stranded(
+    tmp_path: Path, backend: str, schedule: str
+) -> None:
+    rules, least, exact = SCHEDULES[schedule]
     with _proxied(tmp_path, backend, wafer_capacity=3, wafer_budget=2, trials_per_robot=5) as (
         d,
         campaign,
         proxy,
     ):
-        proxy.inject("claim", "lose_answer", nth=[1, 3])
-        proxy.inject("trial", "lose_answer", nth=[1, 9])
-        proxy.inject("trial", "delay", nth=[2], delay_s=DELAY_S)
-        proxy.inject("trial", "drop_request", nth=[5])
-        proxy.inject("heartbeat", "lose_answer", nth=[1])
-        proxy.inject("complete", "lose_answer", nth=[1, 4])
+        for route, fault, how in rules:
+            proxy.inject(route, fault, **how)
         workers = [_start_worker(d, proxy, "w1"), _start_worker(d, proxy, "w2")]
         done = d.wait_campaign_complete(campaign["id"], timeout_s=90)
         codes = [w.stop(timeout_s=20) for w in workers]
         injected = proxy.injected
-        print(f"\n[{backend}] faults: " + ", ".join(f"{i.route}#{i.n} {i.fault}" for i in injected))
+        print(
+            f"\n[{backend}/{schedule}] faults: " + ", ".join(f"{i.route}#{i.n} {i.fault}" for i in injected)
+        )
 
         # Every scripted fault happened, the lost answers after the server had answered 2xx.
         lost = Counter(i.route for i in injected if i.fault == "lose_answer" and i.status is not None)
         assert all(i.status is None or i.status < 300 for i in injected), injected
-        assert lost == {"claim": 2, "trial": 2, "heartbeat": 1, "complete": 2}, lost
+        if exact:
+            assert lost == least, lost
+        assert all(lost[route] >= n for route, n in least.items()), lost
         assert {(i.route, i.fault) for i in injected} >= {("trial", "delay"), ("trial", "drop_request")}
 
         assert codes == [0, 0]
         assert done["counts"]["trials"] == 30
         report = d.ledger(campaign["id"])
-        print(f"[{backend}] ledger: {report.summary()}")
+        print(f"[{backend}/{schedule}] ledger: {report.summary()}")
         assert report.ok and report.acked == 30, report
         _assert_no_stranded_robot(d, campaign["id"])
         # The worker counts each robot completed (a lost complete answer is not a lost lease).
