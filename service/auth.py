@@ -159,6 +159,20 @@ def authenticate_cached(
     return principal
 
 
+def peek_cached(cache: MutableMapping[Any, Any], header: str | None, *, now: datetime) -> Principal | None:
+    """The principal :func:`authenticate_cached` would serve from the cache for this header, if any
+    (``None``: not cached, stale, expired or malformed; never a database lookup)."""
+    try:
+        key = ("token", hash_token(parse_bearer(header)))
+    except Unauthenticated:
+        return None
+    hit = cache.get(key)
+    if hit is None or hit[1] <= time.monotonic() or hit[0].expired(now):
+        return None
+    principal: Principal = hit[0]
+    return principal
+
+
 def forget_token(cache: MutableMapping[Any, Any], token_id: int) -> None:
     """Drop a token from the process cache (after revocation)."""
     for key, value in list(cache.items()):

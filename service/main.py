@@ -33,7 +33,7 @@ from service.dashboard.routes import router as dashboard_router
 from service.db import Database
 from service.errors import FabloopError
 from service.planner import Planner
-from service.ratelimit import TokenBuckets
+from service.ratelimit import RateGuard, TokenBuckets
 from service.reaper import Reaper
 
 log = logging.getLogger(__name__)
@@ -361,5 +361,7 @@ def create_app(
     app.include_router(dashboard_router)  # /dashboard pages + /api/v1 gait and cross-evaluation routes
     app.include_router(apidocs_router)  # /docs
     app.add_middleware(BodyGuard, max_bytes=settings.body_max_bytes, max_depth=settings.json_max_depth)
+    # Outside the body guard: a flood's refusals are answered before its bodies are read and parsed.
+    app.add_middleware(RateGuard, ctx=ctx, buckets=app.state.rate_limiter)
     app.add_middleware(CatchAll)  # outermost of ours: also catches what BodyGuard raises
     return app

@@ -9,6 +9,13 @@ token may send N times the rate (docs/reliability.md §5).
 
 The bucket reads its own monotonic clock (injectable, so tests move time by hand instead of
 sleeping), not the service clock: lease tests freeze that one.
+
+Where: :class:`RateGuard`, an ASGI middleware in front of the app, takes the request from the bucket
+of a token the process has resolved in the last second (``auth.peek_cached``) and answers an empty
+bucket itself, before routing, body checks or the thread pool, so a flood's refusals cost the server
+little; a token not in that cache is taken from its bucket by ``deps.get_principal`` right after it
+authenticates (once per request either way). ``/health`` and dashboard sessions (no bearer header)
+are never limited.
 """
 
 from __future__ import annotations
@@ -16,9 +23,17 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
+from typing import Any
 
+from fastapi.responses import JSONResponse
+
+from service import auth
+from service.context import ServiceContext
 from service.errors import RateLimited
+
+#: The ASGI scope key where :class:`RateGuard` notes the token it already took a request from.
+CHECKED = "fabloop.rate_checked"
 
 
 class TokenBuckets:
@@ -81,3 +96,43 @@ class TokenBuckets:
         """How many tokens have a bucket (only tokens that authenticated)."""
         with self._lock:
             return len(self._buckets)
+
+
+class RateGuard:
+    """ASGI middleware: 429 ``rate_limited`` for a cached token whose bucket is empty (see the module).
+
+    Args:
+        app: The wrapped ASGI app.
+        ctx: The runtime (its token cache and clock).
+        buckets: This process's buckets.
+    """
+
+    def __init__(
+        self, app: Callable[..., Awaitable[None]], *, ctx: ServiceContext, buckets: TokenBuckets
+    ) -> None:
+        self.app = app
+        self.ctx = ctx
+        self.buckets = buckets
+
+    async def __call__(
+        self, scope: dict[str, Any], receive: Callable[..., Any], send: Callable[..., Any]
+    ) -> None:
+        if scope["type"] == "http" and self.buckets.enabled and scope.get("path", "").startswith("/api/"):
+            header = next((v for k, v in scope.get("headers", []) if k.lower() == b"authorization"), None)
+            principal = None
+            if header is not None:
+                principal = auth.peek_cached(
+                    self.ctx.cache, header.decode("latin-1"), now=self.ctx.clock.now()
+                )
+            if principal is not None:
+                try:
+                    self.buckets.check(principal.token_id)
+                except RateLimited as exc:
+                    body = {"code": exc.code, "message": exc.message, "detail": exc.detail}
+                    response = JSONResponse(
+                        status_code=exc.status, content=body, headers={"Retry-After": str(exc.retry_after_s)}
+                    )
+                    await response(scope, receive, send)
+                    return
+                scope[CHECKED] = principal.token_id
+        await self.app(scope, receive, send)

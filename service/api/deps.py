@@ -13,7 +13,7 @@ from typing import Annotated, Any
 from fastapi import Depends, Path, Query, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service import auth
+from service import auth, ratelimit
 from service.auth import Principal
 from service.context import ServiceContext
 from service.schemas import PAGE_MAX, ROW_ID_MAX, ErrorBody, Role
@@ -42,7 +42,8 @@ def get_principal(
     principal = auth.authenticate_cached(
         ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h, now=now)), now=now
     )
-    request.app.state.rate_limiter.check(principal.token_id)
+    if request.scope.get(ratelimit.CHECKED) != principal.token_id:  # not yet taken by the RateGuard
+        request.app.state.rate_limiter.check(principal.token_id)
     return principal
 
 

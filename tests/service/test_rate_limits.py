@@ -99,6 +99,12 @@ def test_rate_limit_answers_429_with_retry_after_and_writes_nothing(rated: Api, 
     assert r.headers["Retry-After"] == "2"  # one request at 0.5/s
     assert body["detail"] == {"rate_per_s": 0.5, "burst": 3, "retry_after_s": 2}
     assert _rows(rated) == before  # the route never ran
+    # The same answer whether the guard in front of the app refuses it (the token resolved in the last
+    # second, as above) or the authentication dependency does (the token not in the process cache).
+    rated.ctx.cache.clear()
+    again = _claim(rated)
+    assert again.status_code == 429 and again.json() == body and again.headers["Retry-After"] == "2"
+    assert _rows(rated) == before
     # Every route of that token is limited, not only claims.
     assert rated.get("/api/v1/campaigns", role="worker").status_code == 429
     # Another token is not.
