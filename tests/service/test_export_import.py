@@ -4,32 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
-from typing import Any
 
+from import_documents import as_imported, physical_campaign, strip
 from service_helpers import Api, run_worker, small_campaign, trial_body
 
 from service.clock import FakeClock
-
-
-def _strip(doc: Any) -> Any:
-    """Drop the fields an import may change (documented in service/exports.py)."""
-    if isinstance(doc, dict):
-        return {k: _strip(v) for k, v in doc.items() if k not in ("id", "exported_at")}
-    if isinstance(doc, list):
-        return [_strip(v) for v in doc]
-    return doc
-
-
-def as_imported(original: dict[str, Any], again: dict[str, Any]) -> dict[str, Any]:
-    """The export ``original`` as its import's export must read (service/exports.py): every event marked
-    imported, then the import's own ``campaign_imported`` event (taken from ``again``, checked here)."""
-    own = again["events"][-1]
-    assert own["kind"] == "campaign_imported" and own["actor"].startswith("staff:"), own
-    assert own["data"]["source_campaign"] == original["campaign"]["name"]
-    assert own["data"]["source_campaign_id"] == original["campaign"]["id"]
-    assert own["data"]["exported_at"] == original["exported_at"].replace("Z", "+00:00")
-    events = [e | {"data": e["data"] | {"imported": True}} for e in original["events"]]
-    return original | {"events": [*events, own]}
 
 
 def _finished_campaign(api: Api) -> int:
@@ -69,7 +48,7 @@ def test_export_import_round_trip(api: Api) -> None:
     assert imported["best"]["reward"] == api.get(f"/api/v1/campaigns/{cid}").json()["best"]["reward"]
     again = api.get(f"/api/v1/campaigns/{imported['id']}/export").json()
     # same database: the trial ids clashed and were remapped; everything else is identical
-    a, b = _strip(as_imported(original, again)), _strip(again)
+    a, b = strip(as_imported(original, again)), strip(again)
     ids_a = [t["trial_id"] for w in a["wafers"] for r in w["robots"] for t in r["trials"]]
     ids_b = [t["trial_id"] for w in b["wafers"] for r in w["robots"] for t in r["trials"]]
     assert len(ids_a) == len(ids_b) and not set(ids_a) & set(ids_b)
@@ -80,6 +59,30 @@ def test_export_import_round_trip(api: Api) -> None:
                 for t in robot["trials"]:
                     t.pop("trial_id")
     assert a == b
+
+
+def test_physical_campaign_round_trip(api: Api) -> None:
+    cid = physical_campaign(api)
+    original = api.get(f"/api/v1/campaigns/{cid}/export").json()
+    r = api.post("/api/v1/campaigns/import", original)
+    assert r.status_code == 201, r.text
+    imported = r.json()
+    assert imported["status"] == "active"
+    assert imported["best"]["reward"] == api.get(f"/api/v1/campaigns/{cid}").json()["best"]["reward"] == 9.0
+    again = api.get(f"/api/v1/campaigns/{imported['id']}/export").json()
+    a, b = strip(as_imported(original, again)), strip(again)
+    for doc in (a, b):
+        for w in doc["wafers"]:
+            for robot in w["robots"]:
+                robot.pop("best_trial_id")
+                for t in robot["trials"]:
+                    t.pop("trial_id")
+    assert a == b
+    # the copy's robot whose lease was ended is ready: a worker claims it and goes on from its trial
+    wafer2 = api.get(f"/api/v1/campaigns/{imported['id']}/wafers").json()["items"][2]
+    g = api.post("/api/v1/claims", {"worker_name": "stand-2", "campaign_id": imported["id"]}, role="worker_b")
+    assert g.status_code == 201, g.text
+    assert g.json()["robot"]["wafer_id"] == wafer2["id"]
 
 
 def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> None:
@@ -98,7 +101,7 @@ def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> Non
         h = {"Authorization": f"Bearer {add_tokens(other)['staff']}"}
         new = client.post("/api/v1/campaigns/import", json=original, headers=h).json()
         again = client.get(f"/api/v1/campaigns/{new['id']}/export", headers=h).json()
-    assert _strip(as_imported(original, again)) == _strip(again)
+    assert strip(as_imported(original, again)) == strip(again)
 
 
 def test_import_rejects_bad_documents_and_writes_nothing(api: Api) -> None:
