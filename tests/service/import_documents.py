@@ -35,6 +35,16 @@ def strip(doc: Any) -> Any:
     return doc
 
 
+def without_trial_ids(doc: Any) -> Any:
+    """A stripped document without its trial ids (remapped by an import into the same database)."""
+    for w in doc["wafers"]:
+        for robot in w["robots"]:
+            robot.pop("best_trial_id")
+            for t in robot["trials"]:
+                t.pop("trial_id")
+    return doc
+
+
 def as_imported(original: dict[str, Any], again: dict[str, Any]) -> dict[str, Any]:
     """The export ``original`` as its import's export must read (service/exports.py): every event marked
     imported, then the import's own ``campaign_imported`` event (taken from ``again``, checked here);

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 
-from import_documents import as_imported, physical_campaign, strip
+from import_documents import as_imported, physical_campaign, strip, without_trial_ids
 from service_helpers import Api, run_worker, small_campaign, trial_body
 
 from service.clock import FakeClock
@@ -52,13 +52,7 @@ def test_export_import_round_trip(api: Api) -> None:
     ids_a = [t["trial_id"] for w in a["wafers"] for r in w["robots"] for t in r["trials"]]
     ids_b = [t["trial_id"] for w in b["wafers"] for r in w["robots"] for t in r["trials"]]
     assert len(ids_a) == len(ids_b) and not set(ids_a) & set(ids_b)
-    for doc in (a, b):
-        for w in doc["wafers"]:
-            for robot in w["robots"]:
-                robot.pop("best_trial_id")
-                for t in robot["trials"]:
-                    t.pop("trial_id")
-    assert a == b
+    assert without_trial_ids(a) == without_trial_ids(b)
 
 
 def test_physical_campaign_round_trip(api: Api) -> None:
@@ -71,13 +65,7 @@ def test_physical_campaign_round_trip(api: Api) -> None:
     assert imported["best"]["reward"] == api.get(f"/api/v1/campaigns/{cid}").json()["best"]["reward"] == 9.0
     again = api.get(f"/api/v1/campaigns/{imported['id']}/export").json()
     a, b = strip(as_imported(original, again)), strip(again)
-    for doc in (a, b):
-        for w in doc["wafers"]:
-            for robot in w["robots"]:
-                robot.pop("best_trial_id")
-                for t in robot["trials"]:
-                    t.pop("trial_id")
-    assert a == b
+    assert without_trial_ids(a) == without_trial_ids(b)
     # the copy's robot whose lease was ended is ready: a worker claims it and goes on from its trial
     wafer2 = api.get(f"/api/v1/campaigns/{imported['id']}/wafers").json()["items"][2]
     g = api.post("/api/v1/claims", {"worker_name": "stand-2", "campaign_id": imported["id"]}, role="worker_b")
