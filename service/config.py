@@ -41,6 +41,9 @@ class Settings(BaseSettings):
             60 s leases and 16 claims; about 25/s at the cap of 16 claims with the tests' 2 s leases), so
             the default is far above any normal worker or CLI. Dashboard sessions are not limited.
         rate_limit_burst: Requests a token may send at once after a quiet spell (the bucket's size).
+        rate_limit_hold_s: How long the server holds a ``rate_limited`` refusal before sending it (at
+            most its ``Retry-After``; ``0``: at once), so a flooding client's connections wait rather
+            than send again at once (a well-behaved client waits ``Retry-After`` anyway).
         claim_abandon_limit: Claims a token may abandon (release without a trial, or let lapse) within
             ``claim_abandon_window_s`` before its claims are throttled (``0``: never throttled).
         claim_abandon_window_s: The window over which abandons are counted.
@@ -66,6 +69,7 @@ class Settings(BaseSettings):
     max_active_claims: int = Field(default=16, ge=1, le=10_000)
     rate_limit_per_s: float = Field(default=50.0, ge=0, le=1_000_000)
     rate_limit_burst: int = Field(default=100, ge=1, le=1_000_000)
+    rate_limit_hold_s: float = Field(default=1.0, ge=0, le=60)
     claim_abandon_limit: int = Field(default=10, ge=0, le=1_000_000)
     claim_abandon_window_s: float = Field(default=3600.0, gt=0, le=7 * 86400)
     claim_throttle_base_s: float = Field(default=10.0, gt=0, le=86400)

@@ -12,14 +12,15 @@ sleeping), not the service clock: lease tests freeze that one.
 
 Where: :class:`RateGuard`, an ASGI middleware in front of the app, takes the request from the bucket
 of a token the process has resolved in the last second (``auth.peek_cached``) and answers an empty
-bucket itself, before routing, body checks or the thread pool, so a flood's refusals cost the server
-little; a token not in that cache is taken from its bucket by ``deps.get_principal`` right after it
+bucket itself, before routing, body checks or the thread pool, and holds the refusal for up to
+``rate_limit_hold_s`` first, so a flood's refusals cost the server little and its connections wait; a token not in that cache is taken from its bucket by ``deps.get_principal`` right after it
 authenticates (once per request either way). ``/health`` and dashboard sessions (no bearer header)
 are never limited.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import threading
 import time
@@ -105,14 +106,23 @@ class RateGuard:
         app: The wrapped ASGI app.
         ctx: The runtime (its token cache and clock).
         buckets: This process's buckets.
+        hold_s: How long a refusal is held before it is sent (at most the wait it announces): a
+            flooding client's connections wait instead of sending again at once, so its refusals
+            cost the event loop a sleep, not a request each (``Settings.rate_limit_hold_s``).
     """
 
     def __init__(
-        self, app: Callable[..., Awaitable[None]], *, ctx: ServiceContext, buckets: TokenBuckets
+        self,
+        app: Callable[..., Awaitable[None]],
+        *,
+        ctx: ServiceContext,
+        buckets: TokenBuckets,
+        hold_s: float = 0.0,
     ) -> None:
         self.app = app
         self.ctx = ctx
         self.buckets = buckets
+        self.hold_s = hold_s
 
     async def __call__(
         self, scope: dict[str, Any], receive: Callable[..., Any], send: Callable[..., Any]
@@ -128,6 +138,8 @@ class RateGuard:
                 try:
                     self.buckets.check(principal.token_id)
                 except RateLimited as exc:
+                    if self.hold_s > 0:
+                        await asyncio.sleep(min(self.hold_s, float(exc.retry_after_s)))
                     body = {"code": exc.code, "message": exc.message, "detail": exc.detail}
                     response = JSONResponse(
                         status_code=exc.status, content=body, headers={"Retry-After": str(exc.retry_after_s)}

@@ -11,7 +11,9 @@ a trial every 0.05-0.15 s, a heartbeat every ``lease_s / 3``, complete) for ``--
    threads as fast as the server answers (the security probe's flood, docs/reliability.md §5).
 
 The figure is the victims' p99 over every request they made (per route too), and the goal is flood
-p99 <= 2x alone p99. The flooder's answers are counted by status (200 admitted, 429 limited).
+p99 <= 2x alone p99. The flooder's answers are counted by status (200 admitted, 429 limited); the
+server's CPU seconds per phase and the flooding process's own are reported too (they share the
+machine's cores).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from fabloop.bench.service import (
     _create_campaign,
     _tail,
     bench_tokens,
+    cpu_seconds,
     fresh_database,
     server_process,
 )
@@ -98,13 +101,19 @@ def _flood_process(
             for k, v in mine.items():
                 counts[k] = counts.get(k, 0) + v
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     pool = [threading.Thread(target=target) for _ in range(threads)]
     for t in pool:
         t.start()
     for t in pool:
         t.join()
-    out.put({"seconds": round(time.perf_counter() - started, 2), "answers": counts})
+    out.put(
+        {
+            "seconds": round(time.perf_counter() - started, 2),
+            "client_cpu_s": round(time.process_time() - cpu, 2),
+            "answers": counts,
+        }
+    )
 
 
 # ----------------------------------------------------------------------------- the victims
@@ -152,6 +161,10 @@ def _victims(base: str, tokens: list[str], seconds: float, rng: random.Random) -
 # ----------------------------------------------------------------------------- the run
 
 
+def _spent(before: float | None, after: float | None) -> float | None:
+    return round(after - before, 2) if before is not None and after is not None else None
+
+
 def run(
     *, db: str, victims: int, flood_threads: int, seconds: float, seed: int = 0, progress: bool = True
 ) -> dict[str, Any]:
@@ -178,7 +191,7 @@ def run(
         victim_tokens, flood_token = workers[:victims], workers[victims]
         log_path = Path(tmp) / "server.log"
         say(f"starting fabloop serve on {database.kind} (default limits) ...")
-        with server_process(database.url, log_path) as (base, _pid):
+        with server_process(database.url, log_path) as (base, pid):
             flood_campaign = _create_campaign(base, staff, "flood", capacity=1)
             for phase in ("warm-up", "alone", "flood"):
                 _create_campaign(
@@ -192,7 +205,9 @@ def run(
             ).json()
             _victims(base, victim_tokens, 1.0, rng)  # warm-up: connections, caches
             say(f"alone: {victims} victims x {seconds:g} s ...")
+            c0 = cpu_seconds(pid)
             result["alone"] = _victims(base, victim_tokens, seconds, rng)
+            result["alone"]["server_cpu_s"] = _spent(c0, cpu_seconds(pid))
             say(f"flood: {victims} victims and {flood_threads} flooding threads x {seconds:g} s ...")
             spawn = multiprocessing.get_context("spawn")
             out = spawn.Queue()
@@ -210,7 +225,9 @@ def run(
             )
             flooder.start()
             time.sleep(1.0)  # the flood is under way before the victims start
+            c0 = cpu_seconds(pid)
             result["flood"] = _victims(base, victim_tokens, seconds, rng)
+            result["flood"]["server_cpu_s"] = _spent(c0, cpu_seconds(pid))
             flood = out.get(timeout=120)
             flooder.join(timeout=30)
             answers = flood["answers"]
@@ -235,7 +252,8 @@ def report(r: dict[str, Any]) -> str:
         a = r[phase]["all"]
         lines.append(
             f"  victims {phase:<6} {a['count']:>6,} requests {a['per_s']:>7.1f}/s  p50 {a['p50_ms']:>7.2f} ms  "
-            f"p99 {a['p99_ms']:>7.2f} ms  errors {sum(a['errors'].values())}"
+            f"p99 {a['p99_ms']:>7.2f} ms  errors {sum(a['errors'].values())}  "
+            f"server CPU {a.get('server_cpu_s')} s"
         )
         for route, s in r[phase]["routes"].items():
             lines.append(
@@ -243,7 +261,8 @@ def report(r: dict[str, Any]) -> str:
             )
     f = r["flooder"]
     lines.append(
-        f"  flooder: {f['per_s']:.0f} requests/s, {f['admitted_per_s']:.0f}/s admitted; answers {f['answers']}"
+        f"  flooder: {f['per_s']:.0f} requests/s, {f['admitted_per_s']:.0f}/s admitted; answers {f['answers']}; "
+        f"its own CPU {f.get('client_cpu_s')} s"
     )
     lines.append(
         f"victims' p99 with the flood / alone: {r['p99_ratio']}x (goal <= {r['target_ratio']:g}x): "

@@ -50,8 +50,8 @@ def _limited(db_url: str, ticks: Ticks, **limits: Any) -> Iterator[Api]:
 
 @pytest.fixture
 def rated(db_url: str, ticks: Ticks) -> Iterator[Api]:
-    """Rate limit 0.5 request/s, bursts of 3; no abandon throttle."""
-    yield from _limited(db_url, ticks, rate_limit_per_s=0.5, rate_limit_burst=3)
+    """Rate limit 0.5 request/s, bursts of 3, refusals sent at once (not held); no abandon throttle."""
+    yield from _limited(db_url, ticks, rate_limit_per_s=0.5, rate_limit_burst=3, rate_limit_hold_s=0.0)
 
 
 #: The server's defaults for the abandon throttle (what production runs).
