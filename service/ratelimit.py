@@ -13,7 +13,8 @@ sleeping), not the service clock: lease tests freeze that one.
 Where: :class:`RateGuard`, an ASGI middleware in front of the app, takes the request from the bucket
 of a token the process has resolved in the last second (``auth.peek_cached``) and answers an empty
 bucket itself, before routing, body checks or the thread pool, and holds the refusal for up to
-``rate_limit_hold_s`` first, so a flood's refusals cost the server little and its connections wait; a token not in that cache is taken from its bucket by ``deps.get_principal`` right after it
+``rate_limit_hold_s`` first, so a flood's refusals cost the server little and its connections wait.
+A token not in that cache is taken from its bucket by ``deps.get_principal`` right after it
 authenticates (once per request either way). ``/health`` and dashboard sessions (no bearer header)
 are never limited.
 """

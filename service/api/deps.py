@@ -91,7 +91,8 @@ Start = Annotated[
 
 
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` entries documenting ErrorBody answers (400, 401 and 422 on every route)."""
+    """OpenAPI ``responses`` entries documenting ErrorBody answers (400, 401, 422 and 429, the token's
+    request rate, on every route)."""
     text = {
         400: "Malformed request body (not UTF-8, not JSON, duplicate keys, nested too deep)",
         401: "Missing, malformed, revoked or expired token",
@@ -105,4 +106,4 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         "(claim_cap_reached) or its recent abandoned claims (claim_throttled); retry after Retry-After seconds",
         503: "Database or optimizer unavailable",
     }
-    return {c: {"model": ErrorBody, "description": text[c]} for c in (400, 401, 422, *codes)}
+    return {c: {"model": ErrorBody, "description": text[c]} for c in (400, 401, 422, 429, *codes)}
