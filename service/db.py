@@ -17,7 +17,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -157,6 +157,16 @@ class Database:
         # Closing the session ends (rolls back) the transaction without expiring loaded objects.
         with self._reader() as session:
             return fn(session)
+
+    @contextlib.contextmanager
+    def snapshot(self) -> Iterator[Session]:
+        """A read session over one consistent snapshot for as long as the block runs (a streamed export
+        reads its pages in it): REPEATABLE READ on PostgreSQL; on SQLite a read transaction already
+        keeps the snapshot of its first read (WAL). Rolled back at the end: it writes nothing."""
+        with self._reader() as session:
+            if self.dialect == "postgresql":
+                session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+            yield session
 
     def dispose(self) -> None:
         """Close every pooled connection."""

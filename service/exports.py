@@ -25,6 +25,8 @@ import csv
 import io
 import json
 import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Annotated, Any, Final, Literal
 
@@ -212,60 +214,165 @@ class CampaignExport(BaseModel):
 # ----------------------------------------------------------------------------- export
 
 
-def build_export(session: Session, campaign_id: int, now: datetime | None = None) -> CampaignExport:
-    """Gather a campaign into its export document.
+#: Rows per page of a streamed export: claims and events are read this many at a time; wafers one at a
+#: time, each with its robots and their trials.
+EXPORT_PAGE_ROWS: Final = 1000
+
+
+@dataclass
+class _Places:
+    """Where each row of a campaign is in the lab's terms: wafer ids → index, robot ids → (wafer index,
+    slot), claim ids → epoch (small integer maps; the documents themselves are read in pages)."""
+
+    wafer_index: dict[int, int]
+    robot_at: dict[int, tuple[int, int]]
+    claim_epoch: dict[int, int]
+
+
+def _places(session: Session, campaign_id: int) -> _Places:
+    wafers = dict(
+        session.execute(select(Wafer.id, Wafer.index).where(Wafer.campaign_id == campaign_id)).all()
+    )
+    robots = session.execute(
+        select(Robot.id, Robot.wafer_id, Robot.slot).where(Robot.campaign_id == campaign_id)
+    ).all()
+    epochs = session.execute(select(Claim.id, Claim.epoch).where(Claim.campaign_id == campaign_id)).all()
+    return _Places(
+        wafer_index=wafers,
+        robot_at={rid: (wafers[wid], slot) for rid, wid, slot in robots},
+        claim_epoch=dict(epochs),
+    )
+
+
+def _wafer_docs(session: Session, campaign_id: int, places: _Places) -> Iterator[WaferExport]:
+    """The campaign's wafers by index, one at a time, each with its robots and their trials."""
+    for w in repository.list_wafers(session, campaign_id):
+        robots = repository.robots_of_wafers(session, [w.id])[w.id]
+        trials: dict[int, list[ControllerTrial]] = {}
+        stmt = (
+            select(ControllerTrial)
+            .where(ControllerTrial.robot_id.in_([r.id for r in robots]))
+            .order_by(ControllerTrial.robot_id, ControllerTrial.index)
+        )
+        for t in session.scalars(stmt):
+            trials.setdefault(t.robot_id, []).append(t)
+        robot_docs = [
+            document(
+                RobotExport,
+                r,
+                trials=[
+                    document(
+                        TrialExport, t, claim_epoch=places.claim_epoch.get(t.claim_id) if t.claim_id else None
+                    )
+                    for t in trials.get(r.id, [])
+                ],
+            )
+            for r in robots
+        ]
+        yield document(WaferExport, w, robots=robot_docs)
+        session.expunge_all()  # a page read is a page forgotten
+
+
+def _paged(session: Session, model: type[Claim] | type[Event], campaign_id: int) -> Iterator[Any]:
+    """A campaign's claims or events by id, read :data:`EXPORT_PAGE_ROWS` at a time."""
+    after = 0
+    while True:
+        stmt = (
+            select(model)
+            .where(model.campaign_id == campaign_id, model.id > after)
+            .order_by(model.id)
+            .limit(EXPORT_PAGE_ROWS)
+        )
+        page: list[Claim | Event] = list(session.scalars(stmt))
+        yield from page
+        if len(page) < EXPORT_PAGE_ROWS:
+            return
+        after = page[-1].id
+        session.expunge_all()
+
+
+def _claim_docs(session: Session, campaign_id: int, places: _Places) -> Iterator[ClaimExport]:
+    for cl in _paged(session, Claim, campaign_id):
+        w_index, slot = places.robot_at[cl.robot_id]
+        yield document(ClaimExport, cl, wafer_index=w_index, slot=slot)
+
+
+def _event_docs(session: Session, campaign_id: int, places: _Places) -> Iterator[EventExport]:
+    for e in _paged(session, Event, campaign_id):
+        yield document(
+            EventExport,
+            e,
+            wafer_index=places.wafer_index.get(e.wafer_id) if e.wafer_id else None,
+            robot_at=places.robot_at.get(e.robot_id) if e.robot_id else None,
+        )
+
+
+def _head(session: Session, campaign_id: int, now: datetime | None) -> CampaignExport:
+    """The document without its rows (empty ``wafers``, ``claims`` and ``events``).
 
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    c = repository.get(session, Campaign, campaign_id)
-    wafers = repository.list_wafers(session, campaign_id)
-    robots = repository.robots_of_wafers(session, [w.id for w in wafers])
-    where: dict[int, tuple[int, int]] = {}
-    wafer_index = {w.id: w.index for w in wafers}
-    trials_by_robot: dict[int, list[ControllerTrial]] = {}
-    stmt = (
-        select(ControllerTrial)
-        .where(ControllerTrial.campaign_id == campaign_id)
-        .order_by(ControllerTrial.robot_id, ControllerTrial.index)
-    )
-    for t in session.scalars(stmt):
-        trials_by_robot.setdefault(t.robot_id, []).append(t)
-    claims = repository.campaign_claims(session, campaign_id)
-    claim_epoch = {cl.id: cl.epoch for cl in claims}
-    wafer_docs = []
-    for w in wafers:
-        robot_docs = []
-        for r in robots[w.id]:
-            where[r.id] = (w.index, r.slot)
-            trials = [
-                document(TrialExport, t, claim_epoch=claim_epoch.get(t.claim_id) if t.claim_id else None)
-                for t in trials_by_robot.get(r.id, [])
-            ]
-            robot_docs.append(document(RobotExport, r, trials=trials))
-        wafer_docs.append(document(WaferExport, w, robots=robot_docs))
-    claim_docs = [
-        document(ClaimExport, cl, wafer_index=where[cl.robot_id][0], slot=where[cl.robot_id][1])
-        for cl in claims
-    ]
-    event_docs = [
-        document(
-            EventExport,
-            e,
-            wafer_index=wafer_index.get(e.wafer_id) if e.wafer_id else None,
-            robot_at=where.get(e.robot_id) if e.robot_id else None,
-        )
-        for e in repository.campaign_events(session, campaign_id)
-    ]
-    config = document(CampaignConfigExport, c)
     return CampaignExport(
         code_version=code_version(),
         exported_at=now or datetime.now(UTC),
-        campaign=config,
-        wafers=wafer_docs,
-        claims=claim_docs,
-        events=event_docs,
+        campaign=document(CampaignConfigExport, repository.get(session, Campaign, campaign_id)),
+        wafers=[],
+        claims=[],
+        events=[],
     )
+
+
+def build_export(session: Session, campaign_id: int, now: datetime | None = None) -> CampaignExport:
+    """Gather a campaign into its export document (in memory; :func:`stream_export` streams it).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    head = _head(session, campaign_id, now)
+    places = _places(session, campaign_id)
+    return head.model_copy(
+        update={
+            "wafers": list(_wafer_docs(session, campaign_id, places)),
+            "claims": list(_claim_docs(session, campaign_id, places)),
+            "events": list(_event_docs(session, campaign_id, places)),
+        }
+    )
+
+
+#: How the head of a document ends: its three row lists, empty.
+_EMPTY_ROWS: Final = '"wafers":[],"claims":[],"events":[]}'
+
+
+def stream_export(ctx: ServiceContext, campaign_id: int) -> Iterator[str]:
+    """The JSON export, byte for byte the one :func:`build_export` makes, in pieces: the head, then one
+    wafer at a time and :data:`EXPORT_PAGE_ROWS` claims or events at a time, all read in one snapshot
+    of the database (``Database.snapshot``) held while the pieces are sent.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign (at once, before any piece is made).
+    """
+    ctx.db.read(lambda s: repository.get(s, Campaign, campaign_id))
+    return _pieces(ctx, campaign_id)
+
+
+def _pieces(ctx: ServiceContext, campaign_id: int) -> Iterator[str]:
+    with ctx.db.snapshot() as session:
+        head = _head(session, campaign_id, None).model_dump_json()
+        assert head.endswith(_EMPTY_ROWS)
+        places = _places(session, campaign_id)
+        yield head[: -len(_EMPTY_ROWS)]
+        parts = (
+            ("wafers", _wafer_docs(session, campaign_id, places)),
+            ("claims", _claim_docs(session, campaign_id, places)),
+            ("events", _event_docs(session, campaign_id, places)),
+        )
+        for i, (name, docs) in enumerate(parts):
+            yield f'{"," if i else ""}"{name}":['
+            for j, doc in enumerate(docs):
+                yield ("," if j else "") + doc.model_dump_json()
+            yield "]"
+        yield "}"
 
 
 def _csv(rows: list[dict[str, Any]]) -> str:

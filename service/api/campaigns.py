@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response, status
+from fastapi.responses import StreamingResponse
 
 from service import campaigns, exports, wafers
 from service.api.deps import After, AnyRole, CampaignId, CtxDep, Limit, StaffRole, errors
@@ -84,6 +85,9 @@ def export_campaign(
     format: Literal["json", "csv"] = "json",
     level: Literal["wafers", "robots", "trials", "claims", "events"] = "robots",
 ) -> Response:
-    """The whole campaign as JSON (config, seeds, code version, every row), or one level as CSV."""
+    """The whole campaign as JSON (config, seeds, code version, every row; streamed, one wafer or 1000
+    claims or events at a time), or one level as CSV."""
+    if format == "json":
+        return StreamingResponse(exports.stream_export(ctx, campaign_id), media_type="application/json")
     body, media_type = ctx.db.read(lambda s: exports.export_campaign(s, campaign_id, fmt=format, level=level))
     return Response(content=body, media_type=media_type)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+from datetime import datetime
 
 from import_documents import as_imported, physical_campaign, strip, without_trial_ids
 from service_helpers import Api, run_worker, small_campaign, trial_body
@@ -71,6 +72,23 @@ def test_physical_campaign_round_trip(api: Api) -> None:
     g = api.post("/api/v1/claims", {"worker_name": "stand-2", "campaign_id": imported["id"]}, role="worker_b")
     assert g.status_code == 201, g.text
     assert g.json()["robot"]["wafer_id"] == wafer2["id"]
+
+
+def test_the_streamed_export_is_the_document_byte_for_byte(api: Api, monkeypatch) -> None:
+    from service import exports
+
+    cid = physical_campaign(api)
+    for page in (exports.EXPORT_PAGE_ROWS, 2):  # 2: the claims and the events come in several pages
+        monkeypatch.setattr(exports, "EXPORT_PAGE_ROWS", page)
+        r = api.get(f"/api/v1/campaigns/{cid}/export")
+        assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+        assert "content-length" not in r.headers  # streamed
+        at = datetime.fromisoformat(r.json()["exported_at"])
+        built = api.ctx.db.read(lambda s, at=at: exports.build_export(s, cid, now=at).model_dump_json())
+        assert r.content == built.encode()
+        assert len(r.json()["claims"]) > 2 and len(r.json()["events"]) > 2
+    r = api.get("/api/v1/campaigns/999999/export")
+    assert r.status_code == 404 and r.json()["code"] == "campaign_not_found", r.text
 
 
 def test_import_into_another_database_keeps_trial_ids(api: Api, tmp_path) -> None:
