@@ -253,7 +253,7 @@ def report(r: dict[str, Any]) -> str:
         lines.append(
             f"  victims {phase:<6} {a['count']:>6,} requests {a['per_s']:>7.1f}/s  p50 {a['p50_ms']:>7.2f} ms  "
             f"p99 {a['p99_ms']:>7.2f} ms  errors {sum(a['errors'].values())}  "
-            f"server CPU {a.get('server_cpu_s')} s"
+            f"server CPU {r[phase].get('server_cpu_s')} s"
         )
         for route, s in r[phase]["routes"].items():
             lines.append(
