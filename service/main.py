@@ -362,6 +362,12 @@ def create_app(
     app.include_router(apidocs_router)  # /docs
     app.add_middleware(BodyGuard, max_bytes=settings.body_max_bytes, max_depth=settings.json_max_depth)
     # Outside the body guard: a flood's refusals are answered before its bodies are read and parsed.
-    app.add_middleware(RateGuard, ctx=ctx, buckets=app.state.rate_limiter, hold_s=settings.rate_limit_hold_s)
+    app.add_middleware(
+        RateGuard,
+        ctx=ctx,
+        buckets=app.state.rate_limiter,
+        hold_s=settings.rate_limit_hold_s,
+        in_flight=settings.rate_limit_in_flight,
+    )
     app.add_middleware(CatchAll)  # outermost of ours: also catches what BodyGuard raises
     return app

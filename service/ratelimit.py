@@ -110,6 +110,9 @@ class RateGuard:
         hold_s: How long a refusal is held before it is sent (at most the wait it announces): a
             flooding client's connections wait instead of sending again at once, so its refusals
             cost the event loop a sleep, not a request each (``Settings.rate_limit_hold_s``).
+        in_flight: Requests of one token run at once (``0``: no cap); the others wait their turn here,
+            without a thread or a connection, so a flood's admitted writes do not all contend with
+            other tokens' at once (``Settings.rate_limit_in_flight``).
     """
 
     def __init__(
@@ -119,11 +122,17 @@ class RateGuard:
         ctx: ServiceContext,
         buckets: TokenBuckets,
         hold_s: float = 0.0,
+        in_flight: int = 0,
     ) -> None:
         self.app = app
         self.ctx = ctx
         self.buckets = buckets
         self.hold_s = hold_s
+        self.in_flight = in_flight
+        #: token id -> the semaphore of its requests in flight (made on the event loop, for tokens that
+        #: authenticated only).
+        self._running: dict[int, asyncio.Semaphore] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     async def __call__(
         self, scope: dict[str, Any], receive: Callable[..., Any], send: Callable[..., Any]
@@ -148,4 +157,14 @@ class RateGuard:
                     await response(scope, receive, send)
                     return
                 scope[CHECKED] = principal.token_id
+                if self.in_flight > 0:
+                    loop = asyncio.get_running_loop()
+                    if loop is not self._loop:  # a semaphore belongs to one event loop
+                        self._loop, self._running = loop, {}
+                    running = self._running.get(principal.token_id)
+                    if running is None:
+                        running = self._running[principal.token_id] = asyncio.Semaphore(self.in_flight)
+                    async with running:
+                        await self.app(scope, receive, send)
+                    return
         await self.app(scope, receive, send)

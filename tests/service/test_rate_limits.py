@@ -254,3 +254,52 @@ def test_shutdown_releases_and_an_operators_skips_are_not_throttled(throttled: A
         throttled.clock.advance(180.0)
     # 13 given back without a trial in 50 minutes, but spread: the next claim still passes.
     assert _claim(throttled, exclude_robot_ids=skipped).status_code == 201
+
+
+def test_one_tokens_requests_in_flight_are_capped_and_the_rest_wait() -> None:
+    """The guard runs at most ``in_flight`` requests of one token at once; the others wait their turn
+    (none is refused), and another token's requests do not wait behind them."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    from service import auth
+    from service.auth import Principal
+    from service.ratelimit import RateGuard, TokenBuckets
+    from service.schemas import Role
+
+    cache: dict[Any, Any] = {}
+    for token_id, token in ((1, "fbl_flooder"), (2, "fbl_victim")):
+        principal = Principal(token_id=token_id, name=token, role=Role.WORKER)
+        cache[("token", auth.hash_token(token))] = (principal, time.monotonic() + 3600)
+    ctx = SimpleNamespace(cache=cache, clock=FakeClock())
+    running: dict[str, int] = {"fbl_flooder": 0, "fbl_victim": 0}
+    most = dict(running)
+    gate = asyncio.Event()
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        who = scope["who"]
+        running[who] += 1
+        most[who] = max(most[who], running[who])
+        if who == "fbl_flooder":
+            await gate.wait()
+        running[who] -= 1
+
+    guard = RateGuard(app, ctx=ctx, buckets=TokenBuckets(1000, 1000), in_flight=2)  # type: ignore[arg-type]
+
+    def call(token: str) -> Any:
+        scope = {"type": "http", "path": "/api/v1/claims", "who": token}
+        scope["headers"] = [(b"authorization", f"Bearer {token}".encode())]
+        return guard(scope, None, None)  # type: ignore[arg-type]
+
+    async def main() -> None:
+        flood = [asyncio.create_task(call("fbl_flooder")) for _ in range(6)]
+        for _ in range(10):
+            await asyncio.sleep(0)
+        assert most["fbl_flooder"] == 2 and running["fbl_flooder"] == 2  # four wait
+        await asyncio.wait_for(call("fbl_victim"), timeout=5)  # not behind the flooder's queue
+        gate.set()
+        await asyncio.wait_for(asyncio.gather(*flood), timeout=5)
+        assert running["fbl_flooder"] == 0 and most["fbl_flooder"] == 2
+
+    asyncio.run(main())
