@@ -27,11 +27,11 @@ from harness import Deployment, ServerProc, WorkerProc, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
-LEASE_S = 3.0
+LEASE_S = 6.0  # long enough that a loaded machine does not lapse a lease the test says is held
 REAPER_S = 0.5
 #: Below the per-request timeout (lease/2) and above the heartbeat period (lease/3): the robot is held
 #: through at least one heartbeat while the post waits, and the post is still answered.
-DELAY_S = 1.2
+DELAY_S = 2.5
 BACKENDS = ["sqlite", "postgresql"]
 
 
