@@ -100,8 +100,8 @@ def check_document(doc: CampaignExport) -> CampaignCreate:
     _check_fields(doc)
     _check_wafers(doc, settings)
     claims = _claims_by_robot(doc)
-    m_space = optimizer_space(doc.campaign.morphology_space)
-    c_space = optimizer_space(doc.campaign.controller_space)
+    m_space = optimizer_space(settings.morphology_space)
+    c_space = optimizer_space(settings.controller_space)
     trial_ids: set[uuid.UUID] = set()
     for w in doc.wafers:
         for r in w.robots:
@@ -300,7 +300,7 @@ def _check_robot(
     if r.failures > c.max_failures:
         raise ImportInvalid(f"{where}: {r.failures} failures, but the campaign allows {c.max_failures}")
     epochs = sorted(cl.epoch for cl in claims)
-    if epochs != list(range(1, r.epoch + 1)):
+    if len(epochs) != r.epoch or epochs != list(range(1, r.epoch + 1)):
         raise ImportInvalid(
             f"{where}: epoch {r.epoch}, but its claims have epochs {epochs} "
             "(each claim raises a robot's epoch by one, from 1)"

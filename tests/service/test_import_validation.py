@@ -179,6 +179,12 @@ def _epoch_without_claims(doc: Doc) -> str:
     return f"wafer {w} slot {s}: epoch {r['epoch']}, but its claims have epochs"
 
 
+def _epoch_huge(doc: Doc) -> str:
+    w, s, r = _robot(doc, "done")
+    r["epoch"] = 2**31 - 1
+    return f"wafer {w} slot {s}: epoch {2**31 - 1}, but its claims have epochs"
+
+
 def _claim_epoch_of_no_claim(doc: Doc) -> str:
     w, s, r = _robot(doc, "done")
     r["trials"][0]["claim_epoch"] = r["epoch"] + 1
@@ -295,6 +301,7 @@ REFUSED: list[Mutation] = [
     _two_open_wafers,
     _wafer_index_gap,
     _epoch_without_claims,
+    _epoch_huge,
     _claim_epoch_of_no_claim,
     _worker_trial_past_budget,
     _manual_trial_index_huge,
