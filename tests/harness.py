@@ -271,6 +271,10 @@ class Deployment:
                 "FABLOOP_DATABASE_URL": self.db_url,
                 "FABLOOP_REAPER_ENABLED": "true",
                 "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
+                # The workers share one token and are killed on purpose: the per-token limits are off
+                # unless a test asks for them (they are tested in tests/service/test_rate_limits.py).
+                "FABLOOP_RATE_LIMIT_PER_S": "0",
+                "FABLOOP_CLAIM_ABANDON_LIMIT": "0",
                 **self.server_env,
             },
         )
