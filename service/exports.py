@@ -465,7 +465,8 @@ def _csv_level(doc: CampaignExport, level: str) -> str:
 
 
 def export_campaign(session: Session, campaign_id: int, *, fmt: str, level: str) -> tuple[str, str]:
-    """The export as ``(body, media_type)``: the JSON document, or one level as CSV.
+    """The export as ``(body, media_type)``: the JSON document, or one level as CSV, built in memory
+    (the API streams the JSON with :func:`stream_export`).
 
     Raises:
         CampaignNotFound, InvalidInput.
