@@ -104,14 +104,6 @@ def _check_live(claim: _C, epoch: int, now: datetime) -> _C:
     return claim
 
 
-def _then_wake(ctx: ServiceContext, answer: tuple[RobotPublic, bool]) -> RobotPublic:
-    """The answer of a committed write; wakes the planner first if the write ended a wafer."""
-    robot, wafer_ended = answer
-    if wafer_ended:
-        ctx.wake_planner()
-    return robot
-
-
 def _check_owner(
     session: Session, claim: Claim | ClaimFence, principal: Principal, action: str, now: datetime
 ) -> None:
@@ -440,7 +432,7 @@ def complete_claim(
         ended = wafers.complete_if_finished(session, robot.wafer_id, now, principal.actor)
         return views.robot_public(robot), ended
 
-    return _then_wake(ctx, ctx.db.write(write))
+    return ctx.write_then_plan(write)
 
 
 def release_claim(
@@ -483,7 +475,7 @@ def release_claim(
         )
         return views.robot_public(robot), ended
 
-    return _then_wake(ctx, ctx.db.write(write))
+    return ctx.write_then_plan(write)
 
 
 # ----------------------------------------------------------------------------- the reaper
