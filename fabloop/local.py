@@ -40,6 +40,12 @@ THREAD_ENV = {
 _PR_SET_PDEATHSIG = 1
 
 
+#: A server's per-token limits off (``FABLOOP_*`` environment): for benchmarks that measure throughput and
+#: for test deployments whose clients share a token or are killed on purpose (the limits themselves are
+#: tested in tests/service/test_rate_limits.py and measured by ``fabloop bench flood``).
+NO_LIMITS_ENV: dict[str, str] = {"FABLOOP_RATE_LIMIT_PER_S": "0", "FABLOOP_CLAIM_ABANDON_LIMIT": "0"}
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free on ``host`` right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -29,7 +29,15 @@ from typing import Any, TypeVar
 
 import httpx
 
-from fabloop.local import ProcessGroup, create_tokens, free_port, server_argv, wait_for_health, worker_argv
+from fabloop.local import (
+    NO_LIMITS_ENV,
+    ProcessGroup,
+    create_tokens,
+    free_port,
+    server_argv,
+    wait_for_health,
+    worker_argv,
+)
 from service.schemas import EVALUATOR_KINDS as EVERY_EVALUATOR  # helpers' campaigns admit every kind
 
 T = TypeVar("T")
@@ -273,8 +281,7 @@ class Deployment:
                 "FABLOOP_REAPER_INTERVAL_S": str(self.reaper_interval_s),
                 # The workers share one token and are killed on purpose: the per-token limits are off
                 # unless a test asks for them (they are tested in tests/service/test_rate_limits.py).
-                "FABLOOP_RATE_LIMIT_PER_S": "0",
-                "FABLOOP_CLAIM_ABANDON_LIMIT": "0",
+                **NO_LIMITS_ENV,
                 **self.server_env,
             },
         )

@@ -39,7 +39,7 @@ from typing import Any
 
 import typer
 
-from fabloop.local import ProcessGroup, create_tokens, free_port, wait_for_health
+from fabloop.local import NO_LIMITS_ENV, ProcessGroup, create_tokens, free_port, wait_for_health
 
 TARGET_POSTS_PER_S = 250.0
 TARGET_P99_MS = 100.0
@@ -48,9 +48,6 @@ TARGET_GROWTH = 1.5
 PG_ADMIN_URL = os.environ.get(
     "FABLOOP_BENCH_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 )
-#: The server's per-token limits off: this benchmark measures throughput, its clients post and claim as
-#: fast as they can (``fabloop bench flood`` measures the limits).
-NO_LIMITS_ENV = {"FABLOOP_RATE_LIMIT_PER_S": "0", "FABLOOP_CLAIM_ABANDON_LIMIT": "0"}
 #: Robots of the filler campaign that receives the bulk-inserted trials.
 FILLER_ROBOTS = 64
 #: Rows per bulk-insert batch.

@@ -22,7 +22,7 @@ import pg
 import pytest
 from fastapi.testclient import TestClient
 
-from fabloop.local import ProcessGroup, create_tokens, free_port, server_argv, wait_for_health
+from fabloop.local import NO_LIMITS_ENV, ProcessGroup, create_tokens, free_port, server_argv, wait_for_health
 from service.clock import FakeClock
 from service.config import Settings
 from service.dashboard.gp_slices import SLICES
@@ -87,7 +87,14 @@ class Dash:
 def _dash_on(db_url: str) -> Iterator[Dash]:
     SLICES.clear()
     clock = FakeClock()
-    app = create_app(Settings(database_url=db_url, reaper_enabled=False, planner_enabled=False), clock=clock)
+    settings = Settings(
+        database_url=db_url,
+        reaper_enabled=False,
+        planner_enabled=False,
+        rate_limit_per_s=0.0,  # the tests fill campaigns faster than any lab would
+        claim_abandon_limit=0,
+    )
+    app = create_app(settings, clock=clock)
     tokens = role_tokens(db_url, clock.now())
     with TestClient(app, base_url="http://127.0.0.1") as client:
         yield Dash(client=client, app=app, clock=clock, tokens=tokens)
@@ -153,7 +160,8 @@ def live_server(dash_db_url: str, tmp_path: Path) -> Iterator[LiveServer]:
     """``uvicorn service.main:create_app --factory`` on a free port, stopped (and waited for) afterwards."""
     tokens = role_tokens(dash_db_url)
     port = free_port()
-    env = {"FABLOOP_DATABASE_URL": dash_db_url, "FABLOOP_REAPER_INTERVAL_S": "1.0"}
+    # The tests fill campaigns through the API faster than any lab would: the per-token limits are off.
+    env = {"FABLOOP_DATABASE_URL": dash_db_url, "FABLOOP_REAPER_INTERVAL_S": "1.0", **NO_LIMITS_ENV}
     log_path = tmp_path / "uvicorn.log"
     server = ProcessGroup(server_argv("127.0.0.1", port), log_path, env=env, cwd=ROOT).start()
     url = f"http://127.0.0.1:{port}"
