@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -334,19 +334,7 @@ class GaussianProcess:
         starts = [warm]
         if rng is not None:
             starts += [rng.uniform(lo, hi) for _ in range(s.n_restarts)]
-        best_theta, best_value = warm, math.inf
-        for x0 in starts:
-            res = minimize(
-                _neg_log_posterior,
-                x0,
-                args=(X, z, s),
-                jac=True,
-                method="L-BFGS-B",
-                bounds=list(zip(lo, hi)),
-                options={"maxiter": s.maxiter},
-            )
-            if np.isfinite(res.fun) and res.fun < best_value:
-                best_theta, best_value = np.clip(res.x, lo, hi), float(res.fun)
+        best_theta, best_value = best_of_starts(_neg_log_posterior, (X, z, s), starts, lo, hi, s.maxiter)
         return GpHyperparameters.from_theta(best_theta), best_value, len(starts)
 
     def log_marginal_likelihood(self, hyperparameters: GpHyperparameters | None = None) -> float:
@@ -509,6 +497,44 @@ class GaussianProcess:
 
 
 # -- the objective ------------------------------------------------------------------------------------------
+def best_of_starts(
+    fun: Callable[..., tuple[float, FloatArray]],
+    args: tuple[Any, ...],
+    starts: Sequence[FloatArray],
+    lo: FloatArray,
+    hi: FloatArray,
+    maxiter: int,
+) -> tuple[FloatArray, float]:
+    """L-BFGS-B from every start inside ``[lo, hi]``; the best end point by objective value.
+
+    Shared by the hyperparameter fits of this module and :mod:`optimizer.fidelity`.
+
+    Args:
+        fun: Objective returning ``(value, gradient)``, called as ``fun(theta, *args)``.
+        args: Extra arguments of ``fun``.
+        starts: Start points (the first is the warm start and the result when no start improves).
+        lo, hi: Bounds of every coordinate.
+        maxiter: Iteration cap per start.
+
+    Returns:
+        The best point (clipped to the bounds) and its value (``inf`` if no start gave a finite one).
+    """
+    best_theta, best_value = starts[0], math.inf
+    for x0 in starts:
+        res = minimize(
+            fun,
+            x0,
+            args=args,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=list(zip(lo, hi)),
+            options={"maxiter": maxiter},
+        )
+        if np.isfinite(res.fun) and res.fun < best_value:
+            best_theta, best_value = np.clip(res.x, lo, hi), float(res.fun)
+    return best_theta, best_value
+
+
 def _log_marginal_likelihood(
     theta: FloatArray, X: FloatArray, z: FloatArray, *, grad: bool = False
 ) -> tuple[float, FloatArray | None]:
