@@ -46,8 +46,11 @@ class Settings(BaseSettings):
             than send again at once (a well-behaved client waits ``Retry-After`` anyway).
         rate_limit_in_flight: Requests of one token (one resolved in the last second) this process
             runs at once; the others wait their turn (``0``: no cap). A worker's requests rarely
-            overlap (about 25/s of ~10 ms each at the cap of 16 claims with 2 s leases); a flood's
-            admitted writes then contend with other tokens' a few at a time, not all at once.
+            overlap (about 25/s of ~10 ms each at the cap of 16 claims with 2 s leases), so one at a
+            time costs it little, and a flood's admitted writes then reach the database one at a time:
+            never a second one queued on SQLite's single writer in front of other tokens' writes
+            (``fabloop bench flood``, 30 s phases: another token's p99 rose 2.2-2.4x with 4 in flight,
+            2.3-3.1x with 2, 1.2-1.4x with 1; docs/results/benchmarks/README.md).
         claim_abandon_limit: Claims a token may abandon (release without a trial, or let lapse) within
             ``claim_abandon_window_s`` before its claims are throttled (``0``: never throttled).
         claim_abandon_window_s: The window over which abandons are counted.
@@ -74,7 +77,7 @@ class Settings(BaseSettings):
     rate_limit_per_s: float = Field(default=50.0, ge=0, le=1_000_000)
     rate_limit_burst: int = Field(default=100, ge=1, le=1_000_000)
     rate_limit_hold_s: float = Field(default=1.0, ge=0, le=60)
-    rate_limit_in_flight: int = Field(default=4, ge=0, le=10_000)
+    rate_limit_in_flight: int = Field(default=1, ge=0, le=10_000)
     claim_abandon_limit: int = Field(default=10, ge=0, le=1_000_000)
     claim_abandon_window_s: float = Field(default=3600.0, gt=0, le=7 * 86400)
     claim_throttle_base_s: float = Field(default=10.0, gt=0, le=86400)

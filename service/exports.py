@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import uuid
 from collections.abc import Iterator
@@ -375,34 +376,61 @@ def _pieces(ctx: ServiceContext, campaign_id: int) -> Iterator[str]:
         yield "}"
 
 
-def _csv(rows: list[dict[str, Any]]) -> str:
+#: The CSV levels of an export.
+CSV_LEVELS: Final = ("wafers", "robots", "trials", "claims", "events")
+#: Rows of CSV per piece of a streamed CSV export.
+CSV_PIECE_ROWS: Final = 500
+
+
+def _check_level(level: str) -> None:
+    if level not in CSV_LEVELS:
+        raise InvalidInput(f"unknown export level {level!r}", code="invalid_level")
+
+
+def _csv_pieces(rows: Iterator[dict[str, Any]]) -> Iterator[str]:
+    """CSV text of ``rows`` (the first row's keys are the header), :data:`CSV_PIECE_ROWS` rows a piece;
+    every cell neutralised for spreadsheets (``spreadsheet.cell``). No rows: no text at all."""
+    first = next(rows, None)
+    if first is None:
+        return
     buf = io.StringIO()
-    if rows:
-        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows({k: cell(v) for k, v in row.items()} for row in rows)
-    return buf.getvalue()
+    writer = csv.DictWriter(buf, fieldnames=list(first), lineterminator="\n")
+    writer.writeheader()
+    n = 0
+    for row in itertools.chain((first,), rows):
+        writer.writerow({k: cell(v) for k, v in row.items()})
+        n += 1
+        if n % CSV_PIECE_ROWS == 0:
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+    if buf.tell():
+        yield buf.getvalue()
 
 
-def _csv_level(doc: CampaignExport, level: str) -> str:
-    m_names = [p["name"] for p in doc.campaign.morphology_space]
-    c_names = [p["name"] for p in doc.campaign.controller_space]
-    rows: list[dict[str, Any]] = []
+def _csv_rows(session: Session, campaign_id: int, level: str) -> Iterator[dict[str, Any]]:
+    """One level's CSV rows, read a wafer or :data:`EXPORT_PAGE_ROWS` claims or events at a time.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    head = _head(session, campaign_id, None)
+    places = _places(session, campaign_id)
+    m_names = [p["name"] for p in head.campaign.morphology_space]
+    c_names = [p["name"] for p in head.campaign.controller_space]
     if level == "wafers":
-        for w in doc.wafers:
-            rows.append(
-                {
-                    "wafer_index": w.index,
-                    "status": w.status.value,
-                    "po": w.po,
-                    "robots": len(w.robots),
-                    "proposed_at": w.proposed_at.isoformat(),
-                    "completed_at": w.completed_at.isoformat() if w.completed_at else "",
-                    "notes": w.notes,
-                }
-            )
+        for w in _wafer_docs(session, campaign_id, places):
+            yield {
+                "wafer_index": w.index,
+                "status": w.status.value,
+                "po": w.po,
+                "robots": len(w.robots),
+                "proposed_at": w.proposed_at.isoformat(),
+                "completed_at": w.completed_at.isoformat() if w.completed_at else "",
+                "notes": w.notes,
+            }
     elif level == "robots":
-        for w in doc.wafers:
+        for w in _wafer_docs(session, campaign_id, places):
             for r in w.robots:
                 row = {
                     "wafer_index": w.index,
@@ -416,9 +444,9 @@ def _csv_level(doc: CampaignExport, level: str) -> str:
                     "best_reward_any": "" if r.best_reward_any is None else repr(r.best_reward_any),
                     "n_trials": r.n_trials,
                 }
-                rows.append(row)
+                yield row
     elif level == "trials":
-        for w in doc.wafers:
+        for w in _wafer_docs(session, campaign_id, places):
             for r in w.robots:
                 for t in r.trials:
                     row = {
@@ -438,44 +466,54 @@ def _csv_level(doc: CampaignExport, level: str) -> str:
                         "metrics": json.dumps(t.metrics, sort_keys=True),
                         "created_at": t.created_at.isoformat(),
                     }
-                    rows.append(row)
+                    yield row
     elif level == "claims":
-        for cl in doc.claims:
-            rows.append(
-                {
-                    k: (v.isoformat() if isinstance(v, datetime) else v if v is not None else "")
-                    for k, v in cl.model_dump(exclude={"id"}).items()
-                }
-            )
+        for cl in _claim_docs(session, campaign_id, places):
+            yield {
+                k: (v.isoformat() if isinstance(v, datetime) else v if v is not None else "")
+                for k, v in cl.model_dump(exclude={"id"}).items()
+            }
     elif level == "events":
-        for e in doc.events:
-            rows.append(
-                {
-                    "at": e.at.isoformat(),
-                    "kind": e.kind,
-                    "wafer_index": "" if e.wafer_index is None else e.wafer_index,
-                    "robot_at": "" if e.robot_at is None else f"{e.robot_at[0]}/{e.robot_at[1]}",
-                    "actor": e.actor,
-                    "data": json.dumps(e.data, sort_keys=True),
-                }
-            )
-    else:
-        raise InvalidInput(f"unknown export level {level!r}", code="invalid_level")
-    return _csv(rows)
+        for e in _event_docs(session, campaign_id, places):
+            yield {
+                "at": e.at.isoformat(),
+                "kind": e.kind,
+                "wafer_index": "" if e.wafer_index is None else e.wafer_index,
+                "robot_at": "" if e.robot_at is None else f"{e.robot_at[0]}/{e.robot_at[1]}",
+                "actor": e.actor,
+                "data": json.dumps(e.data, sort_keys=True),
+            }
+
+
+def stream_csv(ctx: ServiceContext, campaign_id: int, level: str) -> Iterator[str]:
+    """One level of the export as CSV, in pieces of :data:`CSV_PIECE_ROWS` rows, all read in one
+    snapshot of the database held while the pieces are sent (as :func:`stream_export`).
+
+    Raises:
+        CampaignNotFound, InvalidInput: at once, before any piece is made.
+    """
+    _check_level(level)
+    ctx.db.read(lambda s: repository.get(s, Campaign, campaign_id))
+    return _csv_snapshot(ctx, campaign_id, level)
+
+
+def _csv_snapshot(ctx: ServiceContext, campaign_id: int, level: str) -> Iterator[str]:
+    with ctx.db.snapshot() as session:
+        yield from _csv_pieces(_csv_rows(session, campaign_id, level))
 
 
 def export_campaign(session: Session, campaign_id: int, *, fmt: str, level: str) -> tuple[str, str]:
-    """The export as ``(body, media_type)``: the JSON document, or one level as CSV, built in memory
-    (the API streams the JSON with :func:`stream_export`).
+    """The export as ``(body, media_type)`` in memory: the JSON document, or one level as CSV (the
+    same text :func:`stream_export` and :func:`stream_csv` send in pieces).
 
     Raises:
         CampaignNotFound, InvalidInput.
     """
-    doc = build_export(session, campaign_id)
     if fmt == "json":
-        return doc.model_dump_json(), "application/json"
+        return build_export(session, campaign_id).model_dump_json(), "application/json"
     if fmt == "csv":
-        return _csv_level(doc, level), "text/csv"
+        _check_level(level)
+        return "".join(_csv_pieces(_csv_rows(session, campaign_id, level))), "text/csv"
     raise InvalidInput(f"format must be json or csv, got {fmt!r}", code="invalid_format")
 
 

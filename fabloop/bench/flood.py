@@ -58,7 +58,13 @@ def register(app: typer.Typer) -> None:
         db: str = typer.Option("sqlite", "--db", help="sqlite, postgres or a URL (as bench service)."),
         victims: int = typer.Option(4, "--victims", min=1, max=32, help="Simulated workers, a token each."),
         flood_threads: int = typer.Option(16, "--flood-threads", min=1, max=64, help="Flooding threads."),
-        seconds: float = typer.Option(10.0, "--seconds", min=1.0, max=120.0, help="Length of each phase."),
+        seconds: float = typer.Option(
+            30.0,
+            "--seconds",
+            min=1.0,
+            max=120.0,
+            help="Length of each phase (a p99 needs a few thousand requests).",
+        ),
         seed: int = typer.Option(0, "--seed", help="Seed of the victims' trial intervals."),
     ) -> None:
         """Victims' p50/p99 alone and while one token floods, on one server process."""

@@ -86,8 +86,7 @@ def export_campaign(
     level: Literal["wafers", "robots", "trials", "claims", "events"] = "robots",
 ) -> Response:
     """The whole campaign as JSON (config, seeds, code version, every row; streamed, one wafer or 1000
-    claims or events at a time), or one level as CSV."""
+    claims or events at a time), or one level as CSV (streamed, 500 rows at a time)."""
     if format == "json":
         return StreamingResponse(exports.stream_export(ctx, campaign_id), media_type="application/json")
-    body, media_type = ctx.db.read(lambda s: exports.export_campaign(s, campaign_id, fmt=format, level=level))
-    return Response(content=body, media_type=media_type)
+    return StreamingResponse(exports.stream_csv(ctx, campaign_id, level), media_type="text/csv")

@@ -13,7 +13,7 @@ import hashlib
 import json
 import logging
 import re
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -22,7 +22,7 @@ from urllib.parse import quote
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from fastapi.routing import APIRoute
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
@@ -312,24 +312,23 @@ def campaign_data(campaign_id: CampaignId, request: Request, ctx: CtxDep, _: Use
 # ----------------------------------------------------------------------------- downloads
 
 
-def _download(body: str | bytes, media_type: str, filename: str) -> Response:
-    return Response(
-        body,
-        media_type=media_type,
-        headers={
-            "Content-Disposition": f'attachment; filename="{filename}"',
-            "Cache-Control": "private, no-store",
-        },
-    )
+def _download(body: str | bytes | Iterator[str], media_type: str, filename: str) -> Response:
+    """A file to save: ``body`` whole, or streamed piece by piece (an iterator: the exports)."""
+    headers = {
+        "Content-Disposition": f'attachment; filename="{filename}"',
+        "Cache-Control": "private, no-store",
+    }
+    if isinstance(body, str | bytes):
+        return Response(body, media_type=media_type, headers=headers)
+    return StreamingResponse(body, media_type=media_type, headers=headers)
 
 
 @pages.get("/dashboard/campaigns/{campaign_id}/export.json")
 def export_json(campaign_id: CampaignId, ctx: CtxDep, _: UserDep) -> Response:
     """The whole campaign as the service's JSON export."""
-    body, media_type = ctx.db.read(
-        lambda s: exports.export_campaign(s, campaign_id, fmt="json", level="robots")
+    return _download(
+        exports.stream_export(ctx, campaign_id), "application/json", f"campaign-{campaign_id}.json"
     )
-    return _download(body, media_type, f"campaign-{campaign_id}.json")
 
 
 @pages.get("/dashboard/campaigns/{campaign_id}/export.csv")
@@ -340,8 +339,9 @@ def export_csv(
     level: Literal["wafers", "robots", "trials", "claims", "events"] = "robots",
 ) -> Response:
     """One level of the campaign as CSV."""
-    body, media_type = ctx.db.read(lambda s: exports.export_campaign(s, campaign_id, fmt="csv", level=level))
-    return _download(body, media_type, f"campaign-{campaign_id}-{level}.csv")
+    return _download(
+        exports.stream_csv(ctx, campaign_id, level), "text/csv", f"campaign-{campaign_id}-{level}.csv"
+    )
 
 
 @pages.get("/dashboard/campaigns/{campaign_id}/wafers/{index}/order-sheet.{fmt}")

@@ -148,6 +148,26 @@ def test_csv_levels(api: Api) -> None:
     assert api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level=nope").status_code == 422
 
 
+def test_the_streamed_csv_is_the_in_memory_csv_in_pieces(api: Api, monkeypatch) -> None:
+    from service import exports
+
+    cid = _finished_campaign(api)
+    monkeypatch.setattr(exports, "CSV_PIECE_ROWS", 3)  # 20 trials: 7 pieces
+    pieces = list(exports.stream_csv(api.ctx, cid, "trials"))
+    whole, _ = api.ctx.db.read(lambda s: exports.export_campaign(s, cid, fmt="csv", level="trials"))
+    assert len(pieces) == 7 and "".join(pieces) == whole
+    assert len(list(csv.DictReader(io.StringIO(whole)))) == 20
+    for level in exports.CSV_LEVELS:
+        r = api.get(f"/api/v1/campaigns/{cid}/export?format=csv&level={level}")
+        assert "content-length" not in r.headers  # streamed
+        assert (
+            r.text
+            == api.ctx.db.read(lambda s, lv=level: exports.export_campaign(s, cid, fmt="csv", level=lv))[0]
+        )
+    r = api.get("/api/v1/campaigns/999999/export?format=csv&level=trials")
+    assert r.status_code == 404 and r.json()["code"] == "campaign_not_found", r.text
+
+
 def test_csv_cells_a_spreadsheet_would_run_as_formulas_are_quoted(api: Api) -> None:
     from service.spreadsheet import FORMULA_PREFIXES, cell
 
