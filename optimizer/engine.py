@@ -1,8 +1,9 @@
-"""The HPC-BBO ask/tell engine (docs/algorithm.md §3, §4): the next wafer, and the next controller of one robot.
+"""The HPC-BBO ask/tell engine (docs/algorithm.md §3, §4, §9): the next wafer, and the next controller of one robot.
 
 No I/O and no state beyond the objects themselves: the service calls :func:`propose_wafer` with the
 campaign's (morphology, best reward) pairs; a worker builds one :class:`ControllerSearch` per robot
-from the trials the service hands it and loops ``ask`` -> evaluate -> ``tell``.
+from the trials the service hands it (physical, and optionally simulated) and loops ``ask`` ->
+evaluate -> ``tell``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,14 @@ import numpy as np
 
 from optimizer.acquisition import UcbAcquisition, beta
 from optimizer.batch import propose_batch
+from optimizer.fidelity import (
+    PHYSICAL,
+    SIMULATED,
+    CrossFidelityGP,
+    CrossFidelityHyperparameters,
+    PhysicalPosterior,
+    fidelity_codes,
+)
 from optimizer.gp import GaussianProcess, GpHyperparameters
 from optimizer.maximize import ranked_maxima
 from optimizer.settings import ControllerSearchSettings, GpFitSettings, UcbSettings
@@ -20,7 +29,7 @@ from optimizer.signal import sees_signal
 from optimizer.space import Space, initial_design, sobol_points
 from optimizer.training_set import select_training_set
 from optimizer.trust_region import TrustRegion
-from optimizer.types import FloatArray
+from optimizer.types import FidelityLike, FloatArray, PosteriorModel
 
 
 def propose_wafer(
@@ -109,6 +118,18 @@ class ControllerSearch:
     refit. ``UcbSettings.paper_compat`` changes the acquisition only; the authors' refit after every
     trial is ``ControllerSearchSettings(refit_every=1)``.
 
+    Multi-fidelity (issue 15, docs/algorithm.md §9): ``tell(..., fidelity="simulated")`` adds simulated
+    trials, of this robot (no ``morphology``) or of other morphologies (kept only when contextual).
+    Trials are physical by default, and without simulated trials nothing changes. With them, each
+    refit fits a :class:`optimizer.fidelity.CrossFidelityGP` over both fidelities (up to
+    ``max_simulated_points`` simulated trials besides the physical selection) and every rule runs on
+    its physical posterior (:class:`optimizer.fidelity.PhysicalPosterior`): the no-signal test, the
+    trust region, the Thompson draws (or GP-UCB), the incumbent (the best physical trial, else the
+    model's best guess) and the near-duplicate rule; the robot's best simulated trials join the
+    candidates' seeds. Everything counted in trials (``n_init``, ``refit_every``, the trust region,
+    duplicates, :meth:`best`) counts physical trials only. The learned sim-to-physical correlation is
+    :attr:`correlation` (and in :meth:`model_info`).
+
     Args:
         controller_space: Controller space (``d_c`` dims).
         morphology_space: Morphology space (``d_m`` dims).
@@ -118,7 +139,9 @@ class ControllerSearch:
         ucb: GP-UCB schedule; ``t`` is the number of real observations in the GP, ``d = d_c``.
         rng: Source of randomness.
         settings: Training-set caps and refit schedule.
-        warm_start: Hyperparameters to start the first fit from (e.g. the previous robot's).
+        warm_start: Hyperparameters to start the first fit from (e.g. the previous robot's):
+            :class:`optimizer.gp.GpHyperparameters` for the physical-only model, or
+            :class:`optimizer.fidelity.CrossFidelityHyperparameters` for the cross-fidelity one.
     """
 
     def __init__(
@@ -132,7 +155,7 @@ class ControllerSearch:
         ucb: UcbSettings | None = None,
         rng: np.random.Generator,
         settings: ControllerSearchSettings | None = None,
-        warm_start: GpHyperparameters | None = None,
+        warm_start: GpHyperparameters | CrossFidelityHyperparameters | None = None,
     ) -> None:
         for name, sp in (("controller_space", controller_space), ("morphology_space", morphology_space)):
             if not isinstance(sp, Space):
@@ -149,8 +172,13 @@ class ControllerSearch:
             raise ValueError(f"ucb must be UcbSettings, got {type(self.ucb).__name__}")
         if not isinstance(self.settings, ControllerSearchSettings):
             raise ValueError(f"settings must be ControllerSearchSettings, got {type(self.settings).__name__}")
-        if warm_start is not None and not isinstance(warm_start, GpHyperparameters):
-            raise ValueError(f"warm_start must be GpHyperparameters, got {type(warm_start).__name__}")
+        if warm_start is not None and not isinstance(
+            warm_start, GpHyperparameters | CrossFidelityHyperparameters
+        ):
+            raise ValueError(
+                "warm_start must be GpHyperparameters or CrossFidelityHyperparameters, got "
+                f"{type(warm_start).__name__}"
+            )
         if np.ndim(morphology) != 1:
             raise ValueError(
                 f"morphology must be one ({morphology_space.dim},) vector, got shape {np.shape(morphology)}"
@@ -166,8 +194,12 @@ class ControllerSearch:
         self._own_X = np.zeros((0, d_c))  # unit controllers
         self._own_y = np.zeros(0)
         self._shared = _RowBuffer(d_c + d_m + 1)  # [unit controller, unit morphology, reward] rows
-        self._model: GaussianProcess | None = None
-        self._hyper = warm_start
+        self._sim_own = _RowBuffer(d_c + 1)  # simulated trials of this robot: [unit controller, reward]
+        self._sim_shared = _RowBuffer(d_c + d_m + 1)  # simulated trials of other morphologies
+        self._model: GaussianProcess | CrossFidelityGP | None = None
+        self._post: PosteriorModel | None = None  # the model, or its physical view
+        self._hyper = warm_start if isinstance(warm_start, GpHyperparameters) else None
+        self._cf_hyper = warm_start if isinstance(warm_start, CrossFidelityHyperparameters) else None
         self._own_in_model = 0  # own trials already in the model (or deliberately left out)
         self._own_at_refit = 0
         self.n_refits = 0
@@ -191,20 +223,48 @@ class ControllerSearch:
 
     @property
     def n_shared(self) -> int:
-        """Other robots' trials kept (always 0 when not contextual)."""
+        """Other robots' physical trials kept (always 0 when not contextual)."""
         return len(self._shared)
 
     @property
-    def model(self) -> GaussianProcess | None:
-        """The current GP (``None`` until the first model-based ``ask``)."""
+    def n_simulated(self) -> int:
+        """Simulated trials kept: this robot's, plus other morphologies' when contextual."""
+        return len(self._sim_own) + len(self._sim_shared)
+
+    @property
+    def model(self) -> GaussianProcess | CrossFidelityGP | None:
+        """The current model (``None`` until the first model-based ``ask``): a GP, or a
+        :class:`optimizer.fidelity.CrossFidelityGP` when the last refit had simulated trials."""
         return self._model
 
     @property
     def hyperparameters(self) -> GpHyperparameters | None:
-        """The latest fitted hyperparameters (or the warm start)."""
+        """The latest fitted hyperparameters of the physical-only GP (or its warm start)."""
         return self._hyper
 
-    def tell(self, x_c: FloatArray, y: float | FloatArray, *, morphology: FloatArray | None = None) -> None:
+    @property
+    def cross_fidelity_hyperparameters(self) -> CrossFidelityHyperparameters | None:
+        """The latest fitted hyperparameters of the cross-fidelity model (or its warm start)."""
+        return self._cf_hyper
+
+    @property
+    def correlation(self) -> float | None:
+        """The learned correlation ``rho`` of simulated and physical rewards (docs/algorithm.md §9).
+
+        ``None`` while the current model is not a cross-fidelity one (no model yet, or no simulated
+        trials at the last refit). Near 1: the simulation ranks controllers as reality does; near 0:
+        it tells nothing and the physical posterior is that of the physical trials alone.
+        """
+        return self._model.correlation if isinstance(self._model, CrossFidelityGP) else None
+
+    def tell(
+        self,
+        x_c: FloatArray,
+        y: float | FloatArray,
+        *,
+        morphology: FloatArray | None = None,
+        fidelity: FidelityLike = "physical",
+    ) -> None:
         """Record trial results.
 
         Args:
@@ -212,9 +272,14 @@ class ControllerSearch:
             y: Reward(s), one per controller, finite.
             morphology: ``None`` for this robot's own trials; otherwise the ``(d_m,)`` or
                 ``(n, d_m)`` morphologies of another robot's trials (kept only when contextual).
+            fidelity: ``"physical"`` (default) or ``"simulated"`` (or the codes
+                :data:`optimizer.fidelity.PHYSICAL` / :data:`~optimizer.fidelity.SIMULATED`), for all
+                the trials told or one per trial. Simulated trials of this robot are kept whether or
+                not the search is contextual; they never count as this robot's trials.
 
         Raises:
-            ValueError: on out-of-bounds or non-finite values or mismatched lengths.
+            ValueError: on out-of-bounds or non-finite values, an unknown fidelity or mismatched
+                lengths.
         """
         X = np.atleast_2d(self.controller_space.validate(x_c))
         try:
@@ -227,8 +292,16 @@ class ControllerSearch:
         if bad.any():
             i = int(np.argmax(bad))
             raise ValueError(f"reward #{i} is {yv[i]}; rewards must be finite")
+        try:
+            codes = fidelity_codes(fidelity, X.shape[0])
+        except ValueError as exc:
+            raise ValueError(f"got {X.shape[0]} controllers: {exc}") from None
         U = self.controller_space.to_unit(X)
+        sim = codes == SIMULATED
         if morphology is None:
+            if sim.any():
+                self._sim_own.append(np.hstack([U[sim], yv[sim, None]]))
+                U, yv = U[~sim], yv[~sim]
             self._own_X = np.vstack([self._own_X, U])
             self._own_y = np.concatenate([self._own_y, yv])
             for value in yv:
@@ -241,14 +314,18 @@ class ControllerSearch:
             raise ValueError(f"got {X.shape[0]} controllers but {M.shape[0]} morphologies")
         if not self.contextual:
             return  # another robot's data has no place in a per-morphology model
-        self._shared.append(np.hstack([U, self.morphology_space.to_unit(M), yv[:, None]]))
+        rows = np.hstack([U, self.morphology_space.to_unit(M), yv[:, None]])
+        if sim.any():
+            self._sim_shared.append(rows[sim])
+            rows = rows[~sim]
+        self._shared.append(rows)
 
     def own_trials(self) -> tuple[FloatArray, FloatArray]:
-        """This robot's trials: controllers ``(n_own, d_c)`` physical units and rewards ``(n_own,)``."""
+        """This robot's physical trials: controllers ``(n_own, d_c)`` physical units and rewards ``(n_own,)``."""
         return self.controller_space.from_unit(self._own_X), self._own_y.copy()
 
     def best(self) -> tuple[FloatArray, float] | None:
-        """This robot's best own trial ``(x_c (d_c,) physical, reward)``, or ``None`` before any."""
+        """This robot's best own physical trial ``(x_c (d_c,) physical, reward)``, or ``None`` before any."""
         if self.n_own == 0:
             return None
         i = int(np.argmax(self._own_y))
@@ -256,7 +333,7 @@ class ControllerSearch:
 
     # -- suggestions --------------------------------------------------------------------------------
     def in_random_phase(self) -> bool:
-        """Whether the next ``ask`` returns a random initial controller."""
+        """Whether the next ``ask`` returns a random initial controller (physical trials counted)."""
         seen = self.n_own + (self.n_shared if self.contextual else 0)
         return seen < self.n_init or seen == 0
 
@@ -270,7 +347,7 @@ class ControllerSearch:
         if self.in_random_phase():
             return self.controller_space.from_unit(self._rng.random(d_c))
         self._update_model()
-        model = self._model
+        model = self._post
         assert model is not None and model.X_train_ is not None
         if self.settings.no_signal_fallback and not self.model_sees_signal():
             return self.controller_space.from_unit(self._space_filling_point())
@@ -296,7 +373,7 @@ class ControllerSearch:
         u = self._not_a_duplicate(model, points)
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
 
-    def _thompson_ranked(self, model: GaussianProcess, seeds: FloatArray | None) -> FloatArray:
+    def _thompson_ranked(self, model: PosteriorModel, seeds: FloatArray | None) -> FloatArray:
         """Candidates ``(m, d)`` (Sobol in the trust region, plus the seeds) ranked by one posterior draw."""
         s = self.settings
         d_c = self.controller_space.dim
@@ -328,8 +405,9 @@ class ControllerSearch:
         return F[moved]
 
     def model_sees_signal(self) -> bool:
-        """Whether the current model can tell controllers apart (:func:`optimizer.signal.sees_signal`)."""
-        return self._model is not None and sees_signal(self._model)
+        """Whether the current model can tell controllers apart (:func:`optimizer.signal.sees_signal`;
+        on the physical posterior of a cross-fidelity model)."""
+        return self._post is not None and sees_signal(self._post)
 
     def _space_filling_point(self) -> FloatArray:
         """``(d_c,)`` the next unused point of this robot's scrambled Sobol sequence over the unit cube,
@@ -351,7 +429,7 @@ class ControllerSearch:
         """This robot's trust region (its length moves with the robot's own trials)."""
         return self._tr
 
-    def _incumbent(self, model: GaussianProcess, seeds: FloatArray | None) -> FloatArray:
+    def _incumbent(self, model: PosteriorModel, seeds: FloatArray | None) -> FloatArray:
         """``(d,)`` model input of the incumbent: the best own trial, else the seed the model rates best."""
         if self.n_own > 0:
             best = self._own_X[int(np.argmax(self._own_y))]
@@ -362,7 +440,7 @@ class ControllerSearch:
             cands[:, self.controller_space.dim :] = self._u_morph
         return cands[int(np.argmax(model.predict_mean(cands)))]
 
-    def _search_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+    def _search_box(self, model: PosteriorModel, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """Where proposals are sought: the trust region if it is on, else the whole unit cube."""
         if self.settings.trust_region:
             return self._trust_box(model, seeds)
@@ -370,7 +448,7 @@ class ControllerSearch:
         d = model.X_train_.shape[1]
         return np.zeros(d), np.ones(d)
 
-    def _trust_box(self, model: GaussianProcess, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+    def _trust_box(self, model: PosteriorModel, seeds: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """The acquisition's search box: the trust region on the controller dims, the cube elsewhere."""
         d_c = self.controller_space.dim
         assert model.X_train_ is not None and model.y_train_ is not None and model.hyperparameters is not None
@@ -384,7 +462,7 @@ class ControllerSearch:
         lower[:d_c], upper[:d_c] = lo_c, hi_c
         return lower, upper
 
-    def _not_a_duplicate(self, model: GaussianProcess, points: FloatArray) -> FloatArray:
+    def _not_a_duplicate(self, model: PosteriorModel, points: FloatArray) -> FloatArray:
         """The best-ranked point that is not within ``duplicate_radius`` of an own trial.
 
         A near-copy is kept only where the model expects it to beat the incumbent by more than the
@@ -412,8 +490,9 @@ class ControllerSearch:
         u[:d_c] = lower[:d_c] + (upper[:d_c] - lower[:d_c]) * self._rng.random(d_c)
         return u
 
-    def _seeds(self, model: GaussianProcess) -> FloatArray | None:
-        """Best own trials, then the model's best points (their morphology is overwritten)."""
+    def _seeds(self, model: PosteriorModel) -> FloatArray | None:
+        """Best own trials, then the model's best points (their morphology is overwritten); with a
+        cross-fidelity model, its best physical points, then its best simulated ones."""
         k = self.settings.n_seed_points
         if k == 0:
             return None
@@ -421,7 +500,10 @@ class ControllerSearch:
         assert X is not None and y is not None
         own = np.argsort(-self._own_y, kind="stable")[:k]
         top = np.argsort(-y, kind="stable")[:k]
-        return np.vstack([self._inputs(self._own_X[own], None), X[top]])
+        seeds = [self._inputs(self._own_X[own], None), X[top]]
+        if isinstance(model, PhysicalPosterior):
+            seeds.append(model.X_simulated_[np.argsort(-model.y_simulated_, kind="stable")[:k]])
+        return np.vstack(seeds)
 
     def _inputs(self, U_c: FloatArray, U_m: FloatArray | None) -> FloatArray:
         if not self.contextual:
@@ -444,20 +526,26 @@ class ControllerSearch:
             # Between refits: extend the Cholesky factor by the new own trials (no refit, O(n^2)).
             new = slice(self._own_in_model, self.n_own)
             assert self._model is not None  # refit_due holds while there is no model
-            self._model = self._model.condition_on(self._inputs(self._own_X[new], None), self._own_y[new])
+            # (a cross-fidelity model takes them as physical, its default)
+            self._set_model(self._model.condition_on(self._inputs(self._own_X[new], None), self._own_y[new]))
             self._own_in_model = self.n_own
 
-    def refit(self) -> GaussianProcess:
+    def _set_model(self, model: GaussianProcess | CrossFidelityGP) -> None:
+        self._model = model
+        self._post = PhysicalPosterior(model) if isinstance(model, CrossFidelityGP) else model
+
+    def refit(self) -> GaussianProcess | CrossFidelityGP:
         """Re-select the training set and refit the hyperparameters now (warm-started).
 
         Returns:
-            The new model (also kept as :attr:`model`).
+            The new model (also kept as :attr:`model`): a :class:`optimizer.gp.GaussianProcess`, or a
+            :class:`optimizer.fidelity.CrossFidelityGP` when there are simulated trials.
 
         Raises:
             RuntimeError: if there is no data at all.
         """
         s = self.settings
-        if self.n_own + self.n_shared == 0:
+        if self.n_own + self.n_shared + self.n_simulated == 0:
             raise RuntimeError("ControllerSearch has no trials to fit a model on")
         d_c = self.controller_space.dim
         rows = self._shared.array()
@@ -483,18 +571,70 @@ class ControllerSearch:
         fit = GpFitSettings(
             n_restarts=restarts, maxiter=s.maxiter, noise_variance_bounds=(1e-6, s.noise_variance_max)
         )
-        gp = GaussianProcess(self._hyper, settings=fit)
-        gp.fit(X, y, rng=self._rng, fit_subset=sel.fit_subset)
-        self._model = gp
-        self._hyper = gp.hyperparameters
+        model: GaussianProcess | CrossFidelityGP
+        if self.n_simulated == 0:
+            gp = GaussianProcess(self._hyper, settings=fit)
+            gp.fit(X, y, rng=self._rng, fit_subset=sel.fit_subset)
+            self._hyper = gp.hyperparameters
+            model = gp
+        else:
+            model = self._fit_cross_fidelity(X, y, sel.fit_subset, fit)
+        self._set_model(model)
         # Own trials left out by the cap (more own trials than max_points) are not appended later.
         self._own_in_model = self.n_own
         self._own_at_refit = self.n_own
         self.n_refits += 1
-        return gp
+        return model
+
+    def _fit_cross_fidelity(
+        self, X: FloatArray, y: FloatArray, fit_subset: np.ndarray, fit: GpFitSettings
+    ) -> CrossFidelityGP:
+        """The cross-fidelity model of the physical selection ``(X, y, fit_subset)`` plus the simulated
+        trials chosen by :func:`select_training_set` under the ``*_simulated_points`` caps."""
+        s = self.settings
+        d_c = self.controller_space.dim
+        own = self._sim_own.array()
+        rows = self._sim_shared.array()
+        sel = select_training_set(
+            own_y=own[:, -1],
+            shared_context=rows[:, d_c:-1],
+            shared_y=rows[:, -1],
+            context=self._u_morph,
+            max_points=s.max_simulated_points,
+            fit_max_points=s.fit_max_simulated_points,
+            nearest_fraction=s.nearest_fraction,
+            best_fraction=s.best_fraction,
+            rng=self._rng,
+        )
+        X_sim = self._inputs(own[sel.own, :d_c], None)
+        y_sim = own[sel.own, -1]
+        if sel.shared.size:
+            X_sim = np.vstack([X_sim, self._inputs(rows[sel.shared, :d_c], rows[sel.shared, d_c:-1])])
+            y_sim = np.concatenate([y_sim, rows[sel.shared, -1]])
+        n_phys = y.size
+        fidelity = np.r_[np.full(n_phys, PHYSICAL), np.full(y_sim.size, SIMULATED)]
+        subset = np.concatenate([fit_subset, n_phys + sel.fit_subset])
+        warm = self._cf_hyper
+        if warm is None and self._hyper is not None and self._hyper.dim == X.shape[1]:
+            h = self._hyper  # start from the physical-only fit: same shape, no correlation yet
+            warm = CrossFidelityHyperparameters(
+                h.lengthscales,
+                h.lengthscales,
+                h.signal_variance,
+                h.signal_variance,
+                0.0,
+                h.noise_variance,
+                h.noise_variance,
+            )
+        cf = CrossFidelityGP(warm, settings=fit)
+        cf.fit(np.vstack([X, X_sim]), fidelity, np.concatenate([y, y_sim]), rng=self._rng, fit_subset=subset)
+        self._cf_hyper = cf.hyperparameters
+        return cf
 
     def model_info(self) -> dict[str, Any]:
-        """JSON-ready summary: points in the model, points the last MAP saw, refits, hyperparameters."""
+        """JSON-ready summary: points in the model, points the last MAP saw, refits, hyperparameters;
+        the simulated trials kept, the learned sim-to-physical ``correlation`` (``None`` without a
+        cross-fidelity model) and its hyperparameters."""
         m = self._model
         return {
             "n_own": self.n_own,
@@ -503,6 +643,12 @@ class ControllerSearch:
             "n_fit_points": 0 if m is None else m.fit_info_.get("n_fit", 0),
             "n_refits": self.n_refits,
             "hyperparameters": None if self._hyper is None else self._hyper.to_dict(),
+            "n_simulated": self.n_simulated,
+            "n_model_simulated": int(np.sum(m.s_train_ == SIMULATED))
+            if isinstance(m, CrossFidelityGP)
+            else 0,
+            "correlation": self.correlation,
+            "cross_fidelity_hyperparameters": None if self._cf_hyper is None else self._cf_hyper.to_dict(),
         }
 
 

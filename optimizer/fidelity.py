@@ -40,6 +40,12 @@ physical points alone: a simulation that tells nothing about reality costs nothi
 With no physical points nothing informs ``rho`` or ``v_1``; the fit sets ``rho = 0`` and ``v_1 = v_0``
 and the physical prediction is the prior of the simulated reward (its mean, its prior std): query
 ``fidelity=SIMULATED`` to use the simulation. With no simulated points ``v_0 = v_1``.
+
+For the controller search (:class:`optimizer.engine.ControllerSearch`): :meth:`CrossFidelityGP.fit`
+takes a ``fit_subset`` for the MAP, :meth:`CrossFidelityGP.condition_on` adds trials between refits,
+:meth:`CrossFidelityGP.predict_with_grad` serves GP-UCB, :class:`PhysicalPosterior` presents the
+physical fidelity as one GP to the search's rules, and :func:`fidelity_codes` reads a caller's
+fidelity argument.
 """
 
 from __future__ import annotations
@@ -57,8 +63,10 @@ from optimizer.gp import (
     _BAD_OBJECTIVE,
     _LOG_2PI,
     Y_STD_FLOOR,
+    GpHyperparameters,
     _check_xy,
     _gamma_log_prior,
+    _subset_indices,
     best_of_starts,
     cholesky_with_jitter,
 )
@@ -74,6 +82,8 @@ PHYSICAL = 1
 RHO_MAX = 0.999
 #: Default concentration ``a`` of the ``Beta(a, a)`` prior on ``(1 + rho) / 2``.
 CORRELATION_PRIOR = 2.0
+#: The names a caller may give a fidelity (:func:`fidelity_codes`), and their codes.
+FIDELITY_NAMES = {"simulated": SIMULATED, "physical": PHYSICAL}
 _U_MAX = math.atanh(RHO_MAX)
 
 
@@ -182,6 +192,19 @@ class CrossFidelityHyperparameters:
             float(v[2 * d + 3]),
             float(v[2 * d + 4]),
         )
+
+    def physical_marginal(self) -> GpHyperparameters:
+        """The physical reward's prior summarised as one Matern-5/2 (what the search's rules read).
+
+        Signal variance ``v_1`` and noise ``sigma_{n,1}^2`` are exact. The physical kernel is the mix
+        ``rho^2 m_0 + (1 - rho^2) m_d`` of two Matern kernels, so no single lengthscale vector is
+        exact; the summary takes the geometric mean of ``l_0`` and ``l_d`` weighted by ``rho^2`` and
+        ``1 - rho^2`` (exact at ``rho = 0`` and, in the limit, at ``|rho| = 1``). The controller
+        search sizes its trust region with it (only the ratios of the lengthscales matter there).
+        """
+        w = self.correlation**2
+        ls = np.exp(w * np.log(self.sim_lengthscales) + (1.0 - w) * np.log(self.residual_lengthscales))
+        return GpHyperparameters(tuple(ls), self.physical_signal_variance, self.physical_noise_variance)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready mapping of the fields (tuples become lists)."""
@@ -303,7 +326,8 @@ class CrossFidelityGP:
         y_mean_, y_std_: ``(2,)`` standardisation per fidelity (:func:`fidelity_statistics`).
         L_: ``(n, n)`` lower Cholesky factor of ``K``; alpha_: ``(n,)`` ``K^{-1} z``.
         jitter_: Absolute jitter added to the diagonal.
-        fit_info_: ``n_sim``, ``n_physical``, ``n_starts``, ``neg_log_posterior``, ``fallback``.
+        fit_info_: ``n_sim``, ``n_physical``, ``n_fit`` (points the MAP saw), ``n_starts``,
+            ``neg_log_posterior``, ``fallback`` (and ``conditioned`` after :meth:`condition_on`).
     """
 
     def __init__(
@@ -368,6 +392,7 @@ class CrossFidelityGP:
         *,
         rng: np.random.Generator | None = None,
         optimize: bool = True,
+        fit_subset: Any = None,
     ) -> CrossFidelityGP:
         """Standardise each fidelity, (optionally) fit the hyperparameters, and factor ``K``.
 
@@ -378,13 +403,17 @@ class CrossFidelityGP:
             y: ``(n,)`` outputs, original units; finite.
             rng: Source of the random restarts; ``None`` runs only the warm start.
             optimize: ``False`` keeps the current hyperparameters (they must be set).
+            fit_subset: Integer indices (or a boolean mask) of the points the hyperparameter MAP
+                sees; default all. The standardisation and the posterior always use all ``n`` points;
+                the parameters no data inform (module docstring) are pinned by the subset's counts.
 
         Returns:
             ``self``.
 
         Raises:
-            ValueError: on bad shapes, non-finite values, fidelity codes other than 0/1,
-                ``optimize=False`` without hyperparameters, or hyperparameters of the wrong dimension.
+            ValueError: on bad shapes, non-finite values, fidelity codes other than 0/1, a bad
+                ``fit_subset``, ``optimize=False`` without hyperparameters, or hyperparameters of the
+                wrong dimension.
             numpy.linalg.LinAlgError: if neither the new nor the last good hyperparameters give a
                 positive-definite kernel matrix.
         """
@@ -398,14 +427,19 @@ class CrossFidelityGP:
         info: dict[str, Any] = {
             "n_sim": int(np.sum(fid == SIMULATED)),
             "n_physical": int(np.sum(fid == PHYSICAL)),
+            "n_fit": 0,
             "n_starts": 0,
             "neg_log_posterior": None,
             "fallback": False,
         }
         if optimize:
-            candidate, value, n_starts = self._map_estimate(X, fid, z, rng)
-            candidate = _pin_unidentified(candidate, info["n_sim"], info["n_physical"])
-            info.update(n_starts=n_starts, neg_log_posterior=value)
+            idx = _subset_indices(fit_subset, X.shape[0])
+            candidate, value, n_starts = self._map_estimate(X[idx], fid[idx], z[idx], rng)
+            sub = fid[idx]
+            candidate = _pin_unidentified(
+                candidate, int(np.sum(sub == SIMULATED)), int(np.sum(sub == PHYSICAL))
+            )
+            info.update(n_fit=int(idx.size), n_starts=n_starts, neg_log_posterior=value)
         else:
             if self._hyper is None:
                 raise ValueError("fit(optimize=False) needs hyperparameters: pass them to the constructor")
@@ -543,6 +577,180 @@ class CrossFidelityGP:
         draws = rng.standard_normal((X.shape[0], int(n_samples)))
         return (mean[:, None] + self.y_std_[fidelity] * (C @ draws)).T
 
+    def predict_with_grad(
+        self, X: FloatArray, *, fidelity: int = PHYSICAL
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Posterior mean and latent std of one fidelity with their gradients in the query points.
+
+        Args:
+            X: ``(m, d)`` query points in the unit cube.
+            fidelity: 1 (physical, default) or 0 (simulated).
+
+        Returns:
+            ``mean`` ``(m,)``, ``std`` ``(m,)``, ``dmean`` ``(m, d)``, ``dstd`` ``(m, d)``, original units
+            of ``fidelity`` (``dstd`` is 0 where the std vanishes), as
+            :meth:`optimizer.gp.GaussianProcess.predict_with_grad`.
+        """
+        X, sq, f = self._check_query(X, fidelity)
+        t = int(fidelity)
+        Ks = f.kernel.cross(f.X, f.s, X, sq)
+        V = scipy.linalg.solve_triangular(f.L, Ks, lower=True, check_finite=False)
+        var = np.maximum(f.kernel.prior_variance(t) - np.einsum("ij,ij->j", V, V), 0.0)
+        Wk = scipy.linalg.solve_triangular(f.L, V, lower=True, trans="T", check_finite=False)  # K^-1 k
+
+        def contract(C: FloatArray, Xt: FloatArray, ls2: FloatArray) -> FloatArray:
+            # sum_i C_ia (X_aj - Xt_ij) / l_j^2, for every query a and dimension j: (m, d)
+            return (X * C.sum(axis=0)[:, None] - C.T @ Xt) / ls2
+
+        # dk((x_a, t), (X_i, s_i)) / dx_aj = C_{s_i t} G0_ia (x_aj - X_ij) / l0_j^2
+        #                                    + [t, s_i physical] (1 - rho^2) v_1 Gd_ia (x_aj - X_ij) / ld_j^2
+        _, G0 = f.kernel.m0.cross_with_grad(f.X, X)
+        A = G0 * f.kernel.coefficients[f.s, t][:, None]
+        ls0 = f.kernel.m0.lengthscales**2
+        dmean = contract(A * f.alpha[:, None], f.X, ls0)
+        dvar = -2.0 * contract(A * Wk, f.X, ls0)
+        i1 = np.flatnonzero(f.s == PHYSICAL)
+        if t == PHYSICAL and i1.size:
+            _, Gd = f.kernel.md.cross_with_grad(f.X[i1], X)
+            Ad = f.kernel.residual_variance * Gd
+            lsd = f.kernel.md.lengthscales**2
+            dmean += contract(Ad * f.alpha[i1, None], f.X[i1], lsd)
+            dvar += -2.0 * contract(Ad * Wk[i1], f.X[i1], lsd)
+        sd = np.sqrt(var)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dsd = np.where(sd[:, None] > 1e-12, dvar / (2.0 * sd[:, None]), 0.0)
+        scale = self.y_std_[t]
+        mean = self.y_mean_[t] + scale * (Ks.T @ f.alpha)
+        return mean, scale * sd, scale * dmean, scale * dsd
+
+    # -- incremental data ---------------------------------------------------------------------------------
+    def condition_on(
+        self, X_new: FloatArray, y_new: FloatArray, *, fidelity: Any = PHYSICAL
+    ) -> CrossFidelityGP:
+        """A new model that also conditions on ``(X_new, y_new)``, with the same hyperparameters.
+
+        As :meth:`optimizer.gp.GaussianProcess.condition_on`: the Cholesky factor is extended
+        block-wise in O(n^2 m) with no refit, and the standardisation of both fidelities is unchanged
+        (the controller search adds a robot's new physical trials this way between refits).
+
+        Args:
+            X_new: ``(m, d)`` or ``(d,)`` inputs in the unit cube.
+            y_new: ``(m,)`` outputs, original units of their fidelity.
+            fidelity: One code for all new points (default physical) or ``(m,)`` codes.
+
+        Returns:
+            A new fitted :class:`CrossFidelityGP` (``self`` is unchanged).
+
+        Raises:
+            ValueError: on bad shapes, non-finite values or fidelity codes other than 0/1.
+        """
+        f = self._fitted()
+        X_new = np.asarray(X_new, dtype=float)
+        if X_new.ndim == 1:
+            X_new = X_new[None, :]
+        X_new, y_new = _check_xy(X_new, np.atleast_1d(np.asarray(y_new, dtype=float)))
+        if X_new.shape[1] != f.X.shape[1]:
+            raise ValueError(f"X_new must have {f.X.shape[1]} columns, got {X_new.shape[1]}")
+        m = X_new.shape[0]
+        s_new = _check_fidelity(np.full(m, fidelity) if np.ndim(fidelity) == 0 else fidelity, m)
+        k, h = f.kernel, f.hyperparameters
+        n = f.X.shape[0]
+        B = scipy.linalg.solve_triangular(
+            f.L, k.cross(f.X, f.s, X_new, s_new), lower=True, check_finite=False
+        )
+        S = k.cross(X_new, s_new, X_new, s_new) - B.T @ B
+        S[np.diag_indices_from(S)] += h.noise_variances[s_new] + self.jitter_
+        X_all, s_all = np.vstack([f.X, X_new]), np.concatenate([f.s, s_new])
+        y_all = np.concatenate([f.y, y_new])
+        try:
+            C = scipy.linalg.cholesky(S, lower=True, check_finite=False)
+            if not np.all(np.isfinite(np.diag(C))):
+                raise np.linalg.LinAlgError("non-finite Schur complement factor")
+            L = np.zeros((n + m, n + m))
+            L[:n, :n] = f.L
+            L[n:, :n] = B.T
+            L[n:, n:] = C
+            jitter = self.jitter_
+        except np.linalg.LinAlgError:
+            # numerically singular new block (a repeated point with tiny noise): refactor everything
+            L, jitter = _factor(X_all, s_all, h)
+        out = CrossFidelityGP(h, settings=self.settings, correlation_prior=self.correlation_prior)
+        out._last_good = self._last_good
+        out._kernel = k
+        out.X_train_, out.s_train_, out.y_train_ = X_all, s_all, y_all
+        out.y_mean_, out.y_std_ = self.y_mean_.copy(), self.y_std_.copy()
+        out.L_, out.jitter_ = L, jitter
+        z = (y_all - self.y_mean_[s_all]) / self.y_std_[s_all]
+        out.alpha_ = scipy.linalg.cho_solve((L, True), z, check_finite=False)
+        out.fit_info_ = {**self.fit_info_, "conditioned": self.fit_info_.get("conditioned", 0) + m}
+        return out
+
+
+class PhysicalPosterior:
+    """The physical fidelity of a fitted :class:`CrossFidelityGP`, seen as one GP of the physical reward.
+
+    It has what the controller search's rules read of a :class:`optimizer.gp.GaussianProcess`
+    (:class:`optimizer.types.PosteriorModel`): predictions, gradients and joint draws of the physical
+    reward; the physical training points; the physical standardisation; and the physical marginal as
+    :class:`optimizer.gp.GpHyperparameters` (:meth:`CrossFidelityHyperparameters.physical_marginal`).
+    So the no-signal test, the trust region, the Thompson draws, GP-UCB and the near-duplicate rule
+    run on the physical posterior unchanged.
+
+    Args:
+        model: A fitted :class:`CrossFidelityGP`.
+
+    Attributes:
+        model: The cross-fidelity model.
+        X_train_, y_train_: ``(n_1, d)``, ``(n_1,)`` the physical training points and rewards.
+        X_simulated_, y_simulated_: ``(n_0, d)``, ``(n_0,)`` the simulated ones.
+        y_mean_, y_std_: Standardisation of the physical fidelity (floats).
+    """
+
+    def __init__(self, model: CrossFidelityGP) -> None:
+        if not isinstance(model, CrossFidelityGP):
+            raise ValueError(f"model must be a CrossFidelityGP, got {type(model).__name__}")
+        f = model._fitted()
+        self.model = model
+        phys = f.s == PHYSICAL
+        self.X_train_: FloatArray = f.X[phys]
+        self.y_train_: FloatArray = f.y[phys]
+        self.X_simulated_: FloatArray = f.X[~phys]
+        self.y_simulated_: FloatArray = f.y[~phys]
+        self.y_mean_ = float(model.y_mean_[PHYSICAL])
+        self.y_std_ = float(model.y_std_[PHYSICAL])
+        self._marginal = f.hyperparameters.physical_marginal()
+
+    @property
+    def n_train(self) -> int:
+        """Physical training points."""
+        return int(self.y_train_.size)
+
+    @property
+    def hyperparameters(self) -> GpHyperparameters:
+        """The physical marginal (:meth:`CrossFidelityHyperparameters.physical_marginal`)."""
+        return self._marginal
+
+    @property
+    def correlation(self) -> float:
+        """The model's fitted ``rho``."""
+        return self.model.correlation
+
+    def predict(self, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Physical posterior mean and latent std ``(m,)``, ``(m,)`` (:meth:`CrossFidelityGP.predict`)."""
+        return self.model.predict(X, fidelity=PHYSICAL)
+
+    def predict_mean(self, X: FloatArray) -> FloatArray:
+        """Physical posterior mean ``(m,)``."""
+        return self.model.predict_mean(X, fidelity=PHYSICAL)
+
+    def predict_with_grad(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Physical mean, std and their gradients (:meth:`CrossFidelityGP.predict_with_grad`)."""
+        return self.model.predict_with_grad(X, fidelity=PHYSICAL)
+
+    def sample_posterior(self, X: FloatArray, rng: np.random.Generator, n_samples: int = 1) -> FloatArray:
+        """Joint draws ``(n_samples, m)`` of the physical reward (:meth:`CrossFidelityGP.sample_posterior`)."""
+        return self.model.sample_posterior(X, rng, n_samples, fidelity=PHYSICAL)
+
 
 # -- the objective ------------------------------------------------------------------------------------------
 def _pin_unidentified(
@@ -675,3 +883,39 @@ def _check_fidelity(s: Any, n: int) -> np.ndarray:
             f"at index {i}"
         )
     return arr.astype(np.intp)
+
+
+def fidelity_codes(fidelity: Any, n: int) -> np.ndarray:
+    """A caller's fidelity argument as ``(n,)`` codes (0 simulated, 1 physical).
+
+    Args:
+        fidelity: One value for all ``n`` trials, or a sequence of ``n`` values; each value is a name
+            of :data:`FIDELITY_NAMES` (``"simulated"``, ``"physical"``) or the integer code
+            :data:`SIMULATED` / :data:`PHYSICAL` (booleans are refused).
+        n: Number of trials.
+
+    Returns:
+        ``(n,)`` integer codes.
+
+    Raises:
+        ValueError: on an unknown value or a sequence of another length than ``n``.
+    """
+    scalar = isinstance(fidelity, str) or np.ndim(fidelity) == 0
+    values = [fidelity] * n if scalar else list(np.asarray(fidelity, dtype=object).reshape(-1))
+    if not scalar and (np.ndim(fidelity) != 1 or len(values) != n):
+        raise ValueError(
+            f"fidelity must be one value or a sequence of one per trial ({n}), got shape {np.shape(fidelity)}"
+        )
+    codes = np.empty(n, dtype=np.intp)
+    for i, v in enumerate(values):
+        if isinstance(v, str) and v in FIDELITY_NAMES:
+            codes[i] = FIDELITY_NAMES[v]
+        elif isinstance(v, int | np.integer) and not isinstance(v, bool) and int(v) in (SIMULATED, PHYSICAL):
+            codes[i] = int(v)
+        else:
+            where = "" if scalar else f" for trial #{i}"
+            raise ValueError(
+                f"fidelity must be 'simulated' or 'physical' (or the codes SIMULATED = {SIMULATED}, "
+                f"PHYSICAL = {PHYSICAL}), got {v!r}{where}"
+            )
+    return codes

@@ -193,6 +193,11 @@ class ControllerSearchSettings:
             space-filling sequence over the whole box instead of maximising the acquisition.
         noise_variance_max: Upper bound of the fitted noise variance, standardised units (1 = all of
             the rewards' variance): above 1 a flat, noisy landscape can be fitted as noise.
+        max_simulated_points: Cap on the simulated trials in a cross-fidelity model (docs/algorithm.md
+            §9), on top of the ``max_points`` physical ones; chosen by the same rules (the robot's own
+            simulated trials, then the nearest morphologies', the best, a random fill).
+        fit_max_simulated_points: Cap on the simulated trials the hyperparameter MAP sees (the robot's
+            own first, then a random subset), on top of the ``fit_max_points`` physical ones.
     """
 
     max_points: int = 600
@@ -220,6 +225,8 @@ class ControllerSearchSettings:
     duplicate_radius: float = 0.05
     no_signal_fallback: bool = True
     noise_variance_max: float = 1.5  # optimizer.signal.NOISE_VARIANCE_MAX
+    max_simulated_points: int = 300
+    fit_max_simulated_points: int = 100
 
     def __post_init__(self) -> None:
         _positive("max_points", self.max_points, integer=True)
@@ -227,6 +234,13 @@ class ControllerSearchSettings:
         if self.fit_max_points > self.max_points:
             raise ValueError(
                 f"fit_max_points ({self.fit_max_points}) must not exceed max_points ({self.max_points})"
+            )
+        _positive("max_simulated_points", self.max_simulated_points, integer=True)
+        _positive("fit_max_simulated_points", self.fit_max_simulated_points, integer=True)
+        if self.fit_max_simulated_points > self.max_simulated_points:
+            raise ValueError(
+                f"fit_max_simulated_points ({self.fit_max_simulated_points}) must not exceed "
+                f"max_simulated_points ({self.max_simulated_points})"
             )
         for name in ("nearest_fraction", "best_fraction"):
             value = getattr(self, name)

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from optimizer.gp import GaussianProcess
+from optimizer.types import PosteriorModel
 
 #: Chance that pure noise counts as signal through its best observation.
 NO_SIGNAL_TAIL = 0.1
@@ -42,10 +42,15 @@ def can_judge(n: int) -> bool:
     return n >= 2 and math.sqrt(n - 1) > _normal_quantile(1.0 - NO_SIGNAL_TAIL / n)
 
 
-def sees_signal(model: GaussianProcess) -> bool:
-    """Whether the fitted ``model`` sees more than noise (see the module docstring)."""
+def sees_signal(model: PosteriorModel) -> bool:
+    """Whether the fitted ``model`` sees more than noise (see the module docstring).
+
+    ``model`` is a :class:`optimizer.gp.GaussianProcess` or the physical view of a cross-fidelity
+    model (:class:`optimizer.fidelity.PhysicalPosterior`: its physical variance and noise, its
+    physical trials); a model without training points of the reward sees nothing.
+    """
     h = model.hyperparameters
-    if h is None or model.y_train_ is None:
+    if h is None or model.y_train_ is None or model.n_train == 0:
         return False
     if h.signal_variance > h.noise_variance:
         return True

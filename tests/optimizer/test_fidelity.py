@@ -285,3 +285,84 @@ def test_one_physical_point_is_centred_on_its_value_with_the_simulated_spread():
     assert cf.y_mean_[PHYSICAL] == y[-1] and cf.y_std_[PHYSICAL] == pytest.approx(y[:-1].std())
     mean, std = cf.predict(np.random.default_rng(0).random((20, 2)))
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)
+
+
+# -- (8) what the controller search needs: gradients, conditioning, a fit subset, the physical view ----------
+def test_predict_with_grad_matches_predict_and_finite_differences():
+    X, s, y, *_ = _campaign(0, n_sim=20, n_phys=8)
+    gp = CrossFidelityGP(H).fit(X, s, y, optimize=False)
+    P = np.random.default_rng(8).random((5, 2))
+    for t in (PHYSICAL, SIMULATED):
+        mean, std, dmean, dstd = gp.predict_with_grad(P, fidelity=t)
+        ref_mean, ref_std = gp.predict(P, fidelity=t)
+        np.testing.assert_allclose(mean, ref_mean, rtol=1e-10)
+        np.testing.assert_allclose(std, ref_std, rtol=1e-10)
+        for a in range(P.shape[0]):
+            fd_m = approx_fprime(P[a], lambda p, t=t: gp.predict(p[None, :], fidelity=t)[0][0], 1e-7)
+            fd_s = approx_fprime(P[a], lambda p, t=t: gp.predict(p[None, :], fidelity=t)[1][0], 1e-7)
+            np.testing.assert_allclose(dmean[a], fd_m, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(dstd[a], fd_s, rtol=1e-4, atol=1e-5)
+
+
+def test_condition_on_extends_the_factor_and_keeps_the_standardisation():
+    X, s, y, *_ = _campaign(1, n_sim=15, n_phys=5)
+    gp = CrossFidelityGP(H).fit(X, s, y, optimize=False)
+    rng = np.random.default_rng(9)
+    X_new, s_new = rng.random((3, 2)), np.array([1, 0, 1])
+    y_new = np.where(s_new == 0, _sim(X_new), 0.5 * _sim(X_new) + 3.0)
+    out = gp.condition_on(X_new, y_new, fidelity=s_new)
+    assert out is not gp and gp.n_train == 20 and out.n_train == 23
+    np.testing.assert_array_equal(out.y_mean_, gp.y_mean_)
+    X_all, s_all = np.vstack([X, X_new]), np.r_[s, s_new]
+    ref = CrossFidelityGP(H).fit(X_all, s_all, np.r_[y, y_new], optimize=False)
+    # same kernel matrix; the posterior equals a direct solve with the old standardisation
+    np.testing.assert_allclose(
+        out.L_ @ out.L_.T, ref.L_ @ ref.L_.T - ref.jitter_ * np.eye(23) + gp.jitter_ * np.eye(23)
+    )
+    z = (np.r_[y, y_new] - gp.y_mean_[s_all]) / gp.y_std_[s_all]
+    np.testing.assert_allclose(out.alpha_, np.linalg.solve(out.L_ @ out.L_.T, z), rtol=1e-7)
+    one = gp.condition_on(X_new[0], y_new[:1])  # a (d,) point, physical by default
+    assert one.s_train_[-1] == PHYSICAL and one.fit_info_["conditioned"] == 1
+    with pytest.raises(ValueError, match="0 \\(simulated\\) or 1 \\(physical\\)"):
+        gp.condition_on(X_new, y_new, fidelity=2)
+
+
+def test_fit_subset_limits_what_the_map_sees_but_not_the_posterior():
+    X, s, y, *_ = _campaign(2, n_sim=30, n_phys=6)
+    full = CrossFidelityGP().fit(X, s, y, rng=np.random.default_rng(1))
+    same = CrossFidelityGP().fit(X, s, y, rng=np.random.default_rng(1), fit_subset=np.arange(36))
+    assert same.hyperparameters == full.hyperparameters and same.fit_info_["n_fit"] == 36
+    sub = np.r_[np.arange(10), np.arange(30, 36)]
+    part = CrossFidelityGP().fit(X, s, y, rng=np.random.default_rng(1), fit_subset=sub)
+    assert part.fit_info_["n_fit"] == 16 and part.n_train == 36
+    assert part.hyperparameters != full.hyperparameters
+    only_sim = CrossFidelityGP().fit(X, s, y, rng=np.random.default_rng(1), fit_subset=np.arange(30))
+    assert only_sim.correlation == 0.0  # no physical point in the MAP: rho is pinned
+    with pytest.raises(ValueError, match="fit_subset"):
+        CrossFidelityGP().fit(X, s, y, fit_subset=np.array([0, 99]))
+
+
+def test_physical_view_and_fidelity_codes():
+    from optimizer import GaussianProcess, PhysicalPosterior, fidelity_codes
+
+    X, s, y, X1, y1, Xq, _ = _campaign(0, n_phys=12)
+    h = CrossFidelityHyperparameters((0.3, 0.7), (0.4, 0.25), 1.3, 1.1, 0.0, 0.02, 0.03)
+    view = PhysicalPosterior(CrossFidelityGP(h).fit(X, s, y, optimize=False))
+    gp = GaussianProcess(GpHyperparameters((0.4, 0.25), 1.1, 0.03)).fit(X1, y1, optimize=False)
+    # at rho = 0 the view is the physical-only GP: data, scale, marginal, predictions
+    np.testing.assert_array_equal(view.X_train_, X1)
+    assert view.n_train == 12 and view.y_mean_ == gp.y_mean_ and view.y_std_ == gp.y_std_
+    assert view.hyperparameters == gp.hyperparameters and view.X_simulated_.shape == (40, 2)
+    np.testing.assert_allclose(view.predict_mean(Xq), gp.predict_mean(Xq), rtol=1e-7)
+    np.testing.assert_allclose(
+        view.predict_with_grad(Xq)[2], gp.predict_with_grad(Xq)[2], rtol=1e-6, atol=1e-7
+    )
+    assert view.sample_posterior(Xq[:5], np.random.default_rng(0), 3).shape == (3, 5)
+    marg = CrossFidelityHyperparameters((0.1, 1.0), (1.0, 0.1), 1.0, 2.0, 0.6, 0.0, 0.1).physical_marginal()
+    np.testing.assert_allclose(marg.lengthscales, [0.1**0.36, 0.1**0.64])
+    assert marg.signal_variance == 2.0 and marg.noise_variance == 0.1
+    np.testing.assert_array_equal(fidelity_codes("simulated", 3), [SIMULATED] * 3)
+    np.testing.assert_array_equal(fidelity_codes(["physical", 0, np.int64(1)], 3), [1, 0, 1])
+    np.testing.assert_array_equal(fidelity_codes(np.array([1, 0]), 2), [1, 0])
+    with pytest.raises(ValueError, match="model must be a CrossFidelityGP"):
+        PhysicalPosterior(gp)
