@@ -131,6 +131,8 @@ class SimulatedWorker:
         self.stats = WorkerStats()
         #: Status of the last answer that was not accepted (``None``: a network error).
         self.last_status: int | None = None
+        #: ``perf_counter`` at which each accepted request of a route was sent (parallel to its latencies).
+        self.sent_at: dict[str, list[float]] = {}
 
     def _call(self, route: str, path: str, body: dict[str, Any], ok: tuple[int, ...]) -> Any | None:
         """POST ``body``; the answer if its status is in ``ok`` (latency recorded), else ``None``."""
@@ -148,6 +150,7 @@ class SimulatedWorker:
         dt = (time.perf_counter() - t0) * 1000
         if r.status_code in ok:
             w.latencies_ms.append(dt)
+            self.sent_at.setdefault(route, []).append(t0)
             return r
         key = _error_key(r)
         w.errors[key] = w.errors.get(key, 0) + 1
@@ -314,7 +317,7 @@ def run(
         server_log = _tail(log_path, 4000)
         if "Traceback" in server_log:
             result["server_log_tail"] = server_log
-    result["routes"] = _merge(sims, elapsed)
+    result["routes"] = _merge(sims, elapsed, start)
     result["claims_empty"] = sum(s.stats.claims_empty for s in sims)
     result["robots_completed"] = sum(s.stats.robots_completed for s in sims)
     result["trials_acknowledged"] = sum(s.stats.trials_acked for s in sims)
@@ -323,17 +326,43 @@ def run(
     return result
 
 
-def _merge(sims: list[SimulatedWorker], elapsed: float) -> dict[str, Any]:
+#: Width of the time slices of :func:`_by_slice`, s.
+SLICE_S = 10.0
+
+
+def _merge(sims: list[SimulatedWorker], elapsed: float, start: float) -> dict[str, Any]:
     out = {}
     for route in ROUTES:
         merged = Window(seconds=elapsed)
+        sent: list[float] = []
         for s in sims:
             w = s.stats.routes[route]
             merged.latencies_ms.extend(w.latencies_ms)
+            sent.extend(s.sent_at.get(route, []))
             for k, v in w.errors.items():
                 merged.errors[k] = merged.errors.get(k, 0) + v
-        out[route] = merged.summary()
+        out[route] = merged.summary() | {"by_slice": _by_slice(sent, merged.latencies_ms, start)}
     return out
+
+
+def _by_slice(sent: list[float], latencies_ms: list[float], start: float) -> list[dict[str, Any]]:
+    """Count, p50 and p99 of the requests sent in each :data:`SLICE_S` of the run (the first slice holds
+    the workers' start, the last their releases), to tell a burst from the steady state."""
+    slices: dict[int, Window] = {}
+    for t, ms in zip(sent, latencies_ms, strict=True):
+        slices.setdefault(max(0, int((t - start) // SLICE_S)), Window()).latencies_ms.append(ms)
+    rows = []
+    for k in sorted(slices):
+        summary = slices[k].summary()
+        rows.append(
+            {
+                "from_s": k * SLICE_S,
+                "count": summary["count"],
+                "p50_ms": summary["p50_ms"],
+                "p99_ms": summary["p99_ms"],
+            }
+        )
+    return rows
 
 
 def _judge(result: dict[str, Any]) -> None:
@@ -361,6 +390,12 @@ def report(r: dict[str, Any]) -> str:
             f"p99 {s['p99_ms']:>7.2f} ms  max {s['max_ms']:>8.2f} ms  errors {sum(s['errors'].values())}"
             + (f" {s['errors']}" if s["errors"] else "")
         )
+        if s.get("by_slice"):
+            lines.append(
+                f"    p99 per {SLICE_S:g} s from the start: "
+                + " / ".join(f"{b['p99_ms']:.0f}" for b in s["by_slice"])
+                + " ms"
+            )
     lines.append(
         f"robots completed {r['robots_completed']}, trials acknowledged {r['trials_acknowledged']}, "
         f"empty claims {r['claims_empty']}, leases lost {r['leases_lost']}, server CPU "
