@@ -5,7 +5,10 @@ not shared). A slot claims (``204`` → idle wait with jitter), then a :class:`R
 
 1. start the :class:`~workers.lease.Heartbeater` (every ``heartbeat_s`` = lease / 3);
 2. build the :class:`~workers.controller_search.RobotTuner`: the robot's posted trials are told first and
-   count toward the budget; contextual campaigns also tell the campaign's earlier trials;
+   count toward the budget; contextual campaigns also tell the campaign's earlier trials; the search
+   targets the fidelity the slot's evaluator measures at (``sim``: simulated, ``manual`` / ``command``:
+   physical, or what a ``command`` driver's posted trials turned out to be; see
+   :mod:`workers.controller_search`) and sees the other fidelity's trials accordingly;
 3. for each remaining trial: make sure the lease is valid (renewed recently, else a synchronous
    heartbeat) *before* starting the experiment → ask → evaluate → post (client-made ``trial_id``; the
    same payload is retried on network errors/5xx with capped exponential backoff and jitter; a 409 is
@@ -43,7 +46,7 @@ from workers.client import (
     Unauthorized,
 )
 from workers.config import WorkerSettings
-from workers.controller_search import RobotTuner
+from workers.controller_search import Fidelity, RobotTuner, evaluator_fidelity
 from workers.evaluators import (
     EvaluationFailed,
     OperatorQuit,
@@ -172,6 +175,9 @@ class RobotRun:
         progress: Live display.
         slot: Slot number (for the display).
         stats: Counters to update.
+        target: The fidelity the search targets (default: the evaluator kind's,
+            :func:`~workers.controller_search.evaluator_fidelity`); after :meth:`run`, :attr:`target` is
+            the one the robot was tuned at.
     """
 
     def __init__(
@@ -186,6 +192,7 @@ class RobotRun:
         progress: SlotProgress,
         slot: int,
         stats: SlotStats,
+        target: Fidelity | None = None,
     ) -> None:
         self.client = client
         self.claim = claim
@@ -196,6 +203,7 @@ class RobotRun:
         self.progress = progress
         self.slot = slot
         self.stats = stats
+        self.target: Fidelity = target or evaluator_fidelity(settings.evaluator)
         self.cancel = threading.Event()
         self.lease = Lease(
             claim_id=claim.claim_id,
@@ -273,6 +281,15 @@ class RobotRun:
             emit(logging.INFO, "shared_trials", **self._fields(), new=new, cursor=self._cursor)
         return new
 
+    @staticmethod
+    def _model_fields(tuner: RobotTuner) -> dict[str, object]:
+        """Model diagnostics for a log line: the learned sim-to-physical ``correlation`` and the
+        simulated trials the search holds, when it has a cross-fidelity model (else nothing)."""
+        rho = tuner.correlation
+        if rho is None:
+            return {}
+        return {"correlation": round(rho, 4), "n_simulated": int(getattr(tuner.search, "n_simulated", 0))}
+
     def _notice(self, text: str) -> None:
         if self.display is not None:
             self.display.show_notice(text)
@@ -341,7 +358,7 @@ class RobotRun:
         heartbeater.start()
         tuner: RobotTuner | None = None
         try:
-            tuner = RobotTuner(self.claim)
+            tuner = RobotTuner(self.claim, target=self.target)
             emit(
                 logging.INFO,
                 "claimed",
@@ -349,6 +366,7 @@ class RobotRun:
                 lease_s=self.claim.lease_s,
                 heartbeat_s=self.claim.heartbeat_s,
                 contextual=tuner.contextual,
+                fidelity=tuner.target,
                 posted=tuner.n_done,
                 budget=tuner.budget,
                 attempts=self.claim.robot.attempts,
@@ -377,6 +395,7 @@ class RobotRun:
                 **self._fields(),
                 trials=tuner.n_done,
                 best_reward=tuner.best_reward,
+                **self._model_fields(tuner),
             )
             best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
             self._notice(f"{self.label} done: {tuner.n_done} trials, best {best}")
@@ -422,6 +441,8 @@ class RobotRun:
             logging.getLogger("fabloop.worker").exception("robot_crashed", extra={"fields": self._fields()})
             return self._release(f"worker error: {type(exc).__name__}: {exc}")
         finally:
+            if tuner is not None and tuner.target is not None:
+                self.target = tuner.target
             heartbeater.stop()
             self.stop.unsubscribe(self.cancel)
             self._show(None, "idle")
@@ -499,7 +520,7 @@ class RobotRun:
             emit(logging.WARNING, "trial_rejected", **fields, status=exc.status, error=str(exc)[:300])
             raise
         self.stats.trials_posted += 1
-        tuner.tell_own([stored])
+        tuner.tell_posted(stored)
         self._show(tuner, f"robot {claim.robot.id} ")
         best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
         self._notice(
@@ -517,6 +538,7 @@ class RobotRun:
             budget=tuner.budget,
             best_reward=tuner.best_reward,
             wall_s=round(outcome.wall_s, 3),
+            **self._model_fields(tuner),
         )
 
 
@@ -555,6 +577,9 @@ class Worker:
         self._campaign_name: str | None = None
         #: The operators' terminals of the slots (told when the worker is asked to stop).
         self._displays: list[StatusDisplay] = []
+        #: The fidelity each slot's last robot was tuned at (a ``command`` driver may turn out to
+        #: simulate): its next robot starts there.
+        self._targets: list[Fidelity | None] = [None] * settings.concurrency
 
     def slot_name(self, slot: int) -> str:
         """Worker name of ``slot`` as sent with claims."""
@@ -730,7 +755,7 @@ class Worker:
                     self._idle(self.settings.idle_s)
                     continue
                 stats.claims += 1
-                outcome = RobotRun(
+                run = RobotRun(
                     client=self.client,
                     claim=claim,
                     evaluator=evaluator,
@@ -740,7 +765,10 @@ class Worker:
                     progress=self.progress,
                     slot=slot,
                     stats=stats,
-                ).run()
+                    target=self._targets[slot],
+                )
+                outcome = run.run()
+                self._targets[slot] = run.target
                 stats.robots[outcome.value] += 1
                 if outcome is RobotOutcome.SKIPPED:
                     self.skipped[slot].add(claim.robot.id)
