@@ -344,6 +344,9 @@ class ControllerSearch:
             ``(d_c,)`` controller, physical units, inside the space.
         """
         d_c = self.controller_space.dim
+        start = self._simulated_start()
+        if start is not None:
+            return self.controller_space.from_unit(start)
         if self.in_random_phase():
             return self.controller_space.from_unit(self._rng.random(d_c))
         self._update_model()
@@ -372,6 +375,21 @@ class ControllerSearch:
         )
         u = self._not_a_duplicate(model, points)
         return self.controller_space.from_unit(np.clip(u[:d_c], 0.0, 1.0))
+
+    def _simulated_start(self) -> FloatArray | None:
+        """``(d_c,)`` unit controller: this robot's best simulated controller not yet run physically,
+        while it has fewer than ``simulated_starts`` physical trials (``None`` otherwise, and always
+        without simulated trials of its own, so a physical-only search is unchanged)."""
+        if len(self._sim_own) == 0 or self.n_own >= self.settings.simulated_starts:
+            return None
+        rows = self._sim_own.array()
+        order = np.argsort(-rows[:, -1], kind="stable")
+        r = self.settings.duplicate_radius
+        for i in order:
+            u = rows[i, :-1]
+            if self.n_own == 0 or np.min(np.linalg.norm(self._own_X - u, axis=1)) >= max(r, 1e-9):
+                return np.asarray(u, dtype=float).copy()
+        return None
 
     def _thompson_ranked(self, model: PosteriorModel, seeds: FloatArray | None) -> FloatArray:
         """Candidates ``(m, d)`` (Sobol in the trust region, plus the seeds) ranked by one posterior draw."""

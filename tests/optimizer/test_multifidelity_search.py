@@ -178,8 +178,9 @@ def test_a_simulation_that_reality_follows_saves_physical_trials():
         ys, s = _campaign(seed, _sim_bump, n_sim=0, budget=budget)
         without.append(_trials_to_near_optimum(ys, budget))
         assert isinstance(s.model, GaussianProcess) and s.correlation is None
-    # measured (seeds 0-5): with 40 simulated trials 9, 6, 11, 6, 7, 11 physical trials (mean 8.3);
-    # physical only 20, 16, 18, 12, 15, 21 (mean 17.0, the 21 = not within the budget of 20)
+    # measured (seeds 0-5): with 40 simulated trials 8, 1, 7, 6, 9, 7 physical trials (mean 6.3; 9, 6,
+    # 11, 6, 7, 11 = 8.3 without the simulated start, simulated_starts = 0); physical only 20, 16, 18,
+    # 12, 15, 21 (mean 17.0, the 21 = not within the budget of 20)
     assert max(with_sim) <= 14
     assert np.mean(with_sim) < 0.65 * np.mean(without)
 
@@ -199,9 +200,9 @@ def test_an_unrelated_simulation_is_recognised_and_costs_no_regret():
             if n_sim:
                 assert s.correlation is not None
                 rhos.append(s.correlation)
-    # measured (seeds 0-5): rho 0.137, 0.006, 0.078, 0.076, 0.115, 0.148; regret (share of the reward
-    # range) with the simulation 0.006, -0.001, 0.088, 0.014, 0.012, 0.002 (mean 0.020), physical only
-    # 0.075, 0.035, 0.027, 0.007, 0.002, 0.007 (mean 0.025)
+    # measured (seeds 0-5): regret (share of the reward range) with the simulation 0.049, 0.013, 0.054,
+    # 0.010, 0.020, 0.048 (mean 0.032; without the simulated start 0.020), physical only 0.075, 0.035,
+    # 0.027, 0.007, 0.002, 0.007 (mean 0.026)
     assert max(abs(r) for r in rhos) < 0.3
     assert np.mean(regret["cross"]) < np.mean(regret["physical"]) + 0.03
     assert max(regret["cross"]) < 0.2
@@ -287,3 +288,38 @@ def test_bad_fidelities_and_lengths_raise_clear_errors():
             rng=np.random.default_rng(0),
             warm_start={"correlation": 0.5},
         )
+
+
+# -- simulated starts -----------------------------------------------------------------------------------------
+def test_a_robot_with_simulated_trials_starts_from_its_best_simulated_controllers() -> None:
+    """The first ``simulated_starts`` physical trials are the robot's best simulated controllers, best
+    first, skipping one already run physically; then the random start fills ``n_init``; without its own
+    simulated trials (or with ``simulated_starts = 0``) the first proposal is the random one of before."""
+    ctrl = CTRL2
+    X = np.array([[0.1, 0.0], [0.9, 1.5], [0.5, -1.0], [0.3, 1.0]])
+    y = np.array([1.0, 4.0, 3.0, 2.0])
+    default = _search(ctrl, seed=3)
+    default.tell(X, y, fidelity="simulated")
+    np.testing.assert_allclose(default.ask(), X[1])  # one start by default
+    default.tell(X[1], 3.5)
+    assert not np.allclose(default.ask(), X[2])  # then the random start
+    three = ControllerSearchSettings(n_restarts_start=1, n_restarts_refit=0, simulated_starts=3)
+    s = _search(ctrl, seed=3, settings=three)
+    s.tell(X, y, fidelity="simulated")
+    first = s.ask()
+    np.testing.assert_allclose(first, X[1])
+    s.tell(first, 3.5)
+    s.tell(X[2], 2.5)  # the second best was already run on the stand (another operator's trial)
+    second = s.ask()
+    np.testing.assert_allclose(second, X[3])  # so the third best comes next
+    s.tell(second, 1.5)
+    assert s.n_own == 3 and s.in_random_phase()  # 3 of n_init = 5: two random trials follow
+    third = s.ask()
+    assert np.min(np.linalg.norm(ctrl.to_unit(X) - ctrl.to_unit(third), axis=1)) > 1e-6
+    plain = _search(ctrl, seed=3).ask()
+    off = _search(ctrl, seed=3, settings=ControllerSearchSettings(simulated_starts=0, n_restarts_start=1))
+    off.tell(X, y, fidelity="simulated")
+    np.testing.assert_allclose(off.ask(), plain)
+    other = _search(ctrl, seed=3, contextual=True)
+    other.tell(X, y, morphology=np.array([0.2]), fidelity="simulated")  # another morphology's
+    np.testing.assert_allclose(other.ask(), _search(ctrl, seed=3, contextual=True).ask())
