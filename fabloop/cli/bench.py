@@ -2,7 +2,7 @@
 
 import typer
 
-from fabloop.bench import compare, dashboard, flood, load, optimizer, planner, service, sim, suite
+from fabloop.bench import compare, dashboard, flood, load, optimizer, planner, service, sim, suite, transfer
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -15,3 +15,4 @@ dashboard.register(app)  # bench dashboard
 suite.register(app)  # bench suite
 load.register(app)  # bench load
 flood.register(app)  # bench flood
+transfer.register(app)  # bench transfer

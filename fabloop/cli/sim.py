@@ -75,21 +75,41 @@ def evaluate_cmd(
         "forward", "--reward-mode", help="forward: dx - 0.1|dy| (default); paper_code: the authors' |...|."
     ),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object and nothing else."),
+    reality_name: str = typer.Option(
+        "",
+        "--reality",
+        help="Play a stand: the robot in a reality of sim.reality (mild, moderate, large: other friction, "
+        "actuator limits, masses, and a noisy reward); default: the simulator itself.",
+    ),
+    noise_seed: int | None = typer.Option(
+        None, "--noise-seed", help="Seed of the reality's reward noise (default: fresh entropy)."
+    ),
 ) -> None:
     """Simulate one 20.05-s episode and print the reward, displacement and wall time."""
     from fabloop._threads import pin_threads
 
     pin_threads(1)
+    import numpy as np
+
     from sim.config import REWARD_MODES, SimConfig
+    from sim.reality import REALITIES, RealityEvaluator
     from sim.rollout import SimEvaluator
 
     if reward_mode not in REWARD_MODES:
         _fail(f"--reward-mode must be one of {', '.join(REWARD_MODES)}, got {reward_mode!r}")
+    if reality_name and reality_name not in REALITIES:
+        _fail(f"--reality must be one of {', '.join(REALITIES)}, got {reality_name!r}")
     morph, ctrl = _inputs(morphology, controller)
     config = SimConfig(reward_mode=cast("RewardMode", reward_mode))  # checked above
-    with SimEvaluator(config) as evaluator:
-        result = evaluator.evaluate(morph, ctrl)
+    if reality_name:
+        with RealityEvaluator(reality_name, config) as stand:
+            result = stand.evaluate(morph.as_tuple(), ctrl.as_tuple(), rng=np.random.default_rng(noise_seed))
+    else:
+        with SimEvaluator(config) as evaluator:
+            result = evaluator.evaluate(morph, ctrl)
     out = result.to_dict()
+    if reality_name:
+        out["reality"] = reality_name
     out["morphology"] = list(morph.as_tuple())
     out["controller"] = list(ctrl.as_tuple())
     if json_out:
