@@ -13,7 +13,14 @@ from service.auth import Principal
 from service.config import code_version
 from service.context import ServiceContext
 from service.models import Campaign
-from service.schemas import CampaignCreate, CampaignPublic, CampaignsPublic, CampaignStatus, TrialsPage
+from service.schemas import (
+    CampaignCreate,
+    CampaignPublic,
+    CampaignsPublic,
+    CampaignStatus,
+    TrialsPage,
+    default_results_fidelity,
+)
 
 # ----------------------------------------------------------------------------- reads
 
@@ -109,6 +116,7 @@ def _campaign_row(body: CampaignCreate) -> Campaign:
         max_attempts=body.max_attempts,
         evaluators=list(body.evaluators or []),
         max_failures=body.max_failures,
+        results_fidelity=body.results_fidelity or default_results_fidelity(body.evaluators or []),
         nominal_dimensions_mm=dict(body.nominal_dimensions_mm or {}),
         fabrication_precision_mm=body.fabrication_precision_mm,
         notes=body.notes,

@@ -33,6 +33,7 @@ from service.errors import (
     EvaluatorNotAdmitted,
     FabloopError,
     LeaseExpired,
+    NoPhysicalTrials,
     NotClaimOwner,
     NoTrials,
     OverrideRequired,
@@ -54,6 +55,7 @@ from service.schemas import (
     TrialPublic,
     TrialReport,
     WaferStatus,
+    fidelity_of,
 )
 
 log = logging.getLogger(__name__)
@@ -383,7 +385,8 @@ def record_trial(
         else:
             trials.check_provenance(ctx, session, claim.campaign_id, body.provenance.kind)
             trials.check_worker_index(ctx, session, claim.campaign_id, body.index)
-            row, morphology = trials.insert_trial(session, fields)
+            counts = trials.counts(ctx, session, claim.campaign_id, body.provenance.kind)
+            row, morphology = trials.insert_trial(session, fields, counts=counts)
         if morphology is None:
             return views.trial_public(row, row.robot.morphology), False
         return views.trial_public(row, morphology), True
@@ -400,7 +403,8 @@ def complete_claim(
     planner is woken: it proposes the next wafer after this answer, off the request path.
 
     Raises:
-        ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, NoTrials.
+        ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, NoTrials, NoPhysicalTrials
+        (trials, but none of a physical campaign's results fidelity: only physical trials count).
 
     A repeat by the claim's owner at the same epoch (the worker lost the answer) answers the robot as
     it is, changing nothing.
@@ -415,7 +419,16 @@ def complete_claim(
         rows = repository.robot_trials(session, robot.id)
         if not rows:
             raise NoTrials(f"robot {robot.id} has no trial; release the claim instead")
-        robot.best_reward, robot.best_trial_id, robot.best_reward_any = repository.best_of_trials(rows)
+        fidelity = trials.results_fidelity(ctx, session, robot.campaign_id)
+        best = repository.best_of_trials(rows, fidelity)
+        if best[0] is None:
+            simulated = sum(1 for t in rows if fidelity_of(t.provenance_kind) == "simulated")
+            raise NoPhysicalTrials(
+                f"robot {robot.id} has no physical trial ({simulated} simulated); its campaign's results "
+                "use physical trials only: release the claim so that a stand tests it",
+                detail={"results_fidelity": fidelity, "n_trials": len(rows), "simulated": simulated},
+            )
+        robot.best_reward, robot.best_trial_id, robot.best_reward_any = best
         robot.finish(now)
         claim.complete(now)
         repository.add_robot_event(

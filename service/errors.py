@@ -201,6 +201,13 @@ class NoTrials(Conflict):
     code = "no_trials"
 
 
+class NoPhysicalTrials(NoTrials):
+    """Completing a claim whose robot has trials, but none physical, in a campaign whose results use
+    physical trials only (``results_fidelity = physical``): a simulated pass alone gives it no best."""
+
+    code = "no_physical_trials"
+
+
 class RobotNotTestable(Conflict):
     """A manual trial for a robot that was never fabricated or came out defective."""
 

@@ -51,10 +51,13 @@ from service.schemas import (
     CampaignStatus,
     ClaimStatus,
     EvaluatorKind,
+    Fidelity,
+    ResultsFidelity,
     Reward,
     RobotStatus,
     TrialPhase,
     WaferStatus,
+    fidelity_of,
 )
 from service.spreadsheet import cell
 from service.views import document
@@ -86,6 +89,9 @@ class TrialExport(BaseModel):
     reward: Reward
     phase: TrialPhase
     provenance: dict[str, Any]
+    #: Derived from ``provenance.kind`` (``schemas.FIDELITY_OF``); an import checks that it agrees.
+    #: Absent from an export made before fidelities: derived from the provenance.
+    fidelity: Fidelity | None = None
     metrics: dict[str, Reward] = Field(max_length=64)
     wall_s: float = Field(ge=0)
     worker: str | None = Field(default=None, max_length=200)
@@ -189,6 +195,9 @@ class CampaignConfigExport(BaseModel):
     #: Absent from an export made before evaluator policies: every kind (what such a campaign admitted).
     evaluators: list[EvaluatorKind] | None = None
     max_failures: Positive32 = 3
+    #: Absent from an export made before results fidelities: ``any`` when it admits ``sim`` (its
+    #: simulated trials counted), the default of its evaluators otherwise.
+    results_fidelity: ResultsFidelity | None = None
     #: Absent from an export made before fabrication settings: the defaults of its morphology space.
     nominal_dimensions_mm: dict[str, float] | None = None
     fabrication_precision_mm: float = DEFAULT_PRECISION_MM
@@ -263,7 +272,10 @@ def _wafer_docs(session: Session, campaign_id: int, places: _Places) -> Iterator
                 r,
                 trials=[
                     document(
-                        TrialExport, t, claim_epoch=places.claim_epoch.get(t.claim_id) if t.claim_id else None
+                        TrialExport,
+                        t,
+                        claim_epoch=places.claim_epoch.get(t.claim_id) if t.claim_id else None,
+                        fidelity=fidelity_of(t.provenance_kind),
                     )
                     for t in trials.get(r.id, [])
                 ],
@@ -461,6 +473,7 @@ def _csv_rows(session: Session, campaign_id: int, level: str) -> Iterator[dict[s
                     row |= {f"c_{n}": repr(v) for n, v in zip(c_names, t.controller)}
                     row |= {
                         "provenance": t.provenance.get("kind", ""),
+                        "fidelity": t.fidelity or "",
                         "worker": t.worker or "",
                         "wall_s": repr(t.wall_s),
                         "metrics": json.dumps(t.metrics, sort_keys=True),
@@ -530,6 +543,7 @@ def _write_import(
         | {
             "status": c.status.value,
             "evaluators": list(evaluators),
+            "results_fidelity": settings.results_fidelity,
             "nominal_dimensions_mm": dict(settings.nominal_dimensions_mm or {}),
             "fabrication_precision_mm": settings.fabrication_precision_mm,
         }
@@ -561,7 +575,11 @@ def _write_import(
         session.flush()
         wafer_ids[w.index] = wafer.id
         for r in w.robots:
-            fields = r.model_dump(exclude={"id", "trials"}) | recounted(r) | {"status": r.status.value}
+            fields = (
+                r.model_dump(exclude={"id", "trials"})
+                | recounted(r, campaign.results_fidelity)
+                | {"status": r.status.value}
+            )
             if r.status == RobotStatus.CLAIMED:
                 # its lease stays with the source server: ready again, the attempt given back
                 fields |= {
@@ -595,7 +613,8 @@ def _write_import(
                 trial_id=tid(t.trial_id),
                 claim_id=claim_ids.get((robot.id, t.claim_epoch)) if t.claim_epoch else None,
                 provenance_kind=str(t.provenance.get("kind", "sim")),
-                **t.model_dump(exclude={"id", "trial_id", "claim_epoch"}) | {"phase": t.phase.value},
+                **t.model_dump(exclude={"id", "trial_id", "claim_epoch", "fidelity"})
+                | {"phase": t.phase.value},
             )
         )
     for e in doc.events:

@@ -19,11 +19,13 @@ An import document is read as the lab's data, and held to what the live server c
   or done robot; a fabricated or testing wafer has no robot awaiting fabrication and at least one that
   is not terminal (else it would have completed); a complete or cancelled wafer's robots are all
   terminal; a complete or cancelled campaign has no open wafer; a robot is ``claimed`` exactly when it
-  has one active claim, of its current epoch; a ``done`` robot has trials; a robot awaiting fabrication
-  has none. Each trial's ``claim_epoch`` names a claim of its robot.
+  has one active claim, of its current epoch; a ``done`` robot has trials (a physical trial when the
+  campaign's results fidelity is ``physical``); a robot awaiting fabrication has none. Each trial's
+  ``claim_epoch`` names a claim of its robot.
 - **Counts and bests** are not trusted: a robot's ``n_trials``, ``best_reward_any``, ``best_reward`` and
   ``best_trial_id`` are recomputed from its trials by :func:`recounted` (the bests only on a ``done``
-  robot, as the server sets them when a robot finishes), whatever the document says. The campaign's
+  robot, as the server sets them when a robot finishes, over the trials of the campaign's results
+  fidelity), whatever the document says. A trial's ``fidelity``, when given, agrees with its provenance. The campaign's
   counts are always computed from its rows.
 
 A refusal is :class:`~service.errors.ImportInvalid` (422 ``import_invalid``) naming the wafer index,
@@ -47,6 +49,7 @@ from service.errors import ImportInvalid
 from service.models import TERMINAL_ROBOT_STATES, ControllerTrial
 from service.schemas import (
     EVALUATOR_KINDS,
+    FIDELITY_OF,
     PROVENANCE_OF,
     CampaignCreate,
     CampaignStatus,
@@ -113,6 +116,14 @@ def check_document(doc: CampaignExport) -> CampaignCreate:
                 if t.trial_id in trial_ids:
                     raise ImportInvalid(f"{where} trial {t.index}: trial_id {t.trial_id} repeats")
                 trial_ids.add(t.trial_id)
+            if (
+                r.status == RobotStatus.DONE
+                and recounted(r, str(settings.results_fidelity))["best_reward"] is None
+            ):
+                raise ImportInvalid(
+                    f"{where}: the robot is done but has no physical trial, and the campaign's results use "
+                    "physical trials only"
+                )
     if claims:
         w_index, slot = next(iter(claims))
         raise ImportInvalid(f"claim of unknown robot (wafer {w_index}, slot {slot})")
@@ -120,15 +131,22 @@ def check_document(doc: CampaignExport) -> CampaignCreate:
     return settings
 
 
-def recounted(r: RobotExport) -> dict[str, Any]:
+def recounted(r: RobotExport, results_fidelity: str) -> dict[str, Any]:
     """A robot's counts and bests recomputed from its trials (never the document's): ``n_trials``,
     ``best_reward_any``, and ``best_reward`` / ``best_trial_id`` on a ``done`` robot (``None`` on others,
-    whose best is not final yet), as ``repository.best_of_trials`` computes them when a robot finishes."""
+    whose best is not final yet), as ``repository.best_of_trials`` computes them when a robot finishes:
+    over the trials of the campaign's ``results_fidelity``."""
     rows = [
-        ControllerTrial(index=t.index, reward=t.reward, phase=t.phase.value, trial_id=t.trial_id)
+        ControllerTrial(
+            index=t.index,
+            reward=t.reward,
+            phase=t.phase.value,
+            trial_id=t.trial_id,
+            provenance_kind=_kind(t),
+        )
         for t in r.trials
     ]
-    best, best_id, best_any = repository.best_of_trials(rows)
+    best, best_id, best_any = repository.best_of_trials(rows, results_fidelity)
     done = r.status == RobotStatus.DONE
     return {
         "n_trials": len(rows),
@@ -141,8 +159,17 @@ def recounted(r: RobotExport) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- the parts
 
 
+def _kind(t: TrialExport) -> str:
+    """A trial's provenance kind as the import stores it (``sim`` when the document names none)."""
+    return str(t.provenance.get("kind", "sim"))
+
+
 def _settings(doc: CampaignExport) -> CampaignCreate:
     c = doc.campaign
+    evaluators = c.evaluators or list(EVALUATOR_KINDS)
+    results_fidelity = c.results_fidelity
+    if results_fidelity is None and "sim" in evaluators:
+        results_fidelity = "any"  # an export made before the setting: its simulated trials counted
     try:
         return CampaignCreate(
             name=c.name,
@@ -159,8 +186,9 @@ def _settings(doc: CampaignExport) -> CampaignCreate:
             auto_fabricate=c.auto_fabricate,
             lease_s=c.lease_s,
             max_attempts=c.max_attempts,
-            evaluators=c.evaluators or list(EVALUATOR_KINDS),
+            evaluators=evaluators,
             max_failures=c.max_failures,
+            results_fidelity=results_fidelity,
             nominal_dimensions_mm=c.nominal_dimensions_mm,
             fabrication_precision_mm=c.fabrication_precision_mm,
             notes=c.notes,
@@ -351,11 +379,15 @@ def _check_trial(
         loc = ".".join(str(p) for p in error["loc"])
         raise ImportInvalid(f"{where}: {loc}: {error['msg']}") from None
     _check_point(c_space, t.controller, f"{where}: controller")
-    kind = str(t.provenance.get("kind", "sim"))
+    kind = _kind(t)
     admitted = settings.evaluators or list(EVALUATOR_KINDS)
     if not any(PROVENANCE_OF[e] == kind for e in admitted):
         raise ImportInvalid(
             f"{where}: a {kind} trial, but the campaign admits {', '.join(admitted)} evaluators only"
+        )
+    if t.fidelity is not None and t.fidelity != FIDELITY_OF[kind]:
+        raise ImportInvalid(
+            f"{where}: fidelity {t.fidelity!r}, but a trial of provenance {kind!r} is {FIDELITY_OF[kind]!r}"
         )
     budget = doc.campaign.trials_per_robot
     if t.claim_epoch is not None:

@@ -112,6 +112,7 @@ class Campaign(Base):
         CheckConstraint("max_failures >= 1", name="max_failures"),
         CheckConstraint("lease_s > 0", name="lease_s"),
         CheckConstraint("fabrication_precision_mm > 0", name="fabrication_precision_mm"),
+        CheckConstraint("results_fidelity IN ('physical', 'any')", name="results_fidelity"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -138,6 +139,8 @@ class Campaign(Base):
     nominal_dimensions_mm: Mapped[dict[str, float]] = mapped_column(JSON, default=dict)
     #: What the fab resolves, mm; the order sheet rounds absolute dimensions to it.
     fabrication_precision_mm: Mapped[float] = mapped_column(Float, default=0.01)
+    #: Which trials its results use (``schemas.ResultsFidelity``): ``physical`` only, or ``any``.
+    results_fidelity: Mapped[str] = mapped_column(String(16), default="any")
     notes: Mapped[str] = mapped_column(Text, default="")
     code_version: Mapped[str] = mapped_column(String(64), default="")
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)

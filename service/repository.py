@@ -39,7 +39,14 @@ from service.models import (
     Wafer,
     Worker,
 )
-from service.schemas import CampaignStatus, ClaimStatus, RobotStatus, TrialPhase, WaferStatus
+from service.schemas import (
+    CampaignStatus,
+    ClaimStatus,
+    RobotStatus,
+    TrialPhase,
+    WaferStatus,
+    counts_toward_results,
+)
 
 #: Wafer states in which a wafer still has work ahead of it.
 OPEN_WAFER_STATES = (WaferStatus.PROPOSED, WaferStatus.ORDERED, WaferStatus.FABRICATED, WaferStatus.TESTING)
@@ -228,6 +235,13 @@ _COUNT_TRIAL = (
     )
     .returning(_ROBOT.c.morphology)
 )
+#: A trial that does not count toward the campaign's results: counted, its reward left out of the best.
+_COUNT_TRIAL_ONLY = (
+    update(_ROBOT)
+    .where(_ROBOT.c.id == bindparam("robot_id"))
+    .values(n_trials=_ROBOT.c.n_trials + 1)
+    .returning(_ROBOT.c.morphology)
+)
 _TRIAL = ControllerTrial.metadata.tables[ControllerTrial.__tablename__]
 _INSERT_TRIAL_IF_NEW = {
     "postgresql": postgresql.insert(_TRIAL).on_conflict_do_nothing().returning(_TRIAL.c.id),
@@ -299,6 +313,15 @@ def evaluators(session: Session, campaign_id: int) -> list[str]:
     return list(_fixed_campaign_field(session, campaign_id, Campaign.evaluators))
 
 
+def results_fidelity(session: Session, campaign_id: int) -> str:
+    """Which trials the campaign's results use, ``physical`` or ``any`` (fixed when it is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return str(_fixed_campaign_field(session, campaign_id, Campaign.results_fidelity))
+
+
 def active_campaigns_admitting(session: Session, evaluator: str) -> tuple[list[int], dict[int, list[str]]]:
     """The active campaigns: the ids of those that admit ``evaluator``, and every one's evaluators."""
     rows = session.execute(
@@ -318,13 +341,15 @@ def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:
     return session.execute(stmt, fields).scalar()
 
 
-def count_trial(session: Session, robot_id: int, reward: float) -> list[Any]:
-    """Add one trial to the robot's running count and best-of-all reward; returns its morphology.
+def count_trial(session: Session, robot_id: int, reward: float, *, counts: bool = True) -> list[Any]:
+    """Add one trial to the robot's running count and, when it ``counts`` toward the campaign's results
+    (its fidelity is the campaign's results fidelity), to its best-of-all reward; returns its morphology.
 
     Raises:
         RobotNotFound: if there is no such robot.
     """
-    morphology = session.execute(_COUNT_TRIAL, {"robot_id": robot_id, "reward": reward}).scalar()
+    stmt = _COUNT_TRIAL if counts else _COUNT_TRIAL_ONLY
+    morphology = session.execute(stmt, {"robot_id": robot_id, "reward": reward}).scalar()
     if morphology is None:
         raise RobotNotFound(f"robot {robot_id} does not exist")
     return list(morphology)
@@ -546,14 +571,18 @@ def expire_claim_if_lapsed(
     return _rowcount(session.execute(stmt)) == 1
 
 
-def best_of_trials(trials: Sequence[ControllerTrial]) -> tuple[float | None, uuid.UUID | None, float | None]:
-    """A robot's best reward as the morphology model sees it.
+def best_of_trials(
+    trials: Sequence[ControllerTrial], results_fidelity: str = "any"
+) -> tuple[float | None, uuid.UUID | None, float | None]:
+    """A robot's best reward as the morphology model sees it, over the trials that count toward its
+    campaign's results (``schemas.counts_toward_results``: of the campaign's ``results_fidelity``).
 
     Returns:
         ``(best_reward, best_trial_id, best_reward_any)``: the max over ``bo`` trials (over all trials
         when none is ``bo``; the paper excludes the random initial controllers), the trial that reached
-        it (the earliest on ties), and the max over every trial.
+        it (the earliest on ties), and the max over every trial; all ``None`` when no trial counts.
     """
+    trials = [t for t in trials if counts_toward_results(t.provenance_kind, results_fidelity)]
     if not trials:
         return None, None, None
     bo = [t for t in trials if t.phase == TrialPhase.BO.value]

@@ -27,6 +27,7 @@ from service.schemas import (
     TrialPublic,
     TrialsPage,
     WaferStatus,
+    counts_toward_results,
 )
 
 
@@ -117,13 +118,14 @@ def record_manual_trial(
                 f"{robot_label(session, robot)} is claimed by {robot.claimed_by}; wait or release it"
             )
         fields["index"] = repository.next_trial_index(session, robot.id)
-        row, morphology = trials.insert_trial(session, fields)
+        fidelity = trials.results_fidelity(ctx, session, robot.campaign_id)
+        row, morphology = trials.insert_trial(session, fields, counts=counts_toward_results("real", fidelity))
         created = morphology is not None
         if created:
             if robot.status == RobotStatus.DONE:
                 session.flush()
                 robot.best_reward, robot.best_trial_id, robot.best_reward_any = repository.best_of_trials(
-                    repository.robot_trials(session, robot.id)
+                    repository.robot_trials(session, robot.id), fidelity
                 )
             repository.add_event(
                 session,

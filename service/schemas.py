@@ -349,6 +349,39 @@ PHYSICAL_EVALUATORS: tuple[EvaluatorKind, ...] = ("manual", "command")
 #: The provenance kind of a trial from each evaluator kind.
 PROVENANCE_OF: dict[str, str] = {"sim": "sim", "manual": "real", "command": "real"}
 
+#: A trial's fidelity: ``simulated`` (the PyBullet model) or ``physical`` (a robot on a test stand).
+Fidelity = Literal["simulated", "physical"]
+#: The fidelity of a trial of each provenance kind (``Provenance.kind``, ``ControllerTrial.provenance_kind``):
+#: the one mapping of the service, so ``sim`` evaluators make ``simulated`` trials and ``manual`` and
+#: ``command`` evaluators ``physical`` ones (through :data:`PROVENANCE_OF`). A trial's fidelity is derived
+#: from its provenance, never sent by a client.
+FIDELITY_OF: dict[str, Fidelity] = {"sim": "simulated", "real": "physical"}
+#: Which trials a campaign's results (robots' bests, the morphology model, the reports) use: ``physical``
+#: trials only, or ``any`` trial.
+ResultsFidelity = Literal["physical", "any"]
+RESULTS_FIDELITIES: tuple[ResultsFidelity, ...] = ("physical", "any")
+
+
+def fidelity_of(provenance_kind: str) -> Fidelity:
+    """The fidelity of a trial of provenance ``provenance_kind`` (``sim`` or ``real``).
+
+    Raises:
+        KeyError: for another provenance kind (none is stored: the database CHECKs it).
+    """
+    return FIDELITY_OF[provenance_kind]
+
+
+def default_results_fidelity(evaluators: Iterable[str]) -> ResultsFidelity:
+    """The results fidelity of a campaign that states none: ``physical`` when it admits a physical
+    evaluator (``manual`` or ``command``), ``any`` when it admits only ``sim``."""
+    return "physical" if any(k in PHYSICAL_EVALUATORS for k in evaluators) else "any"
+
+
+def counts_toward_results(provenance_kind: str, results_fidelity: str) -> bool:
+    """Whether a trial of ``provenance_kind`` counts toward the results (bests, the morphology model,
+    the reports) of a campaign whose results fidelity is ``results_fidelity``."""
+    return results_fidelity == "any" or fidelity_of(provenance_kind) == results_fidelity
+
 
 def optimizer_space(params: Iterable[ParamSpec | Mapping[str, Any]]) -> Space:
     """The optimizer's :class:`~optimizer.Space` of a wire space (``ParamSpec`` models or the dicts a
@@ -432,6 +465,11 @@ class CampaignCreate(_Request):
     #: Evaluation failures (a driver's error or timeout, an operator's "broken") a robot may have before
     #: it becomes ``needs_attention``.
     max_failures: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=100)] = 3
+    #: Which trials the campaign's results use (robots' bests, the morphology model, the reports):
+    #: ``physical`` trials only, or ``any``. When not given: ``physical`` for a campaign that admits a
+    #: physical evaluator (``manual`` or ``command``), ``any`` for one that admits only ``sim``
+    #: (:func:`default_results_fidelity`). ``physical`` needs a physical evaluator.
+    results_fidelity: ResultsFidelity | None = None
     #: The length, mm, that a ratio of 1.0 of each named morphology parameter stands for: the order
     #: sheet's absolute dimension is ratio x nominal. When not given: the paper robot's 3.7 mm leg for
     #: each of the paper's leg-scale parameters (``PAPER_NOMINAL_DIMENSIONS_MM``).
@@ -493,6 +531,13 @@ class CampaignCreate(_Request):
         if len(set(self.evaluators)) != len(self.evaluators):
             raise ValueError("evaluators must not repeat a kind")
         self.evaluators = [k for k in EVALUATOR_KINDS if k in self.evaluators]
+        if self.results_fidelity is None:
+            self.results_fidelity = default_results_fidelity(self.evaluators)
+        elif self.results_fidelity == "physical" and default_results_fidelity(self.evaluators) != "physical":
+            raise ValueError(
+                f"results_fidelity 'physical' needs a physical evaluator (manual or command), but the "
+                f"campaign admits {', '.join(self.evaluators)} only; use 'any' or admit a physical kind"
+            )
         self.nominal_dimensions_mm, self.fabrication_precision_mm = check_fabrication(
             self.morphology_space, self.nominal_dimensions_mm, self.fabrication_precision_mm
         )
@@ -539,6 +584,8 @@ class CampaignPublic(_Response):
     #: The evaluator kinds whose trials the campaign admits.
     evaluators: list[EvaluatorKind]
     max_failures: int
+    #: Which trials its results use: ``physical`` only, or ``any`` (older servers: every trial).
+    results_fidelity: ResultsFidelity = "any"
     #: mm per unit ratio of each morphology parameter that has a nominal size (the order sheet's
     #: absolute dimension is ratio x nominal).
     nominal_dimensions_mm: dict[str, float] = Field(default_factory=dict)
@@ -573,6 +620,10 @@ class CampaignSettings(_Response):
     contextual: bool
     #: The evaluator kinds whose trials the campaign admits.
     evaluators: list[EvaluatorKind] = Field(default_factory=lambda: list(EVALUATOR_KINDS))
+    #: Which trials count toward a robot's best: ``physical`` only, or ``any`` (older servers: every
+    #: trial). A worker's trials of another fidelity are stored and listed, but a robot with none of
+    #: this fidelity cannot be completed (409 ``no_physical_trials``).
+    results_fidelity: ResultsFidelity = "any"
 
 
 # --------------------------------------------------------------------------------------------- wafers, robots
@@ -591,9 +642,10 @@ class RobotPublic(_Response):
     attempts: int
     #: Evaluation failures so far (``needs_attention`` at the campaign's ``max_failures``).
     failures: int = 0
-    #: Max over ``bo`` trials (over all trials if none is ``bo``); the value the morphology GP sees.
+    #: Max over ``bo`` trials (over all trials if none is ``bo``) of the campaign's results fidelity
+    #: (``CampaignPublic.results_fidelity``); the value the morphology GP sees.
     best_reward: float | None = None
-    #: Max over every trial.
+    #: Max over every trial of the campaign's results fidelity.
     best_reward_any: float | None = None
     best_trial_id: UUID | None = None
     n_trials: int = 0
@@ -793,10 +845,22 @@ class TrialPublic(_Response):
     reward: float
     phase: TrialPhase
     provenance: dict[str, Any]
+    #: ``simulated`` or ``physical``, derived from ``provenance.kind`` (:data:`FIDELITY_OF`; from an older
+    #: server that sends none, derived here the same way).
+    fidelity: Fidelity
     metrics: dict[str, float]
     wall_s: float = 0.0
     worker: str | None = None
     created_at: datetime
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derive_fidelity(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("fidelity") is None:
+            kind = (data.get("provenance") or {}).get("kind", "sim")
+            if kind in FIDELITY_OF:
+                data = {**data, "fidelity": FIDELITY_OF[kind]}
+        return data
 
 
 class TrialsPage(_Response):

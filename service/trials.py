@@ -23,7 +23,7 @@ from service.errors import (
     TrialIndexTaken,
 )
 from service.models import ControllerTrial
-from service.schemas import PROVENANCE_OF, check_controller, optimizer_space
+from service.schemas import PROVENANCE_OF, check_controller, counts_toward_results, optimizer_space
 
 #: Fields a retry must repeat exactly (the idempotency payload).
 COMPARED = ("robot_id", "index", "controller", "reward", "phase", "provenance", "metrics", "wall_s")
@@ -86,6 +86,32 @@ def check_provenance(ctx: ServiceContext, session: Session, campaign_id: int, pr
     )
 
 
+def results_fidelity(ctx: ServiceContext, session: Session, campaign_id: int) -> str:
+    """Which trials the campaign's results use, ``physical`` or ``any`` (cached per process, fixed
+    when the campaign is made).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return str(
+        _cached(
+            ctx,
+            ("results_fidelity", campaign_id),
+            lambda: repository.results_fidelity(session, campaign_id),
+        )
+    )
+
+
+def counts(ctx: ServiceContext, session: Session, campaign_id: int, provenance_kind: str) -> bool:
+    """Whether a trial of ``provenance_kind`` counts toward the campaign's results (a robot's bests, the
+    morphology model): its fidelity is the campaign's results fidelity, or the campaign uses ``any``.
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return counts_toward_results(provenance_kind, results_fidelity(ctx, session, campaign_id))
+
+
 def checked_controller(space: Space, controller: list[float]) -> list[float]:
     """A controller checked against its campaign's space (length, finiteness, bounds).
 
@@ -135,8 +161,11 @@ def match_stored(stored: ControllerTrial | None, fields: dict[str, Any]) -> Cont
     )
 
 
-def insert_trial(session: Session, fields: dict[str, Any]) -> tuple[ControllerTrial, list[Any] | None]:
-    """Insert a trial idempotently and count it on its robot.
+def insert_trial(
+    session: Session, fields: dict[str, Any], *, counts: bool = True
+) -> tuple[ControllerTrial, list[Any] | None]:
+    """Insert a trial idempotently and count it on its robot (its reward in the robot's running
+    ``best_reward_any`` only when it ``counts`` toward the campaign's results, :func:`counts`).
 
     One conditional INSERT (``ON CONFLICT DO NOTHING``) and one UPDATE of the robot on the fast path; only
     a collision reads the stored row.
@@ -151,5 +180,5 @@ def insert_trial(session: Session, fields: dict[str, Any]) -> tuple[ControllerTr
     new_id = repository.insert_trial_if_new(session, fields)
     if new_id is None:
         return match_stored(repository.find_trial(session, fields["trial_id"]), fields), None
-    morphology = repository.count_trial(session, fields["robot_id"], fields["reward"])
+    morphology = repository.count_trial(session, fields["robot_id"], fields["reward"], counts=counts)
     return ControllerTrial(id=new_id, **fields), morphology

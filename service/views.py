@@ -20,6 +20,7 @@ from service.schemas import (
     TokenPublic,
     TrialPublic,
     WaferPublic,
+    fidelity_of,
 )
 
 D = TypeVar("D", bound=BaseModel)
@@ -55,8 +56,10 @@ def wafer_public(wafer: Wafer, robots: Sequence[Robot]) -> WaferPublic:
 
 
 def trial_public(trial: ControllerTrial, morphology: Sequence[Any]) -> TrialPublic:
-    """The wire form of a trial (with its robot's morphology)."""
-    return document(TrialPublic, trial, morphology=list(morphology))
+    """The wire form of a trial (with its robot's morphology and the fidelity of its provenance)."""
+    return document(
+        TrialPublic, trial, morphology=list(morphology), fidelity=fidelity_of(trial.provenance_kind)
+    )
 
 
 def campaign_public(

@@ -205,6 +205,7 @@ def small_campaign(**overrides: Any) -> dict[str, Any]:
         "lease_s": 2.0,
         "max_attempts": 5,
         "evaluators": list(EVERY_EVALUATOR),
+        "results_fidelity": "any",  # their workers post simulated trials: every trial counts
     }
     body.update(overrides)
     return body

@@ -53,6 +53,13 @@ def create(
     max_failures: Annotated[
         int, typer.Option(help="Evaluation failures of a robot before it needs attention.")
     ] = 3,
+    results_fidelity: Annotated[
+        str | None,
+        typer.Option(
+            help="Which trials count toward the bests and the next wafers: physical | any; default: "
+            "physical when a physical evaluator (manual, command) is admitted, any otherwise."
+        ),
+    ] = None,
     server: ServerOption = DEFAULT_SERVER,
     token: TokenOption = None,
     as_json: JsonOption = False,
@@ -72,6 +79,8 @@ def create(
     }
     if evaluators is not None:
         body["evaluators"] = [k.strip() for k in evaluators.split(",") if k.strip()]
+    if results_fidelity is not None:
+        body["results_fidelity"] = results_fidelity.strip()
     with client(server, token) as c:
         camp = answer(c.post("/api/v1/campaigns", json=body))
     if as_json:
@@ -79,7 +88,8 @@ def create(
         return
     typer.echo(
         f"campaign {camp['id']} '{camp['name']}' created ({camp['status']}; evaluators "
-        f"{', '.join(camp['evaluators'])})"
+        f"{', '.join(camp['evaluators'])}; results: "
+        f"{'physical trials only' if camp.get('results_fidelity') == 'physical' else 'every trial'})"
     )
     if not camp["auto_fabricate"]:
         typer.echo(

@@ -24,7 +24,13 @@ from service.dashboard.attachments import cross_public, gait_url
 from service.dashboard.gp_slices import SLICES, SliceCache
 from service.errors import CampaignNotFound
 from service.models import Campaign, ControllerTrial, CrossEvaluation, Event, Robot, RobotGait, Wafer
-from service.schemas import RobotStatus, WaferStatus
+from service.schemas import (
+    PHYSICAL_EVALUATORS,
+    RobotStatus,
+    WaferStatus,
+    counts_toward_results,
+    fidelity_of,
+)
 
 #: Bumped when the data's layout changes (part of the ETag, so browsers drop old copies).
 DATA_FORMAT = 2
@@ -175,6 +181,7 @@ def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
         "auto_fabricate": c.auto_fabricate,
         "evaluators": list(c.evaluators),
         "max_failures": c.max_failures,
+        "results_fidelity": c.results_fidelity,
         "seed": c.seed,
         "created_at": c.created_at,
         "morphology_space": list(c.morphology_space),
@@ -244,12 +251,25 @@ def campaign_data(
     trials = (
         session.connection()
         .execute(
-            select(ControllerTrial.robot_id, ControllerTrial.index, ControllerTrial.reward)
+            select(
+                ControllerTrial.robot_id,
+                ControllerTrial.index,
+                ControllerTrial.reward,
+                ControllerTrial.provenance_kind,
+            )
             .where(ControllerTrial.campaign_id == campaign_id)
             .order_by(ControllerTrial.id)
         )
         .all()
     )
+    # The curves and the running bests are the campaign's results: its results fidelity's trials only;
+    # the others are counted per robot and marked (``n_simulated``).
+    results_trials = [t for t in trials if counts_toward_results(t[3], c.results_fidelity)]
+    n_simulated: defaultdict[int, int] = defaultdict(int)
+    for t in trials:
+        if fidelity_of(t[3]) == "simulated":
+            n_simulated[t[0]] += 1
+    mixed = "sim" in c.evaluators and any(k in PHYSICAL_EVALUATORS for k in c.evaluators)
     gaits = {
         r.robot_id: r
         for r in session.execute(
@@ -275,6 +295,7 @@ def campaign_data(
             "status": r.status,
             "claimed_by": r.claimed_by,
             "n_trials": r.n_trials,
+            "n_simulated": n_simulated.get(r.id, 0),
             "best_reward": _f(r.best_reward),
             "best_reward_any": _f(r.best_reward_any),
             "attempts": r.attempts,
@@ -321,11 +342,11 @@ def campaign_data(
     morphologies = _running_best(
         [(k + 1, r.best_reward) for k, r in enumerate(by_done) if r.best_reward is not None]
     )
-    experiments = _running_best([(k + 1, t[2]) for k, t in enumerate(trials)])
+    experiments = _running_best([(k + 1, t[2]) for k, t in enumerate(results_trials)])
 
     # Per-robot controller learning curves (best so far against the trial index).
     per_robot: dict[int, list[tuple[int, float]]] = defaultdict(list)
-    for robot_id, index, reward in trials:
+    for robot_id, index, reward, _kind in results_trials:
         per_robot[robot_id].append((index, reward))
     curve_robots = [r for r in robots if per_robot.get(r.id)][-CURVE_ROBOTS_MAX:]
     curves = [
@@ -353,6 +374,7 @@ def campaign_data(
             "reward": _f(best_robot.best_reward),
             "reward_unit": REWARD_UNIT,
             "controller": _controller(session, best_robot.best_trial_id, c.controller_space),
+            "fidelity": _fidelity(session, best_robot.best_trial_id),
         }
 
     cross_json = None
@@ -399,6 +421,8 @@ def campaign_data(
             "robots_by_status": dict(counts),
             "robot_counts": todo.robot_counts(wafer_rows, robot_rows),
             "trials": len(trials),
+            "results_fidelity": c.results_fidelity,
+            "mixed_fidelity": mixed,
             "best": best_json,
             "reward_unit": REWARD_UNIT,
             "completed_at": _iso(c.completed_at),
@@ -430,6 +454,12 @@ def campaign_data(
         },
         "choices": todo.choices(c.status, wafer_rows, robot_rows),
     }
+
+
+def _fidelity(session: Session, trial_id: Any) -> str | None:
+    """The fidelity of a trial, ``simulated`` or ``physical`` (``None`` if not found)."""
+    trial = None if trial_id is None else repository.find_trial(session, trial_id)
+    return None if trial is None else fidelity_of(trial.provenance_kind)
 
 
 def _controller(session: Session, trial_id: Any, space: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

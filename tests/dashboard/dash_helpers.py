@@ -176,6 +176,7 @@ def campaign_body(**overrides: Any) -> dict[str, Any]:
         "lease_s": 60.0,
         "max_attempts": 3,
         "evaluators": list(EVERY_EVALUATOR),
+        "results_fidelity": "any",  # their workers post simulated trials: every trial counts
     }
     body.update(overrides)
     return body

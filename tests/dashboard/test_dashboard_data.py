@@ -201,6 +201,42 @@ def test_campaign_list_shows_progress_and_best(dash: Any) -> None:
     assert "1 / 2" in text and "0 / 4" in text and "random" in text
 
 
+def test_a_mixed_fidelity_campaign_marks_simulated_trials_and_plots_physical_results(dash: Any) -> None:
+    body = campaign_body(name="mixed", wafer_capacity=2, trials_per_robot=4, evaluators=["sim", "command"])
+    body.pop("results_fidelity")  # the default of a campaign with a stand: physical
+    r = dash.client.post("/api/v1/campaigns", json=body, headers=dash.h())
+    assert r.status_code == 201 and r.json()["results_fidelity"] == "physical", r.text
+    cid = r.json()["id"]
+    sim = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan, name="sim-1")
+    grant = sim.claim(cid)
+    sim.post_trial()
+    sim.post_trial()
+    r = dash.client.post(
+        f"/api/v1/claims/{grant['claim_id']}/release", json={"epoch": grant["epoch"]}, headers=sim.headers
+    )
+    assert r.status_code == 200, r.text
+    stand = ScriptedWorker(
+        dash.client, dash.tokens["worker"], plan=dash.plan, name="stand-1", evaluator="command"
+    )
+    stand.claim(cid)
+    physical = [stand.post_trial()["reward"], stand.post_trial()["reward"]]
+    robot = stand.complete()
+    sign_in(dash.client, dash.tokens["staff"])
+    data = _data(dash, cid).json()
+    c = data["campaign"]
+    assert c["results_fidelity"] == "physical" and c["mixed_fidelity"] is True and c["trials"] == 4
+    assert c["best"]["fidelity"] == "physical" and c["best"]["reward"] == robot["best_reward"]
+    (card,) = [r for w in data["wafers"] for r in w["robots"] if r["id"] == robot["id"]]
+    assert card["n_simulated"] == 2 and card["n_trials"] == 4
+    # the plotted results are the physical trials only
+    assert [p[1] for p in data["progress"]["experiments"]][-1] == max(physical)
+    (curve,) = data["curves"]
+    assert curve["points"][0][0] == 2  # the stand's first trial, index 2
+    page = dash.client.get(f"/dashboard/campaigns/{cid}")
+    assert page.status_code == 200 and 'id="stat-results-fidelity"' in page.text
+    assert "physical trials" in page.text
+
+
 def test_downloads_reuse_the_service_exports(dash: Any) -> None:
     cid = _campaign(dash, wafer_capacity=2, trials_per_robot=2)
     ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan).tune(cid, 2)

@@ -54,6 +54,11 @@ NEW_COLUMNS: dict[tuple[str, str], Any] = {
     },
     ("campaign", "fabrication_precision_mm"): 0.01,
     ("wafer", "po"): "",  # no purchase order was recorded (the notes keep what staff wrote)
+    # every trial counted: a campaign that admits sim keeps counting its simulated trials; one that
+    # admits only physical kinds has none, and gets what a new one of those evaluators gets
+    ("campaign", "results_fidelity"): lambda old: (
+        "any" if "sim" in old.get("evaluators", ["sim", "manual", "command"]) else "physical"
+    ),
 }
 #: Tables a migration created and filled from existing rows (none so far): table -> expected row count
 #: as a function of the fixture. Any other new table must come out empty.

@@ -121,6 +121,7 @@ class RealService:
                 "lease_s": self.lease_s,
                 "max_attempts": 3,
                 "evaluators": list(EVERY_EVALUATOR),
+                "results_fidelity": "any",  # their workers post simulated trials: every trial counts
             }
             with self._as(self._staff) as staff:
                 r = staff.post("/api/v1/campaigns", json=body)

@@ -54,10 +54,10 @@ function renderSummary(data) {
   if (rc.awaiting_fabrication) notes.push(`${rc.awaiting_fabrication} awaiting fabrication`);
   byId("stat-robots-note").textContent = notes.join(" · ");
   byId("stat-trials").textContent = String(c.trials);
-  byId("stat-best").textContent = c.best ? `${reward(c.best.reward)} (robot ${c.best.wafer_index}·${c.best.slot})` : "—";
+  byId("stat-best").textContent = c.best ? `${reward(c.best.reward)} (robot ${c.best.wafer_index}·${c.best.slot}${c.mixed_fidelity && c.best.fidelity ? `, ${c.best.fidelity}` : ""})` : "—";
 }
 
-function robotRow(robot, trialsPerRobot, bestId) {
+function robotRow(robot, trialsPerRobot, bestId, fidelity = {}) {
   const defective = robot.status === "defective";
   const row = el("tr", {
     class: `robot status-${robot.status}${robot.id === bestId ? " best" : ""}`,
@@ -77,14 +77,22 @@ function robotRow(robot, trialsPerRobot, bestId) {
       el("span", { class: "trials" }, `${robot.n_trials}/${trialsPerRobot}`),
       el("progress", { max: trialsPerRobot, value: Math.min(robot.n_trials, trialsPerRobot) }),
     ),
-    el("td", { class: "num best-reward" }, defective ? "—" : fmt(robot.best_reward ?? robot.best_reward_any)),
+    el("td", { class: "num best-reward" }, defective ? "—" : fmt(robot.best_reward ?? robot.best_reward_any), simBadge(robot, fidelity)),
   );
   return row;
+}
+
+// A mixed-fidelity campaign's robot with simulated trials: how many, and whether they count.
+function simBadge(robot, fidelity) {
+  if (!fidelity.mixed || !robot.n_simulated) return null;
+  const counted = fidelity.results === "physical" ? "not counted toward the best (physical results only)" : "counted toward the best";
+  return el("span", { class: "badge fidelity-sim", title: `${robot.n_simulated} simulated trials, ${counted}` }, `sim ${robot.n_simulated}`);
 }
 
 function waferCard(wafer, data) {
   const c = data.campaign;
   const bestId = c.best ? c.best.id : null;
+  const fidelity = { mixed: c.mixed_fidelity, results: c.results_fidelity };
   const card = el("article", { class: `card wafer status-${wafer.status}`, "data-wafer-index": wafer.index, id: `wafer-${wafer.index}` });
   const defective = wafer.robots.filter((r) => r.status === "defective").length;
   card.append(
@@ -99,7 +107,7 @@ function waferCard(wafer, data) {
   const head = el("tr", {});
   for (const name of ["slot", "morphology", "status", "worker", "trials", `best [${rewardUnit}]`]) head.append(el("th", {}, name));
   const body = el("tbody", {});
-  for (const robot of wafer.robots) body.append(robotRow(robot, c.trials_per_robot, bestId));
+  for (const robot of wafer.robots) body.append(robotRow(robot, c.trials_per_robot, bestId, fidelity));
   card.append(el("div", { class: "scroll-x" }, el("table", { class: "robots" }, el("thead", {}, head), body)));
   const foot = el("footer", {});
   if (wafer.notes) foot.append(el("p", { class: "notes" }, wafer.notes));
