@@ -13,7 +13,7 @@ what a new campaign of those evaluators gets, and the same results (it holds no 
 
 Revision ID: 0007_results_fidelity
 Revises: 0006_fabrication_settings
-Create Date: 2026-12-17 09:00:00.000000
+Create Date: 2026-12-16 23:30:00.000000
 """
 
 from collections.abc import Sequence
