@@ -42,15 +42,17 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable
-from typing import Any, Literal
+from typing import Any
 from uuid import UUID
 
 import numpy as np
 
 from optimizer import ControllerSearch
 from service.schemas import (
+    FIDELITY_OF,
     PROVENANCE_OF,
     ClaimGranted,
+    Fidelity,
     TrialPhase,
     TrialPublic,
     optimizer_space,
@@ -58,10 +60,6 @@ from service.schemas import (
 )
 from workers.logs import emit
 
-#: A trial's fidelity, as ``optimizer.ControllerSearch.tell`` names it.
-Fidelity = Literal["simulated", "physical"]
-#: The fidelity of a trial of each provenance kind (``service.schemas.Provenance.kind``).
-FIDELITY_OF_PROVENANCE: dict[str, Fidelity] = {"sim": "simulated", "real": "physical"}
 _FIDELITIES: dict[str, Fidelity] = {"simulated": "simulated", "physical": "physical"}
 
 
@@ -77,7 +75,7 @@ def evaluator_fidelity(kind: str) -> Fidelity:
     """
     if kind not in PROVENANCE_OF:
         raise UnknownFidelity(f"unknown evaluator kind {kind!r}; known: {', '.join(PROVENANCE_OF)}")
-    return FIDELITY_OF_PROVENANCE[PROVENANCE_OF[kind]]
+    return FIDELITY_OF[PROVENANCE_OF[kind]]
 
 
 def trial_fidelity(trial: TrialPublic) -> Fidelity:
@@ -99,7 +97,7 @@ def trial_fidelity(trial: TrialPublic) -> Fidelity:
             f"trial {trial.trial_id} has fidelity {name!r:.80}; a worker knows 'simulated' and 'physical'"
         )
     kind = trial.provenance.get("kind", "sim")
-    fidelity = FIDELITY_OF_PROVENANCE.get(PROVENANCE_OF.get(kind, kind)) if isinstance(kind, str) else None
+    fidelity = FIDELITY_OF.get(PROVENANCE_OF.get(kind, kind)) if isinstance(kind, str) else None
     if fidelity is None:
         raise UnknownFidelity(
             f"trial {trial.trial_id} has provenance kind {kind!r:.80}; a worker knows 'sim' and 'real'"
