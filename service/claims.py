@@ -39,7 +39,7 @@ from service.errors import (
     OverrideRequired,
     StaleEpoch,
 )
-from service.models import Campaign, Claim, Robot, Wafer
+from service.models import Campaign, Claim, Robot
 from service.repository import ClaimFence
 from service.schemas import (
     ClaimComplete,
@@ -66,20 +66,12 @@ log = logging.getLogger(__name__)
 _C = TypeVar("_C", Claim, ClaimFence)
 
 
-def _fenced(
-    session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime, action: str
-) -> Claim:
-    """Lock the claim and check ownership, state, epoch and lease, in that order."""
-    claim = repository.get(session, Claim, claim_id, lock=True)
-    _check_owner(session, claim, principal, action, now)
-    return _check_live(claim, epoch, now)
-
-
 def _fenced_or_repeat(
     session: Session, principal: Principal, claim_id: int, epoch: int, now: datetime, ended: ClaimStatus
 ) -> Claim:
-    """Like :func:`_fenced`, but a claim already ended as ``ended`` at ``epoch`` is returned as it is:
-    the owner repeating a complete or a release whose answer it lost (docs/reliability.md §1)."""
+    """Lock the claim and check ownership, state, epoch and lease, in that order; but a claim already
+    ended as ``ended`` at ``epoch`` is returned as it is: the owner repeating a complete or a release
+    whose answer it lost (docs/reliability.md §1)."""
     claim = repository.get(session, Claim, claim_id, lock=True)
     action = "complete" if ended == ClaimStatus.COMPLETED else "release"
     _check_owner(session, claim, principal, action, now)
@@ -171,14 +163,21 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 return _repeated_grant(session, earlier, now, cap=ctx.settings.max_active_claims)
         repository.touch_worker(session, name=worker, token_id=principal.token_id, now=now)
         cap = ctx.settings.max_active_claims
-        held = repository.active_claims_of(session, principal.token_id)
+        limit = ctx.settings.claim_abandon_limit
+        held, abandoned, latest = repository.claims_of_token(
+            session,
+            principal.token_id,
+            abandoned_since=now - timedelta(seconds=ctx.settings.claim_abandon_window_s)
+            if limit > 0
+            else None,
+        )
         if held >= cap:
             raise ClaimCapReached(
                 f"this token holds {held} active claims, the server's cap (FABLOOP_MAX_ACTIVE_CLAIMS = {cap}); "
                 "finish or release one first",
                 detail={"active_claims": held, "max_active_claims": cap},
             )
-        _check_abandons(ctx, session, principal, held=held, now=now)
+        _check_abandons(ctx, held=held, abandoned=abandoned, latest=latest, now=now)
         admitting, kinds = repository.active_campaigns_admitting(session, body.evaluator)
         if body.campaign_id in kinds and body.campaign_id not in admitting:
             raise EvaluatorNotAdmitted(
@@ -186,12 +185,12 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 f"not this worker's {body.evaluator!r}",
                 detail={"evaluator": body.evaluator, "evaluators": kinds[body.campaign_id]},
             )
-        robot = repository.claim_next_robot(
+        found = repository.claim_next_robot(
             session, campaign_ids=admitting, campaign_id=body.campaign_id, exclude=body.exclude_robot_ids
         )
-        if robot is None:
+        if found is None:
             return None
-        campaign = repository.get(session, Campaign, robot.campaign_id)
+        robot, wafer, campaign = found
         epoch = robot.claim(worker)
         claim = Claim(
             robot_id=robot.id,
@@ -207,7 +206,6 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             request_id=body.request_id if principal.token_id is not None else None,
         )
         session.add(claim)
-        wafer = repository.get(session, Wafer, robot.wafer_id)
         if wafer.status == WaferStatus.FABRICATED.value:
             wafer.start_testing()  # its first claim
         session.flush()
@@ -233,7 +231,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
 
 
 def _check_abandons(
-    ctx: ServiceContext, session: Session, principal: Principal, *, held: int, now: datetime
+    ctx: ServiceContext, *, held: int, abandoned: int, latest: datetime | None, now: datetime
 ) -> None:
     """Throttle a token that claims and gives back (docs/reliability.md §5).
 
@@ -252,8 +250,6 @@ def _check_abandons(
     if limit <= 0:
         return
     window = settings.claim_abandon_window_s
-    since = now - timedelta(seconds=window)
-    abandoned, latest = repository.abandoned_claims_of(session, principal.token_id, since=since)
     if abandoned < limit or latest is None:
         return
     wait_s = min(
@@ -323,11 +319,17 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
 
     def write(session: Session) -> LeaseStatus:
         now = ctx.clock.now()
-        claim = _fenced(session, principal, claim_id, body.epoch, now, "heartbeat")
-        claim.extend(now, repository.get(session, Campaign, claim.campaign_id).lease_s)
+        claim = repository.fence_claim(session, claim_id)  # the fencing fields, the row locked
+        _check_owner(session, claim, principal, "heartbeat", now)
+        _check_live(claim, body.epoch, now)
+        lease_s = trials.cached_setting(
+            ctx, ("lease_s", claim.campaign_id), lambda: repository.lease_s(session, claim.campaign_id)
+        )
+        expires_at = now + timedelta(seconds=lease_s)
+        repository.extend_lease(session, claim.id, now=now, expires_at=expires_at)
         if principal.token_id == claim.token_id:  # (an admin's heartbeat is not the worker being seen)
             repository.touch_worker(session, name=claim.worker, token_id=principal.token_id, now=now)
-        return LeaseStatus(claim_id=claim.id, epoch=claim.epoch, lease_expires_at=claim.lease_expires_at)
+        return LeaseStatus(claim_id=claim.id, epoch=claim.epoch, lease_expires_at=expires_at)
 
     return ctx.db.write(write)
 

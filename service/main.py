@@ -10,6 +10,7 @@ extreme nesting) before any route runs, so bad input never reaches the database.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import time
@@ -302,6 +303,7 @@ def create_app(
     *,
     clock: Clock | None = None,
     rate_clock: Callable[[], float] | None = None,
+    freeze_gc: bool = False,
 ) -> FastAPI:
     """Build the fabloop server app.
 
@@ -310,6 +312,11 @@ def create_app(
         clock: Time source (default: the system clock; tests pass a ``FakeClock``).
         rate_clock: Monotonic seconds of the per-token rate limit (default :func:`time.monotonic`;
             tests pass their own, since lease tests freeze ``clock``).
+        freeze_gc: At start-up, collect once and move every object then alive out of the garbage
+            collector's reach (:func:`gc.freeze`), so that a full collection scans only what the
+            server allocated since, not the ~150 000 objects of its imports (``fabloop serve`` does;
+            see :func:`create_served_app`). Without it, each full collection of a serving process
+            paused every request for 50-200 ms (docs/results/benchmarks/README.md, "100 workers").
 
     Returns:
         The ASGI app. ``app.state.ctx`` is its :class:`~service.context.ServiceContext` and
@@ -326,6 +333,9 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        if freeze_gc:
+            gc.collect()
+            gc.freeze()
         if settings.reaper_enabled:
             reaper.start()
         if settings.planner_enabled:
@@ -371,3 +381,9 @@ def create_app(
     )
     app.add_middleware(CatchAll)  # outermost of ours: also catches what BodyGuard raises
     return app
+
+
+def create_served_app() -> FastAPI:
+    """The app ``fabloop serve`` runs (also uvicorn's factory for ``--processes`` > 1): settings from the
+    environment, the garbage collector frozen at start-up (``create_app(freeze_gc=True)``)."""
+    return create_app(Settings(), freeze_gc=True)

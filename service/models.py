@@ -12,7 +12,7 @@ Each lifecycle arrow is one small method that checks the current state and raise
 from __future__ import annotations
 
 import uuid
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime
 from enum import Enum
 from typing import Any
 
@@ -477,12 +477,6 @@ class Claim(Base):
         self.status = status.value
         self.ended_at = now
         self.end_reason = reason
-
-    def extend(self, now: datetime, lease_s: float) -> None:
-        """Heartbeat: the lease runs ``lease_s`` from now."""
-        _transition(f"claim {self.id}", self.status, ClaimStatus.ACTIVE, {ClaimStatus.ACTIVE})
-        self.heartbeat_at = now
-        self.lease_expires_at = now + timedelta(seconds=lease_s)
 
     def complete(self, now: datetime) -> None:
         """active → completed."""

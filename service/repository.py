@@ -67,22 +67,45 @@ _NOT_FOUND: dict[type[Any], tuple[type[NotFound], str]] = {
 _M = TypeVar("_M", Campaign, Wafer, Robot, Claim, ApiToken)
 
 
-def get(session: Session, model: type[_M], row_id: int, *, lock: bool = False) -> _M:
+def get(session: Session, model: type[_M], row_id: int, *, lock: bool = False, reload: bool = False) -> _M:
     """Return one row by id, optionally locking it (``FOR NO KEY UPDATE``, reloaded from the database).
 
     The campaign's lock is the planning lock; every fenced write on a claim locks the claim first.
+
+    Args:
+        reload: Overwrite the session's copy of the row with what the database holds now, without a
+            lock (implied by ``lock``).
 
     Raises:
         CampaignNotFound, WaferNotFound, RobotNotFound, ClaimNotFound, TokenNotFound: no such row.
     """
     stmt = select(model).where(model.id == row_id)
     if lock:
-        stmt = stmt.with_for_update(key_share=True).execution_options(populate_existing=True)
+        stmt = stmt.with_for_update(key_share=True)
+    if lock or reload:
+        stmt = stmt.execution_options(populate_existing=True)
     row = session.scalars(stmt).first()
     if row is None:
         error, noun = _NOT_FOUND[model]
         raise error(f"{noun} {row_id} does not exist")
     return row
+
+
+def lock_campaign_of_wafer(session: Session, wafer_id: int) -> None:
+    """Take the planning lock (the campaign row, ``FOR NO KEY UPDATE``) of the wafer's campaign, reading
+    nothing else.
+
+    Raises:
+        WaferNotFound: no such wafer.
+    """
+    stmt = (
+        select(Campaign.id)
+        .join(Wafer, Wafer.campaign_id == Campaign.id)
+        .where(Wafer.id == wafer_id)
+        .with_for_update(key_share=True, of=Campaign)
+    )
+    if session.scalar(stmt) is None:
+        raise WaferNotFound(f"wafer {wafer_id} does not exist")
 
 
 def ping(session: Session) -> None:
@@ -221,6 +244,12 @@ _FENCE_CLAIM = (
     .where(Claim.id == bindparam("claim_id"))
     .with_for_update(key_share=True)
 )
+_CLAIM = Claim.metadata.tables[Claim.__tablename__]
+_EXTEND_LEASE = (
+    update(_CLAIM)
+    .where(_CLAIM.c.id == bindparam("claim_id"))
+    .values(heartbeat_at=bindparam("heartbeat_at"), lease_expires_at=bindparam("expires_at"))
+)
 _ROBOT = Robot.metadata.tables[Robot.__tablename__]
 _COUNT_TRIAL = (
     update(_ROBOT)
@@ -284,6 +313,21 @@ def _fixed_campaign_field(session: Session, campaign_id: int, column: Any) -> An
     if value is None:
         raise CampaignNotFound(f"campaign {campaign_id} does not exist")
     return value
+
+
+def lease_s(session: Session, campaign_id: int) -> float:
+    """The campaign's lease of a claim, seconds (fixed when the campaign is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return float(_fixed_campaign_field(session, campaign_id, Campaign.lease_s))
+
+
+def extend_lease(session: Session, claim_id: int, *, now: datetime, expires_at: datetime) -> None:
+    """A heartbeat's write: the claim's lease now ends at ``expires_at`` (one prebuilt Core statement; the
+    caller has locked and checked the claim with :func:`fence_claim`)."""
+    session.execute(_EXTEND_LEASE, {"claim_id": claim_id, "heartbeat_at": now, "expires_at": expires_at})
 
 
 def trials_per_robot(session: Session, campaign_id: int) -> int:
@@ -450,19 +494,24 @@ def active_claim_of_robot(session: Session, robot_id: int) -> Claim | None:
 # ----------------------------------------------------------------------------- the worker protocol
 
 
-def active_claims_of(session: Session, token_id: int) -> int:
-    """How many active claims a token holds (committed ones: on PostgreSQL, claims of the same token in
-    flight at the same instant are not counted, so a burst can pass a cap by that many)."""
-    stmt = select(func.count()).select_from(Claim).where(Claim.token_id == token_id, Claim.status == "active")
-    return int(session.scalar(stmt) or 0)
+def claims_of_token(
+    session: Session, token_id: int, *, abandoned_since: datetime | None
+) -> tuple[int, int, datetime | None]:
+    """How many active claims a token holds; and, with ``abandoned_since``, how many claims it abandoned
+    since then and when the latest of those ended (one statement over the token's claims).
 
+    The active count sees committed claims: on PostgreSQL, claims of the same token in flight at the same
+    instant are not counted, so a burst can pass a cap by that many. An abandoned claim ended by lapsing
+    (reaped; not a quarantine, which is the server's doing) or by a release with no trial posted on it
+    (looked up by the claim's robot, whose trials are indexed).
 
-def abandoned_claims_of(session: Session, token_id: int, *, since: datetime) -> tuple[int, datetime | None]:
-    """How many claims a token abandoned since ``since``, and when the latest ended.
-
-    An abandoned claim ended by lapsing (reaped; not a quarantine, which is the server's doing) or by a
-    release with no trial posted on it (looked up by the claim's robot, whose trials are indexed).
+    Returns:
+        ``(active, abandoned, latest_abandoned_at)``; ``(active, 0, None)`` without ``abandoned_since``.
     """
+    active = Claim.status == ClaimStatus.ACTIVE.value
+    if abandoned_since is None:
+        stmt = select(func.count()).select_from(Claim).where(Claim.token_id == token_id, active)
+        return int(session.scalar(stmt) or 0), 0, None
     no_trial = ~(
         select(ControllerTrial.id)
         .where(ControllerTrial.robot_id == Claim.robot_id, ControllerTrial.claim_id == Claim.id)
@@ -470,11 +519,14 @@ def abandoned_claims_of(session: Session, token_id: int, *, since: datetime) -> 
     )
     lapsed = (Claim.status == ClaimStatus.EXPIRED.value) & ~Claim.end_reason.startswith("quarantined")
     released = (Claim.status == ClaimStatus.RELEASED.value) & no_trial
-    stmt = select(func.count(), func.max(Claim.ended_at)).where(
-        Claim.token_id == token_id, Claim.ended_at >= since, lapsed | released
-    )
-    count, latest = session.execute(stmt).one()
-    return int(count or 0), latest
+    abandoned = (Claim.ended_at >= abandoned_since) & (lapsed | released)
+    history = select(
+        func.count().filter(active),
+        func.count().filter(abandoned),
+        func.max(Claim.ended_at).filter(abandoned),
+    ).where(Claim.token_id == token_id, active | (Claim.ended_at >= abandoned_since))
+    held, count, latest = session.execute(history).one()
+    return int(held or 0), int(count or 0), latest
 
 
 def latest_claim(session: Session, robot_id: int) -> Claim | None:
@@ -502,7 +554,7 @@ def claim_next_robot(
     campaign_ids: list[int],
     campaign_id: int | None = None,
     exclude: list[int] | None = None,
-) -> Robot | None:
+) -> tuple[Robot, Wafer, Campaign] | None:
     """Lock the next ready robot of ``campaign_ids`` (fewest evaluation failures, then oldest first),
     skipping rows other transactions hold and the robots in ``exclude`` (an operator skipped them).
 
@@ -512,11 +564,15 @@ def claim_next_robot(
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent claimers never wait on each other
     and never get the same robot. SQLite drops the clause, and the write transaction's lock serialises
     the claimers instead. Returns ``None`` when nothing is ready.
+
+    Returns:
+        The robot (locked) with its wafer and campaign, read in the same statement (not locked).
     """
     if not campaign_ids:
         return None
     stmt = (
-        select(Robot)
+        select(Robot, Wafer, Campaign)
+        .join(Wafer, Wafer.id == Robot.wafer_id)
         .join(Campaign, Campaign.id == Robot.campaign_id)
         .where(
             Robot.status == RobotStatus.READY.value,
@@ -531,7 +587,8 @@ def claim_next_robot(
         stmt = stmt.where(Robot.campaign_id == campaign_id)
     if exclude:
         stmt = stmt.where(Robot.id.not_in(exclude))
-    return session.scalars(stmt).first()
+    row = session.execute(stmt).first()
+    return None if row is None else (row[0], row[1], row[2])
 
 
 def expired_claim_ids(session: Session, *, now: datetime, limit: int = 100) -> list[int]:

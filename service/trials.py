@@ -35,15 +35,16 @@ def controller_space(ctx: ServiceContext, session: Session, campaign_id: int) ->
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    return _cached(
+    return cached_setting(
         ctx,
         ("controller_space", campaign_id),
         lambda: optimizer_space(repository.controller_space(session, campaign_id)),
     )
 
 
-def _cached(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) -> Any:
-    """A campaign's fixed setting from the process cache, loaded once."""
+def cached_setting(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) -> Any:
+    """A campaign's fixed setting (one that cannot change after the campaign is created) from the process
+    cache, loaded once."""
     value = ctx.cache.get(key)
     if value is None:
         value = ctx.cache[key] = load()
@@ -57,7 +58,7 @@ def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, 
     Raises:
         TrialIndexOutOfBudget: ``detail`` holds the index and the budget.
     """
-    budget = _cached(
+    budget = cached_setting(
         ctx, ("trials_per_robot", campaign_id), lambda: repository.trials_per_robot(session, campaign_id)
     )
     if index >= budget:
@@ -76,7 +77,9 @@ def check_provenance(ctx: ServiceContext, session: Session, campaign_id: int, pr
     Raises:
         EvaluatorNotAdmitted: ``detail`` holds the provenance and the admitted kinds.
     """
-    admitted = _cached(ctx, ("evaluators", campaign_id), lambda: repository.evaluators(session, campaign_id))
+    admitted = cached_setting(
+        ctx, ("evaluators", campaign_id), lambda: repository.evaluators(session, campaign_id)
+    )
     if any(PROVENANCE_OF[kind] == provenance_kind for kind in admitted):
         return
     raise EvaluatorNotAdmitted(
@@ -94,7 +97,7 @@ def results_fidelity(ctx: ServiceContext, session: Session, campaign_id: int) ->
         CampaignNotFound: if there is no such campaign.
     """
     return str(
-        _cached(
+        cached_setting(
             ctx,
             ("results_fidelity", campaign_id),
             lambda: repository.results_fidelity(session, campaign_id),

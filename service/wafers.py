@@ -93,9 +93,8 @@ def complete_if_finished(session: Session, wafer_id: int, now: datetime, actor: 
     Returns:
         Whether the wafer completed now (the caller then wakes the planner).
     """
-    wafer = repository.get(session, Wafer, wafer_id)
-    repository.get(session, Campaign, wafer.campaign_id, lock=True)
-    session.refresh(wafer)
+    repository.lock_campaign_of_wafer(session, wafer_id)
+    wafer = repository.get(session, Wafer, wafer_id, reload=True)  # as committed, now that the lock is ours
     if wafer.status not in (WaferStatus.FABRICATED.value, WaferStatus.TESTING.value):
         return False
     if repository.unfinished_robot_count(session, wafer_id):

@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
         try:
             if processes > 1:
                 uvicorn.run(
-                    "service.main:create_app",
+                    "service.main:create_served_app",
                     factory=True,
                     host=host,
                     port=port,
@@ -104,10 +104,9 @@ def register(app: typer.Typer) -> None:
                     log_level=log_level,
                 )
             else:
-                from service.config import Settings
-                from service.main import create_app
+                from service.main import create_served_app
 
-                uvicorn.run(create_app(Settings()), host=host, port=port, log_level=log_level)
+                uvicorn.run(create_served_app(), host=host, port=port, log_level=log_level)
         finally:
             if lock is not None:
                 lock.close()

@@ -12,6 +12,7 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Path, Query, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from service import auth, ratelimit
 from service.auth import Principal
@@ -21,7 +22,7 @@ from service.schemas import PAGE_MAX, ROW_ID_MAX, ErrorBody, Role
 _bearer = HTTPBearer(auto_error=False, description="API token: `Authorization: Bearer fbl_...`")
 
 
-def get_ctx(request: Request) -> ServiceContext:
+async def get_ctx(request: Request) -> ServiceContext:
     """The runtime built by ``create_app``."""
     return request.app.state.ctx
 
@@ -29,26 +30,37 @@ def get_ctx(request: Request) -> ServiceContext:
 CtxDep = Annotated[ServiceContext, Depends(get_ctx)]
 
 
-def get_principal(
+async def get_principal(
     request: Request,
     ctx: CtxDep,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
 ) -> Principal:
     """Authenticate the ``Authorization: Bearer`` header (401 otherwise; expiry checked at ``ctx.clock``),
     then take one request from the token's bucket (429 ``rate_limited`` when it is empty:
-    ``service.ratelimit``; only authenticated tokens get a bucket)."""
+    ``service.ratelimit``; only authenticated tokens get a bucket).
+
+    The dependencies of this module are coroutines, so FastAPI runs them on the event loop rather than
+    handing each to a worker thread: a cached token costs no thread hop, and only a cache miss (a
+    database lookup) goes to the thread pool (docs/architecture.md, "Serving a request").
+    """
     header = request.headers.get("authorization")
     now = ctx.clock.now()
-    principal = auth.authenticate_cached(
-        ctx.cache, header, lambda h: ctx.db.read(lambda s: auth.authenticate(s, h, now=now)), now=now
-    )
+    principal = auth.peek_cached(ctx.cache, header, now=now)
+    if principal is None:
+        principal = await run_in_threadpool(
+            auth.authenticate_cached,
+            ctx.cache,
+            header,
+            lambda h: ctx.db.read(lambda s: auth.authenticate(s, h, now=now)),
+            now=now,
+        )
     if request.scope.get(ratelimit.CHECKED) != principal.token_id:  # not yet taken by the RateGuard
         request.app.state.rate_limiter.check(principal.token_id)
     return principal
 
 
 def _role(*roles: Role) -> Any:
-    def dependency(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    async def dependency(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
         return auth.require(principal, *roles)
 
     return Depends(dependency)
@@ -62,7 +74,9 @@ StaffRole = Annotated[Principal, _role(Role.STAFF, Role.ADMIN)]
 OVERRIDE_HEADER = "X-Fabloop-Override"
 
 
-def _worker_or_admin(request: Request, principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+async def _worker_or_admin(
+    request: Request, principal: Annotated[Principal, Depends(get_principal)]
+) -> Principal:
     principal = auth.require(principal, Role.WORKER, Role.ADMIN)
     reason = " ".join(request.headers.get(OVERRIDE_HEADER, "").split())[:500]
     if principal.role == Role.ADMIN and reason:
