@@ -31,7 +31,7 @@ import pytest
 from cluster import Cluster, lease_intervals, overlapping_leases, percentile
 from harness import Ledger, WorkerProc, as_epoch_s, wait_for
 
-pytestmark = [pytest.mark.db, pytest.mark.slow, pytest.mark.timeout(360)]
+pytestmark = [pytest.mark.db, pytest.mark.slow, pytest.mark.serial, pytest.mark.timeout(360)]
 
 LEASE_S = 2.0
 REAPER_S = 0.5
