@@ -21,6 +21,7 @@ route's figures (count, p50, p99, max) and its non-2xx answers and network error
 
 from __future__ import annotations
 
+import gc
 import json
 import random
 import sys
@@ -296,6 +297,11 @@ def run(
                 for i, c in enumerate(clients)
             ]
             say(f"{workers} workers for {seconds:g} s ...")
+            # The simulated workers stand in for separate processes: a full collection of this one
+            # process's heap (~150 000 objects, 100-300 ms) would stall all of them at once and be
+            # measured as the server's latency. Freeze what the set-up made (as `fabloop serve` does).
+            gc.collect()
+            gc.freeze()
             cpu0 = cpu_seconds(pid)
             threads = [
                 threading.Thread(target=s.run, args=(start,), name=f"load-worker-{i}", daemon=True)
@@ -311,6 +317,7 @@ def run(
                     c.close()
             cpu1 = cpu_seconds(pid)
             elapsed = time.perf_counter() - start
+            gc.unfreeze()
             if cpu0 is not None and cpu1 is not None:
                 result["server_cpu_s"] = round(cpu1 - cpu0, 1)
                 result["server_cpu_share"] = round((cpu1 - cpu0) / elapsed, 2)

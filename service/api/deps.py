@@ -41,7 +41,7 @@ async def get_principal(
 
     The dependencies of this module are coroutines, so FastAPI runs them on the event loop rather than
     handing each to a worker thread: a cached token costs no thread hop, and only a cache miss (a
-    database lookup) goes to the thread pool (docs/architecture.md, "Serving a request").
+    database lookup) goes to the thread pool (docs/architecture.md, "service": serving a request).
     """
     header = request.headers.get("authorization")
     now = ctx.clock.now()
