@@ -117,6 +117,7 @@ def _campaign_row(body: CampaignCreate) -> Campaign:
         evaluators=list(body.evaluators or []),
         max_failures=body.max_failures,
         results_fidelity=body.results_fidelity or default_results_fidelity(body.evaluators or []),
+        sim_trials_per_robot=body.sim_trials_per_robot,
         nominal_dimensions_mm=dict(body.nominal_dimensions_mm or {}),
         fabrication_precision_mm=body.fabrication_precision_mm,
         notes=body.notes,

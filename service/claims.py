@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from collections.abc import Sequence
 from datetime import datetime, timedelta
 from typing import NamedTuple, TypeVar
 
@@ -39,9 +40,10 @@ from service.errors import (
     OverrideRequired,
     StaleEpoch,
 )
-from service.models import Campaign, Claim, Robot, Wafer
+from service.models import Campaign, Claim, ControllerTrial, Robot, Wafer
 from service.repository import ClaimFence
 from service.schemas import (
+    PROVENANCE_OF,
     ClaimComplete,
     ClaimGranted,
     ClaimRelease,
@@ -179,19 +181,28 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 detail={"active_claims": held, "max_active_claims": cap},
             )
         _check_abandons(ctx, session, principal, held=held, now=now)
-        admitting, kinds = repository.active_campaigns_admitting(session, body.evaluator)
-        if body.campaign_id in kinds and body.campaign_id not in admitting:
+        admitting = repository.active_campaigns_admitting(session, body.evaluator)
+        kinds = admitting.kinds
+        if body.campaign_id in kinds and body.campaign_id not in admitting.ids:
             raise EvaluatorNotAdmitted(
                 f"campaign {body.campaign_id} admits {', '.join(kinds[body.campaign_id])} evaluators, "
                 f"not this worker's {body.evaluator!r}",
                 detail={"evaluator": body.evaluator, "evaluators": kinds[body.campaign_id]},
             )
+        simulated = fidelity_of(PROVENANCE_OF[body.evaluator]) == "simulated"
         robot = repository.claim_next_robot(
-            session, campaign_ids=admitting, campaign_id=body.campaign_id, exclude=body.exclude_robot_ids
+            session,
+            campaign_ids=admitting.ids,
+            campaign_id=body.campaign_id,
+            exclude=body.exclude_robot_ids,
+            sim_pass_campaigns=admitting.sim_pass,
+            simulated=simulated,
         )
         if robot is None:
             return None
         campaign = repository.get(session, Campaign, robot.campaign_id)
+        # A sim worker on a campaign with a sim pass runs the robot's sim pass (docs/runbook.md).
+        sim_pass = simulated and campaign.sim_trials_per_robot > 0
         epoch = robot.claim(worker)
         claim = Claim(
             robot_id=robot.id,
@@ -205,6 +216,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             lease_expires_at=now + timedelta(seconds=campaign.lease_s),
             end_reason="",
             request_id=body.request_id if principal.token_id is not None else None,
+            sim_pass=sim_pass,
         )
         session.add(claim)
         wafer = repository.get(session, Wafer, robot.wafer_id)
@@ -221,6 +233,7 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
             epoch=epoch,
             worker=worker,
             evaluator=body.evaluator,
+            **({"sim_pass": True} if sim_pass else {}),
         )
         return _grant(session, claim, robot, campaign, cap=cap)
 
@@ -294,6 +307,7 @@ def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign, *, 
         max_active_claims=cap,
         campaign_name=campaign.name,
         wafer_index=robot.wafer.index,
+        sim_pass=claim.sim_pass,
     )
 
 
@@ -345,7 +359,8 @@ def record_trial(
 
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, ControllerOutOfSpace,
-        IdempotencyConflict, TrialIndexTaken, TrialIndexOutOfBudget, EvaluatorNotAdmitted (a provenance
+        IdempotencyConflict, TrialIndexTaken, TrialIndexOutOfBudget, TrialBudgetSpent (a campaign with
+        a sim pass: the robot's trials of this fidelity are spent), EvaluatorNotAdmitted (a provenance
         the campaign's evaluators do not produce).
     """
 
@@ -384,7 +399,9 @@ def record_trial(
             row, morphology = trials.match_stored(ended_retry, fields), None
         else:
             trials.check_provenance(ctx, session, claim.campaign_id, body.provenance.kind)
-            trials.check_worker_index(ctx, session, claim.campaign_id, body.index)
+            trials.check_worker_budget(
+                ctx, session, claim.campaign_id, claim.robot_id, body.index, body.provenance.kind
+            )
             counts = trials.counts(ctx, session, claim.campaign_id, body.provenance.kind)
             row, morphology = trials.insert_trial(session, fields, counts=counts)
         if morphology is None:
@@ -401,6 +418,10 @@ def complete_claim(
 
     When this was the wafer's last unfinished robot, the wafer completes in the same transaction and the
     planner is woken: it proposes the next wafer after this answer, off the request path.
+
+    A claim granted for a robot's sim pass (``Claim.sim_pass``) ends its pass instead: the claim
+    completes and the robot is ready again for its physical pass, its attempt given back
+    (``Robot.release``) and its bests left to the stand (event ``sim_pass_done``).
 
     Raises:
         ClaimNotFound, NotClaimOwner, ClaimNotActive, StaleEpoch, LeaseExpired, NoTrials, NoPhysicalTrials
@@ -419,6 +440,8 @@ def complete_claim(
         rows = repository.robot_trials(session, robot.id)
         if not rows:
             raise NoTrials(f"robot {robot.id} has no trial; release the claim instead")
+        if claim.sim_pass:
+            return _end_sim_pass(session, principal, claim, robot, rows, now), False
         fidelity = trials.results_fidelity(ctx, session, robot.campaign_id)
         best = repository.best_of_trials(rows, fidelity)
         if best[0] is None:
@@ -446,6 +469,31 @@ def complete_claim(
         return views.robot_public(robot), ended
 
     return ctx.write_then_plan(write)
+
+
+def _end_sim_pass(
+    session: Session,
+    principal: Principal,
+    claim: Claim,
+    robot: Robot,
+    rows: Sequence[ControllerTrial],
+    now: datetime,
+) -> RobotPublic:
+    """Complete a sim-pass claim: the robot goes back to ``ready`` for its physical pass (its attempt
+    given back, as a graceful release), and the stand's worker starts it from these trials."""
+    robot.release(now)
+    claim.complete(now)
+    simulated = sum(1 for t in rows if fidelity_of(t.provenance_kind) == "simulated")
+    repository.add_robot_event(
+        session,
+        robot,
+        "sim_pass_done",
+        at=now,
+        actor=principal.actor,
+        claim_id=claim.id,
+        n_simulated=simulated,
+    )
+    return views.robot_public(robot)
 
 
 def release_claim(

@@ -186,13 +186,22 @@ class TrialIndexTaken(Conflict):
 
 
 class TrialIndexOutOfBudget(Conflict):
-    """A worker's trial post at an index at or past the campaign's ``trials_per_robot``.
+    """A worker's trial post at an index at or past the campaign's ``trials_per_robot`` (plus its
+    ``sim_trials_per_robot`` when it has a sim pass).
 
     Staff manual trials (``POST /robots/{id}/trials``) are not bounded: they take the robot's next index,
     so a stand run after the budget is spent is stored beyond it.
     """
 
     code = "trial_index_out_of_budget"
+
+
+class TrialBudgetSpent(Conflict):
+    """A worker's trial post on a campaign with a sim pass when the robot already has its budget of
+    trials of that fidelity: ``sim_trials_per_robot`` simulated trials (code ``sim_budget_spent``) or
+    ``trials_per_robot`` physical ones (code ``physical_budget_spent``). Nothing is written."""
+
+    code = "trial_budget_spent"
 
 
 class NoTrials(Conflict):

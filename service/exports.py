@@ -156,6 +156,8 @@ class ClaimExport(BaseModel):
     heartbeat_at: datetime | None
     ended_at: datetime | None
     end_reason: str = Field(max_length=4000)
+    #: Granted for its robot's sim pass (absent from an export made before sim passes: none was).
+    sim_pass: bool = False
 
 
 class EventExport(BaseModel):
@@ -198,6 +200,8 @@ class CampaignConfigExport(BaseModel):
     #: Absent from an export made before results fidelities: ``any`` when it admits ``sim`` (its
     #: simulated trials counted), the default of its evaluators otherwise.
     results_fidelity: ResultsFidelity | None = None
+    #: Absent from an export made before sim passes: 0, none.
+    sim_trials_per_robot: int = Field(default=0, ge=0, le=10_000)
     #: Absent from an export made before fabrication settings: the defaults of its morphology space.
     nominal_dimensions_mm: dict[str, float] | None = None
     fabrication_precision_mm: float = DEFAULT_PRECISION_MM

@@ -12,8 +12,9 @@ An import document is read as the lab's data, and held to what the live server c
   with a time zone.
 - **Capacities**: wafers numbered 0 to n-1, at most ``wafer_budget`` of them not cancelled and at most
   one open; slots below ``wafer_capacity``; trial indices unique per robot, a worker's below
-  ``trials_per_robot`` and any below ``trials_per_robot`` plus the robot's trial count (staff manual
-  trials take the next index); ``attempts`` at most ``max_attempts`` and ``failures`` at most
+  ``trials_per_robot`` (plus ``sim_trials_per_robot``) and any below that plus the robot's trial count
+  (staff manual trials take the next index); with a sim pass, a robot's worker trials of each fidelity
+  within that fidelity's budget (``schemas.trial_budget``), and sim-pass claims only on such a campaign; ``attempts`` at most ``max_attempts`` and ``failures`` at most
   ``max_failures``; a robot's ``epoch`` is the number of its claims, numbered 1 to ``epoch``.
 - **States**: a proposed or ordered wafer's robots await fabrication; a fabricated wafer has no claimed
   or done robot; a fabricated or testing wafer has no robot awaiting fabrication and at least one that
@@ -54,11 +55,13 @@ from service.schemas import (
     CampaignCreate,
     CampaignStatus,
     ClaimStatus,
+    Fidelity,
     RobotStatus,
     TrialReport,
     WaferStatus,
     check_controller,
     optimizer_space,
+    trial_budget,
 )
 
 if TYPE_CHECKING:
@@ -110,7 +113,9 @@ def check_document(doc: CampaignExport) -> CampaignCreate:
         for r in w.robots:
             where = f"wafer {w.index} slot {r.slot}"
             _check_point(m_space, r.morphology, f"{where}: morphology")
-            _check_robot(doc, w, r, claims.pop((w.index, r.slot), []), where)
+            robot_claims = claims.pop((w.index, r.slot), [])
+            _check_robot(doc, w, r, robot_claims, where)
+            _check_budgets(doc, r, robot_claims, where)
             for t in r.trials:
                 _check_trial(doc, settings, c_space, r, t, f"{where} trial {t.index}")
                 if t.trial_id in trial_ids:
@@ -189,6 +194,7 @@ def _settings(doc: CampaignExport) -> CampaignCreate:
             evaluators=evaluators,
             max_failures=c.max_failures,
             results_fidelity=results_fidelity,
+            sim_trials_per_robot=c.sim_trials_per_robot,
             nominal_dimensions_mm=c.nominal_dimensions_mm,
             fabrication_precision_mm=c.fabrication_precision_mm,
             notes=c.notes,
@@ -389,18 +395,40 @@ def _check_trial(
         raise ImportInvalid(
             f"{where}: fidelity {t.fidelity!r}, but a trial of provenance {kind!r} is {FIDELITY_OF[kind]!r}"
         )
-    budget = doc.campaign.trials_per_robot
+    budget = doc.campaign.trials_per_robot + doc.campaign.sim_trials_per_robot
+    named = "trials_per_robot" + (" + sim_trials_per_robot" if doc.campaign.sim_trials_per_robot else "")
     if t.claim_epoch is not None:
         if t.claim_epoch > r.epoch:
             raise ImportInvalid(f"{where}: claim_epoch {t.claim_epoch} names no claim of the robot")
         if t.index >= budget:
-            raise ImportInvalid(
-                f"{where}: a worker's trial index is below the campaign's trials_per_robot ({budget})"
-            )
+            raise ImportInvalid(f"{where}: a worker's trial index is below the campaign's {named} ({budget})")
     if t.index >= budget + len(r.trials):
         raise ImportInvalid(
-            f"{where}: the index is past trials_per_robot ({budget}) plus the robot's {len(r.trials)} trials"
+            f"{where}: the index is past {named} ({budget}) plus the robot's {len(r.trials)} trials"
         )
+
+
+def _check_budgets(doc: CampaignExport, r: RobotExport, claims: Sequence[ClaimExport], where: str) -> None:
+    """A campaign with a sim pass: a robot's worker trials of each fidelity within that fidelity's budget
+    (``schemas.trial_budget``), as the server holds worker posts to it; only such a campaign has
+    sim-pass claims."""
+    c = doc.campaign
+    if c.sim_trials_per_robot <= 0:
+        if any(cl.sim_pass for cl in claims):
+            raise ImportInvalid(f"{where}: a claim is marked sim_pass, but the campaign has no sim pass")
+        return
+    counts: dict[Fidelity, int] = {}
+    for t in r.trials:
+        if t.claim_epoch is not None:
+            kind = FIDELITY_OF[_kind(t)]
+            counts[kind] = counts.get(kind, 0) + 1
+    for fidelity, n in sorted(counts.items()):
+        limit, _counted = trial_budget(c.trials_per_robot, c.sim_trials_per_robot, fidelity)
+        if n > limit:
+            setting = "sim_trials_per_robot" if fidelity == "simulated" else "trials_per_robot"
+            raise ImportInvalid(
+                f"{where}: {n} {fidelity} worker trials, past the campaign's {setting} ({limit})"
+            )
 
 
 def _check_events(doc: CampaignExport) -> None:

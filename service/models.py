@@ -113,6 +113,7 @@ class Campaign(Base):
         CheckConstraint("lease_s > 0", name="lease_s"),
         CheckConstraint("fabrication_precision_mm > 0", name="fabrication_precision_mm"),
         CheckConstraint("results_fidelity IN ('physical', 'any')", name="results_fidelity"),
+        CheckConstraint("sim_trials_per_robot >= 0", name="sim_trials_per_robot"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -141,6 +142,8 @@ class Campaign(Base):
     fabrication_precision_mm: Mapped[float] = mapped_column(Float, default=0.01)
     #: Which trials its results use (``schemas.ResultsFidelity``): ``physical`` only, or ``any``.
     results_fidelity: Mapped[str] = mapped_column(String(16), default="any")
+    #: Simulated trials per robot of its sim pass before the stand (0: none; ``schemas.trial_budget``).
+    sim_trials_per_robot: Mapped[int] = mapped_column(Integer, default=0)
     notes: Mapped[str] = mapped_column(Text, default="")
     code_version: Mapped[str] = mapped_column(String(64), default="")
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
@@ -469,6 +472,9 @@ class Claim(Base):
     end_reason: Mapped[str] = mapped_column(Text, default="")
     #: The worker's id for the ``POST /claims`` that made this claim (``None``: it sent none).
     request_id: Mapped[uuid.UUID | None] = mapped_column(Uuid, nullable=True)
+    #: Granted for the robot's sim pass: completing it gives the robot back for its physical pass
+    #: (``claims.complete_claim``) instead of finishing it.
+    sim_pass: Mapped[bool] = mapped_column(Boolean, default=False)
 
     robot: Mapped[Robot] = relationship()
 

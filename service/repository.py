@@ -295,6 +295,23 @@ def trials_per_robot(session: Session, campaign_id: int) -> int:
     return int(_fixed_campaign_field(session, campaign_id, Campaign.trials_per_robot))
 
 
+def sim_trials_per_robot(session: Session, campaign_id: int) -> int:
+    """The campaign's sim pass budget per robot, 0 for none (fixed when the campaign is created).
+
+    Raises:
+        CampaignNotFound: if there is no such campaign.
+    """
+    return int(_fixed_campaign_field(session, campaign_id, Campaign.sim_trials_per_robot))
+
+
+def robot_trial_count(session: Session, robot_id: int, provenance_kind: str) -> int:
+    """How many trials of ``provenance_kind`` (``sim`` or ``real``) the robot has."""
+    stmt = select(func.count()).where(
+        ControllerTrial.robot_id == robot_id, ControllerTrial.provenance_kind == provenance_kind
+    )
+    return int(session.scalar(stmt) or 0)
+
+
 def controller_space(session: Session, campaign_id: int) -> list[dict[str, Any]]:
     """The campaign's controller space (fixed when the campaign is created).
 
@@ -322,13 +339,29 @@ def results_fidelity(session: Session, campaign_id: int) -> str:
     return str(_fixed_campaign_field(session, campaign_id, Campaign.results_fidelity))
 
 
-def active_campaigns_admitting(session: Session, evaluator: str) -> tuple[list[int], dict[int, list[str]]]:
-    """The active campaigns: the ids of those that admit ``evaluator``, and every one's evaluators."""
+class Admitting(NamedTuple):
+    """The active campaigns as a claim of one evaluator kind sees them."""
+
+    #: Ids of those that admit the evaluator.
+    ids: list[int]
+    #: Every active campaign's evaluator kinds, by id.
+    kinds: dict[int, list[str]]
+    #: Of ``ids``, those with a sim pass (``sim_trials_per_robot > 0``).
+    sim_pass: list[int]
+
+
+def active_campaigns_admitting(session: Session, evaluator: str) -> Admitting:
+    """The active campaigns: the ids of those that admit ``evaluator``, every one's evaluators, and
+    which of the admitting ones have a sim pass."""
     rows = session.execute(
-        select(Campaign.id, Campaign.evaluators).where(Campaign.status == CampaignStatus.ACTIVE.value)
+        select(Campaign.id, Campaign.evaluators, Campaign.sim_trials_per_robot).where(
+            Campaign.status == CampaignStatus.ACTIVE.value
+        )
     ).all()
-    kinds = {int(cid): list(evs) for cid, evs in rows}
-    return [cid for cid, evs in kinds.items() if evaluator in evs], kinds
+    kinds = {int(cid): list(evs) for cid, evs, _n in rows}
+    ids = [cid for cid, evs in kinds.items() if evaluator in evs]
+    with_pass = {int(cid) for cid, _evs, n in rows if n > 0}
+    return Admitting(ids=ids, kinds=kinds, sim_pass=[cid for cid in ids if cid in with_pass])
 
 
 def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:
@@ -496,18 +529,41 @@ def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid
     )
 
 
+def _sim_pass_pending() -> Any:
+    """SQL: the robot's sim pass is still to run: its campaign has one, the robot has fewer simulated
+    trials than ``sim_trials_per_robot``, and no physical trial yet (the stand has not started it)."""
+    simulated = (
+        select(func.count())
+        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == "sim")
+        .scalar_subquery()
+    )
+    physical = (
+        select(ControllerTrial.id)
+        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == "real")
+        .exists()
+    )
+    return (Campaign.sim_trials_per_robot > 0) & (simulated < Campaign.sim_trials_per_robot) & ~physical
+
+
 def claim_next_robot(
     session: Session,
     *,
     campaign_ids: list[int],
     campaign_id: int | None = None,
     exclude: list[int] | None = None,
+    sim_pass_campaigns: Sequence[int] = (),
+    simulated: bool = False,
 ) -> Robot | None:
     """Lock the next ready robot of ``campaign_ids`` (fewest evaluation failures, then oldest first),
     skipping rows other transactions hold and the robots in ``exclude`` (an operator skipped them).
 
     A robot whose evaluation failed goes behind the ready robots that have not failed, so a worker moves
     on rather than taking the same robot again at once.
+
+    The campaigns of ``sim_pass_campaigns`` have a sim pass (docs/runbook.md, "A mixed-fidelity
+    campaign"). There a ``simulated`` claimer (a sim worker) gets only robots whose sim pass is still
+    to run (:func:`_sim_pass_pending`); a physical one gets any ready robot, those whose sim pass is done
+    first, after the failure order: it prefers a pre-tuned robot but never waits for one.
 
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent claimers never wait on each other
     and never get the same robot. SQLite drops the clause, and the write transaction's lock serialises
@@ -523,10 +579,17 @@ def claim_next_robot(
             Campaign.status == CampaignStatus.ACTIVE.value,
             Robot.campaign_id.in_(campaign_ids),
         )
-        .order_by(Robot.failures, Robot.id)
         .limit(1)
         .with_for_update(skip_locked=True, key_share=True, of=Robot)
     )
+    if not sim_pass_campaigns:
+        stmt = stmt.order_by(Robot.failures, Robot.id)  # the statement of every other campaign
+    elif simulated:
+        pending = _sim_pass_pending()
+        stmt = stmt.where(Robot.campaign_id.not_in(list(sim_pass_campaigns)) | pending)
+        stmt = stmt.order_by(Robot.failures, Robot.id)
+    else:
+        stmt = stmt.order_by(Robot.failures, case((_sim_pass_pending(), 1), else_=0), Robot.id)
     if campaign_id is not None:
         stmt = stmt.where(Robot.campaign_id == campaign_id)
     if exclude:

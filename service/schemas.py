@@ -33,6 +33,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, Param, Space, UcbSettings
 
@@ -377,6 +378,45 @@ def default_results_fidelity(evaluators: Iterable[str]) -> ResultsFidelity:
     return "physical" if any(k in PHYSICAL_EVALUATORS for k in evaluators) else "any"
 
 
+def trial_budget(
+    trials_per_robot: int, sim_trials_per_robot: int, fidelity: Fidelity
+) -> tuple[int, Fidelity | None]:
+    """The budget a robot's worker trials of ``fidelity`` count against, and the fidelity counted toward
+    it (``None``: every trial, whatever its fidelity).
+
+    A campaign with a sim pass (``sim_trials_per_robot > 0``, docs/runbook.md "A mixed-fidelity
+    campaign") gives each robot two budgets: ``sim_trials_per_robot`` simulated trials and
+    ``trials_per_robot`` physical ones. Any other campaign has one budget, ``trials_per_robot``, that
+    every trial counts toward. The server checks worker posts with it (``service.trials``) and the
+    worker sizes its run with it (``workers.controller_search``): one rule on both sides.
+    """
+    if sim_trials_per_robot <= 0:
+        return trials_per_robot, None
+    return (sim_trials_per_robot if fidelity == "simulated" else trials_per_robot), fidelity
+
+
+def check_sim_pass(sim_trials_per_robot: int, evaluators: Iterable[str], results_fidelity: str) -> None:
+    """Refuse a sim pass budget on a campaign that cannot have a sim pass: one needs ``sim`` and a
+    physical evaluator admitted and physical results (a sim pass is the stand's prior; on any other
+    campaign a sim worker's trials are the results themselves).
+
+    Raises:
+        PydanticCustomError: code ``sim_pass_not_applicable`` (a 422 of that code on the API).
+    """
+    kinds = list(evaluators)
+    if sim_trials_per_robot <= 0:
+        return
+    if "sim" in kinds and any(k in PHYSICAL_EVALUATORS for k in kinds) and results_fidelity == "physical":
+        return
+    raise PydanticCustomError(
+        "sim_pass_not_applicable",
+        "sim_trials_per_robot ({n}) needs a campaign that admits sim and a physical evaluator (manual or "
+        "command) with results_fidelity 'physical'; this one admits {kinds} with results_fidelity "
+        "{fidelity!r}: use 0, or admit both kinds",
+        {"n": sim_trials_per_robot, "kinds": ", ".join(kinds), "fidelity": results_fidelity},
+    )
+
+
 def counts_toward_results(provenance_kind: str, results_fidelity: str) -> bool:
     """Whether a trial of ``provenance_kind`` counts toward the results (bests, the morphology model,
     the reports) of a campaign whose results fidelity is ``results_fidelity``."""
@@ -443,8 +483,12 @@ class CampaignCreate(_Request):
     wafer_capacity: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=64)] = 5
     #: Wafers (fabrication cycles) the campaign may spend, the first one included.
     wafer_budget: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=1000)] = 6
-    #: Controller trials per robot (the paper's N_c).
+    #: Controller trials per robot (the paper's N_c); with a sim pass, its physical trials.
     trials_per_robot: Annotated[int, BeforeValidator(_json_number), Field(ge=1, le=10_000)] = 30
+    #: The sim pass: simulated trials per robot that sim workers run before the stand tunes it (0: none).
+    #: Only on a campaign that admits ``sim`` and a physical evaluator with ``results_fidelity``
+    #: ``physical`` (:func:`check_sim_pass`); then ``trials_per_robot`` counts physical trials only.
+    sim_trials_per_robot: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=10_000)] = 0
     #: Initial random controllers before the model-based search (the paper's init_uc); when not given,
     #: 5 or ``trials_per_robot``, whichever is smaller.
     n_init_controllers: Annotated[int, BeforeValidator(_json_number), Field(ge=0, le=10_000)] = 5
@@ -538,6 +582,7 @@ class CampaignCreate(_Request):
                 f"results_fidelity 'physical' needs a physical evaluator (manual or command), but the "
                 f"campaign admits {', '.join(self.evaluators)} only; use 'any' or admit a physical kind"
             )
+        check_sim_pass(self.sim_trials_per_robot, self.evaluators, self.results_fidelity)
         self.nominal_dimensions_mm, self.fabrication_precision_mm = check_fabrication(
             self.morphology_space, self.nominal_dimensions_mm, self.fabrication_precision_mm
         )
@@ -586,6 +631,8 @@ class CampaignPublic(_Response):
     max_failures: int
     #: Which trials its results use: ``physical`` only, or ``any`` (older servers: every trial).
     results_fidelity: ResultsFidelity = "any"
+    #: Simulated trials per robot of its sim pass before the stand (0: no sim pass; older servers: 0).
+    sim_trials_per_robot: int = 0
     #: mm per unit ratio of each morphology parameter that has a nominal size (the order sheet's
     #: absolute dimension is ratio x nominal).
     nominal_dimensions_mm: dict[str, float] = Field(default_factory=dict)
@@ -624,6 +671,8 @@ class CampaignSettings(_Response):
     #: trial). A worker's trials of another fidelity are stored and listed, but a robot with none of
     #: this fidelity cannot be completed (409 ``no_physical_trials``).
     results_fidelity: ResultsFidelity = "any"
+    #: Simulated trials per robot of its sim pass (0: none; :func:`trial_budget`).
+    sim_trials_per_robot: int = 0
 
 
 # --------------------------------------------------------------------------------------------- wafers, robots
@@ -924,6 +973,9 @@ class ClaimGranted(_Response):
     #: The lab's names of the part: its campaign's name and its wafer's index (``None`` from older servers).
     campaign_name: str | None = None
     wafer_index: int | None = None
+    #: Granted for the robot's sim pass (a sim worker on a campaign with ``sim_trials_per_robot > 0``):
+    #: it runs the robot's simulated budget, and completing it gives the robot back for its physical pass.
+    sim_pass: bool = False
 
 
 class Heartbeat(_Request):

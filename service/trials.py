@@ -19,11 +19,19 @@ from service.errors import (
     ControllerOutOfSpace,
     EvaluatorNotAdmitted,
     IdempotencyConflict,
+    TrialBudgetSpent,
     TrialIndexOutOfBudget,
     TrialIndexTaken,
 )
 from service.models import ControllerTrial
-from service.schemas import PROVENANCE_OF, check_controller, counts_toward_results, optimizer_space
+from service.schemas import (
+    PROVENANCE_OF,
+    check_controller,
+    counts_toward_results,
+    fidelity_of,
+    optimizer_space,
+    trial_budget,
+)
 
 #: Fields a retry must repeat exactly (the idempotency payload).
 COMPARED = ("robot_id", "index", "controller", "reward", "phase", "provenance", "metrics", "wall_s")
@@ -50,22 +58,56 @@ def _cached(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) 
     return value
 
 
-def check_worker_index(ctx: ServiceContext, session: Session, campaign_id: int, index: int) -> None:
-    """Refuse a worker's trial index at or past the campaign's ``trials_per_robot`` (cached per process,
+def check_worker_budget(
+    ctx: ServiceContext, session: Session, campaign_id: int, robot_id: int, index: int, provenance_kind: str
+) -> None:
+    """Refuse a worker's trial past the robot's budget (the campaign's budgets are cached per process,
     fixed when the campaign is made). Staff manual trials are not checked (docs/reliability.md).
 
+    The index must be below ``trials_per_robot`` plus ``sim_trials_per_robot`` (the robot's indices are
+    shared by its two fidelities). On a campaign with a sim pass each fidelity also has its own budget
+    (``schemas.trial_budget``): the robot's trials of this one's fidelity, counted under the claim's
+    lock, must be fewer than it.
+
     Raises:
-        TrialIndexOutOfBudget: ``detail`` holds the index and the budget.
+        TrialIndexOutOfBudget: ``detail`` holds the index and the budgets.
+        TrialBudgetSpent: ``sim_budget_spent`` or ``physical_budget_spent``; ``detail`` holds the
+            fidelity, the budget and the robot's count.
     """
     budget = _cached(
         ctx, ("trials_per_robot", campaign_id), lambda: repository.trials_per_robot(session, campaign_id)
     )
-    if index >= budget:
+    sim_budget = _cached(
+        ctx,
+        ("sim_trials_per_robot", campaign_id),
+        lambda: repository.sim_trials_per_robot(session, campaign_id),
+    )
+    if index >= budget + sim_budget:
+        extra = f" + sim_trials_per_robot = {sim_budget}" if sim_budget else ""
         raise TrialIndexOutOfBudget(
-            f"trial index {index} is past the campaign's budget: indices 0 to {budget - 1} "
-            f"(trials_per_robot = {budget})",
-            detail={"index": index, "trials_per_robot": budget},
+            f"trial index {index} is past the campaign's budget: indices 0 to {budget + sim_budget - 1} "
+            f"(trials_per_robot = {budget}{extra})",
+            detail={"index": index, "trials_per_robot": budget}
+            | ({"sim_trials_per_robot": sim_budget} if sim_budget else {}),
         )
+    if sim_budget <= 0:
+        return
+    fidelity = fidelity_of(provenance_kind)
+    limit, _counted = trial_budget(budget, sim_budget, fidelity)
+    count = repository.robot_trial_count(session, robot_id, provenance_kind)
+    if count < limit:
+        return
+    setting = "sim_trials_per_robot" if fidelity == "simulated" else "trials_per_robot"
+    raise TrialBudgetSpent(
+        f"robot {robot_id} already has its {count} {fidelity} trials ({setting} = {limit}); "
+        + (
+            "its sim pass is done: complete the claim"
+            if fidelity == "simulated"
+            else "its physical budget is spent: complete the claim"
+        ),
+        code="sim_budget_spent" if fidelity == "simulated" else "physical_budget_spent",
+        detail={"fidelity": fidelity, setting: limit, "count": count},
+    )
 
 
 def check_provenance(ctx: ServiceContext, session: Session, campaign_id: int, provenance_kind: str) -> None:
