@@ -17,7 +17,8 @@ network error, 5xx    :class:`ServerUnavailable` (also 429, 408): safe to retry 
 403                   :class:`Forbidden`
 404                   :class:`NotFound`
 409                   :class:`LeaseLost`: the claim's lease or epoch is gone; stop the robot
-409 of a policy       :class:`RequestRejected` (``evaluator_not_admitted``): never retried
+409 of a policy       :class:`RequestRejected` (``evaluator_not_admitted``, ``sim_budget_spent``,
+                      ``physical_budget_spent``): never retried; the robot is given back
 other 4xx             :class:`RequestRejected`: the request itself is wrong; never retried
 ====================  ==========================================================================
 """
@@ -47,8 +48,9 @@ from service.schemas import (
 )
 
 API = "/api/v1"
-#: 409 codes that refuse the request itself (a campaign's policy), not a lost lease.
-_POLICY_409 = frozenset({"evaluator_not_admitted"})
+#: 409 codes that refuse the request itself (a campaign's policy, a spent budget of a campaign with a
+#: sim pass), not a lost lease: the claim still holds, so the worker gives the robot back.
+_POLICY_409 = frozenset({"evaluator_not_admitted", "sim_budget_spent", "physical_budget_spent"})
 
 
 class ClientError(Exception):

@@ -6,6 +6,9 @@ optimizer's arrays; the spaces and UCB settings come through the contract's one 
 
 * the robot's already-posted trials (a resume after a crash) are told first and count toward the
   budget ``trials_per_robot``; the next trial index follows the highest posted one, so none repeats;
+  on a campaign with a sim pass (``sim_trials_per_robot > 0``) a sim-pass claim runs the robot's
+  simulated budget and the stand's claim its physical one, each counting its own fidelity's trials
+  (``service.schemas.trial_budget``, the rule the server checks posts with);
 * contextual campaigns (``hpc-bbo-contextual``) also tell the campaign's other trials with their
   morphologies, at claim and whenever :meth:`RobotTuner.tell_shared` is fed newer ones (siblings
   tuned in parallel); non-contextual campaigns ignore other robots.
@@ -56,6 +59,7 @@ from service.schemas import (
     TrialPhase,
     TrialPublic,
     optimizer_space,
+    trial_budget,
     ucb_settings,
 )
 from workers.logs import emit
@@ -136,7 +140,17 @@ class RobotTuner:
         self.claim = claim
         self.robot_id = claim.robot.id
         self.contextual = bool(campaign.contextual)
-        self.budget = int(campaign.trials_per_robot)
+        #: The claim runs the robot's sim pass (``ClaimGranted.sim_pass``; False from older servers).
+        self.sim_pass = bool(getattr(claim, "sim_pass", False))
+        # The budget this claim runs and the fidelity of the own trials counted toward it (``None``:
+        # every trial), the server's rule (``service.schemas.trial_budget``).
+        budget, counted = trial_budget(
+            int(campaign.trials_per_robot),
+            int(getattr(campaign, "sim_trials_per_robot", 0)),
+            "simulated" if self.sim_pass else "physical",
+        )
+        self.budget = budget
+        self._counted: Fidelity | None = counted
         self.controller_space = optimizer_space(campaign.controller_space)
         self.morphology_space = optimizer_space(campaign.morphology_space)
         #: The fidelity the search proposes for (see the module docstring); ``None``: fidelity-blind.
@@ -149,6 +163,8 @@ class RobotTuner:
         self.search = search or self._new_search()
         self._told: set[UUID] = set()
         self._own_indices: set[int] = set()
+        #: Indices of the own trials that count toward :attr:`budget`.
+        self._counted_indices: set[int] = set()
         #: Every trial taken in, in order, and whether it is the robot's own (to rebuild the search).
         self._history: list[tuple[TrialPublic, bool]] = []
         #: Trials left out of the search: of the other fidelity (simulated target), or unreadable.
@@ -173,8 +189,9 @@ class RobotTuner:
 
     @property
     def n_done(self) -> int:
-        """Own trials posted (these count toward the budget)."""
-        return len(self._own_indices)
+        """Own trials posted that count toward the budget: every one, or on a campaign with a sim pass
+        those of the claim's fidelity (simulated on a sim-pass claim, physical on the stand's)."""
+        return len(self._counted_indices)
 
     @property
     def remaining(self) -> int:
@@ -215,6 +232,16 @@ class RobotTuner:
             self.best_reward = float(trial.reward)
         return True
 
+    def _counts(self, trial: TrialPublic) -> bool:
+        """Whether an own trial counts toward :attr:`budget` (one whose fidelity cannot be read does
+        not, on a campaign with a sim pass)."""
+        if self._counted is None:
+            return True
+        try:
+            return trial_fidelity(trial) == self._counted
+        except UnknownFidelity:
+            return False
+
     def tell_own(self, trials: Iterable[TrialPublic]) -> int:
         """Tell this robot's posted trials (ignores ones already told).
 
@@ -230,6 +257,8 @@ class RobotTuner:
                 continue
             self._told.add(t.trial_id)
             self._own_indices.add(int(t.index))
+            if self._counts(t):
+                self._counted_indices.add(int(t.index))
             self._history.append((t, True))
             self._feed(t, own=True)
             new += 1

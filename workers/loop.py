@@ -13,7 +13,9 @@ not shared). A slot claims (``204`` → idle wait with jitter), then a :class:`R
    heartbeat) *before* starting the experiment → ask → evaluate → post (client-made ``trial_id``; the
    same payload is retried on network errors/5xx with capped exponential backoff and jitter; a 409 is
    never retried) → tell; contextual campaigns take in siblings' new trials every ``sync_every`` trials;
-4. ``complete``.
+4. ``complete``. On a campaign with a sim pass, a sim worker's claim is the robot's sim pass
+   (``ClaimGranted.sim_pass``): it runs ``sim_trials_per_robot`` simulated trials, and its complete
+   gives the robot back for the stand (a success, :attr:`RobotOutcome.COMPLETED`).
 
 A 409 on a heartbeat or a post means the lease is lost: the robot stops at once (nothing more is
 posted) and the slot goes back to claiming. A first SIGTERM/SIGINT lets the current trial finish and be
@@ -395,10 +397,15 @@ class RobotRun:
                 **self._fields(),
                 trials=tuner.n_done,
                 best_reward=tuner.best_reward,
+                sim_pass=tuner.sim_pass,
                 **self._model_fields(tuner),
             )
             best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
-            self._notice(f"{self.label} done: {tuner.n_done} trials, best {best}")
+            if tuner.sim_pass:
+                # The server gave the robot back for the stand (docs/runbook.md): a success, not a loss.
+                self._notice(f"{self.label} sim pass done: {tuner.n_done} simulated trials, best {best}")
+            else:
+                self._notice(f"{self.label} done: {tuner.n_done} trials, best {best}")
             return RobotOutcome.COMPLETED
         except LeaseLost as exc:
             self.lease.lose(str(exc))
@@ -524,7 +531,7 @@ class RobotRun:
         self._show(tuner, f"robot {claim.robot.id} ")
         best = "-" if tuner.best_reward is None else f"{tuner.best_reward:.4g} m"
         self._notice(
-            f"  sent: trial {index + 1} of {tuner.budget} of {self.label}, reward {outcome.reward:.4g} m "
+            f"  sent: trial {tuner.n_done} of {tuner.budget} of {self.label}, reward {outcome.reward:.4g} m "
             f"(best so far {best})"
         )
         emit(

@@ -60,6 +60,14 @@ def create(
             "physical when a physical evaluator (manual, command) is admitted, any otherwise."
         ),
     ] = None,
+    sim_trials_per_robot: Annotated[
+        int,
+        typer.Option(
+            help="The sim pass: simulated trials per robot that sim workers run before the stand "
+            "(0: none); needs --evaluators with sim and manual or command, and physical results. "
+            "--trials-per-robot then counts physical trials."
+        ),
+    ] = 0,
     server: ServerOption = DEFAULT_SERVER,
     token: TokenOption = None,
     as_json: JsonOption = False,
@@ -81,6 +89,8 @@ def create(
         body["evaluators"] = [k.strip() for k in evaluators.split(",") if k.strip()]
     if results_fidelity is not None:
         body["results_fidelity"] = results_fidelity.strip()
+    if sim_trials_per_robot:
+        body["sim_trials_per_robot"] = sim_trials_per_robot
     with client(server, token) as c:
         camp = answer(c.post("/api/v1/campaigns", json=body))
     if as_json:
@@ -89,7 +99,13 @@ def create(
     typer.echo(
         f"campaign {camp['id']} '{camp['name']}' created ({camp['status']}; evaluators "
         f"{', '.join(camp['evaluators'])}; results: "
-        f"{'physical trials only' if camp.get('results_fidelity') == 'physical' else 'every trial'})"
+        f"{'physical trials only' if camp.get('results_fidelity') == 'physical' else 'every trial'}"
+        + (
+            f"; sim pass of {camp['sim_trials_per_robot']} simulated trials per robot before the stand"
+            if camp.get("sim_trials_per_robot")
+            else ""
+        )
+        + ")"
     )
     if not camp["auto_fabricate"]:
         typer.echo(
@@ -176,7 +192,12 @@ def show(
     )
     typer.echo(
         f"  wafers {counts['wafers']} (budget {camp['wafer_budget']}), robots {counts['robots']} "
-        f"({counts['robots_done']} done), trials {counts['trials']} ({camp['trials_per_robot']} per robot)"
+        f"({counts['robots_done']} done), trials {counts['trials']} ({camp['trials_per_robot']} per robot"
+        + (
+            f" on the stand after a sim pass of {camp['sim_trials_per_robot']})"
+            if camp.get("sim_trials_per_robot")
+            else ")"
+        )
     )
     for w in wafers:
         robots = ", ".join(
