@@ -19,7 +19,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -144,27 +144,122 @@ def compute_slices(
     return out, gp.hyperparameters
 
 
-class SliceCache:
-    """Slices per campaign state, computed in one background thread.
+class ModelCache:
+    """Display models per campaign state, fitted in one background thread (the GP slices here, the
+    learned sim-to-physical correlation in :mod:`service.dashboard.correlation`).
+
+    A fit is a ``compute(warm_start) -> (result, hyperparameters)`` callable; each campaign's next fit
+    warm-starts from the hyperparameters of its previous one.
 
     Args:
         size: States kept (least recently used dropped first).
+        name: Name prefix of the fitting thread.
     """
 
-    def __init__(self, size: int = 64) -> None:
+    def __init__(self, size: int = 64, *, name: str = "gp-slices") -> None:
         self.size = size
+        self.name = name
         self._lock = threading.Lock()
         self._results: OrderedDict[str, dict[str, Any]] = OrderedDict()
         self._latest: dict[int, dict[str, Any]] = {}
-        self._hyper: dict[int, GpHyperparameters] = {}
+        self._hyper: dict[int, Any] = {}
         self._running: dict[str, concurrent.futures.Future[dict[str, Any]]] = {}
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self.fits = 0
 
     def _executor(self) -> concurrent.futures.ThreadPoolExecutor:
         if self._pool is None:
-            self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gp-slices")
+            self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=self.name)
         return self._pool
+
+    def lookup_fit(
+        self,
+        campaign_id: int,
+        key: str,
+        compute: Callable[[Any], tuple[dict[str, Any], Any]],
+        *,
+        wait_s: float = 0.0,
+    ) -> dict[str, Any]:
+        """The result of state ``key``, or the campaign's latest one marked ``stale`` while it is fitted.
+
+        Returns:
+            ``compute``'s result plus ``state`` (the key) and ``fresh`` (False while the current state
+            is being fitted; then ``pending`` is True).
+        """
+        with self._lock:
+            done = self._results.get(key)
+            if done is not None:
+                self._results.move_to_end(key)
+                return done
+            future = self._running.get(key)
+            if future is None:
+                future = self._executor().submit(self._fit, campaign_id, key, compute)
+                self._running[key] = future
+        if wait_s > 0:
+            try:
+                return future.result(timeout=wait_s)
+            except concurrent.futures.TimeoutError:
+                pass
+        with self._lock:
+            latest = self._latest.get(campaign_id)
+        if latest is not None:
+            return {**latest, "fresh": False, "pending": True}
+        return {"available": False, "fresh": False, "pending": True, "reason": "fitting the model…"}
+
+    def _fit(
+        self, campaign_id: int, key: str, compute: Callable[[Any], tuple[dict[str, Any], Any]]
+    ) -> dict[str, Any]:
+        try:
+            with self._lock:
+                warm = self._hyper.get(campaign_id)
+            result, hyper = compute(warm)
+        except Exception as exc:  # a display model must never take the page down
+            log.exception("%s of campaign %d failed", self.name, campaign_id)
+            result, hyper = {"available": False, "reason": f"the GP fit failed: {exc}"}, None
+        result = {**result, "state": key, "fresh": True}
+        with self._lock:
+            self.fits += 1
+            self._results[key] = result
+            while len(self._results) > self.size:
+                self._results.popitem(last=False)
+            self._latest[campaign_id] = result
+            if hyper is not None:
+                self._hyper[campaign_id] = hyper
+            self._running.pop(key, None)
+        return result
+
+    def is_fresh(self, key: str) -> bool:
+        """Whether the result of state ``key`` is computed."""
+        with self._lock:
+            return key in self._results
+
+    def stored(self, key: str) -> dict[str, Any] | None:
+        """The computed result of state ``key``, if it is."""
+        with self._lock:
+            done = self._results.get(key)
+            if done is not None:
+                self._results.move_to_end(key)
+            return done
+
+    def wait(self, timeout_s: float = 60.0) -> bool:
+        """Wait until no fit is running (tests and benchmarks). Returns False on timeout."""
+        with self._lock:
+            futures = list(self._running.values())
+        _done, pending = concurrent.futures.wait(futures, timeout=timeout_s)
+        return not pending
+
+    def clear(self) -> None:
+        """Forget every result (tests and benchmarks)."""
+        self.wait()
+        with self._lock:
+            self._results.clear()
+            self._latest.clear()
+            self._hyper.clear()
+            self.fits = 0
+
+
+class SliceCache(ModelCache):
+    """The GP slices per campaign state (:func:`compute_slices` in the background thread)."""
 
     def lookup(
         self,
@@ -190,70 +285,12 @@ class SliceCache:
                 "reason": f"the model is drawn once {MIN_POINTS} robots are tuned ({n} so far)",
             }
         key = state_key(campaign_id, morphology_space, X, y)
-        with self._lock:
-            done = self._results.get(key)
-            if done is not None:
-                self._results.move_to_end(key)
-                return done
-            future = self._running.get(key)
-            if future is None:
-                future = self._executor().submit(
-                    self._fit, campaign_id, key, list(morphology_space), np.asarray(X), np.asarray(y)
-                )
-                self._running[key] = future
-        if wait_s > 0:
-            try:
-                return future.result(timeout=wait_s)
-            except concurrent.futures.TimeoutError:
-                pass
-        with self._lock:
-            latest = self._latest.get(campaign_id)
-        if latest is not None:
-            return {**latest, "fresh": False, "pending": True}
-        return {"available": False, "fresh": False, "pending": True, "reason": "fitting the model…"}
+        space, X_arr, y_arr = list(morphology_space), np.asarray(X), np.asarray(y)
 
-    def _fit(
-        self, campaign_id: int, key: str, space: list[dict[str, Any]], X: np.ndarray, y: np.ndarray
-    ) -> dict[str, Any]:
-        try:
-            with self._lock:
-                warm = self._hyper.get(campaign_id)
-            result, hyper = compute_slices(space, X, y, warm_start=warm)
-        except Exception as exc:  # a display model must never take the page down
-            log.exception("GP slices of campaign %d failed", campaign_id)
-            result, hyper = {"available": False, "reason": f"the GP fit failed: {exc}"}, None
-        result = {**result, "state": key, "fresh": True}
-        with self._lock:
-            self.fits += 1
-            self._results[key] = result
-            while len(self._results) > self.size:
-                self._results.popitem(last=False)
-            self._latest[campaign_id] = result
-            if hyper is not None:
-                self._hyper[campaign_id] = hyper
-            self._running.pop(key, None)
-        return result
+        def compute(warm: Any) -> tuple[dict[str, Any], Any]:
+            return compute_slices(space, X_arr, y_arr, warm_start=warm)
 
-    def is_fresh(self, key: str) -> bool:
-        """Whether the slices of state ``key`` are computed."""
-        with self._lock:
-            return key in self._results
-
-    def wait(self, timeout_s: float = 60.0) -> bool:
-        """Wait until no fit is running (tests and benchmarks). Returns False on timeout."""
-        with self._lock:
-            futures = list(self._running.values())
-        _done, pending = concurrent.futures.wait(futures, timeout=timeout_s)
-        return not pending
-
-    def clear(self) -> None:
-        """Forget every result (tests and benchmarks)."""
-        self.wait()
-        with self._lock:
-            self._results.clear()
-            self._latest.clear()
-            self._hyper.clear()
-            self.fits = 0
+        return self.lookup_fit(campaign_id, key, compute, wait_s=wait_s)
 
 
 #: The process-wide cache.

@@ -281,8 +281,9 @@ def campaign_page(campaign_id: CampaignId, ctx: CtxDep, user: UserDep) -> Respon
 def campaign_data(campaign_id: CampaignId, request: Request, ctx: CtxDep, _: UserDep) -> Response:
     """The campaign page's data; ``ETag``/``If-None-Match`` make an unchanged poll a bodiless 304.
 
-    The ETag is the campaign's state tag plus whether the GP slices are fresh (``.f``) or still being
-    fitted (``.p``); a fresh answer is built once per state and shared by every open page.
+    The ETag is the campaign's state tag plus whether the display models (the GP slices and a mixed
+    campaign's learned correlation) are fresh (``.f``) or still being fitted (``.p``); a fresh answer
+    is built once per state and shared by every open page.
     """
 
     database = ctx.settings.url
@@ -297,7 +298,7 @@ def campaign_data(campaign_id: CampaignId, request: Request, ctx: CtxDep, _: Use
         tag = etag[3:-3]
         data = viewmodel.campaign_data(session, campaign_id, tag=tag, gp_wait_s=GP_WAIT_S)
         body = _json_bytes(data)
-        if data["gp"].get("fresh", True):
+        if viewmodel.models_fresh(data):
             viewmodel.RESPONSES.put(database, etag, body)
             return etag, body
         return f'W/"{tag}.p"', body

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from service import repository
 from service.dashboard import todo
 from service.dashboard.attachments import cross_public, gait_url
+from service.dashboard.correlation import CORRELATIONS, CorrelationCache
 from service.dashboard.gp_slices import SLICES, SliceCache
 from service.errors import CampaignNotFound
 from service.models import Campaign, ControllerTrial, CrossEvaluation, Event, Robot, RobotGait, Wafer
@@ -33,7 +34,7 @@ from service.schemas import (
 )
 
 #: Bumped when the data's layout changes (part of the ETag, so browsers drop old copies).
-DATA_FORMAT = 2
+DATA_FORMAT = 3
 #: Learning curves of at most this many robots (the newest) are sent.
 CURVE_ROBOTS_MAX = 240
 #: The unit of a reward: a distance walked along the heading, ``dx - 0.1 |dy|`` (docs/algorithm.md §2).
@@ -43,6 +44,11 @@ _ATTENTION_EVENTS = ("robot_needs_attention", "claim_expired", "claim_quarantine
 _DONE = RobotStatus.DONE.value
 _CANCELLED = WaferStatus.CANCELLED.value
 _COMPLETE = WaferStatus.COMPLETE.value
+
+
+def _mixed(evaluators: Sequence[str]) -> bool:
+    """Whether a campaign is mixed-fidelity: it admits ``sim`` and a physical evaluator kind."""
+    return "sim" in evaluators and any(k in PHYSICAL_EVALUATORS for k in evaluators)
 
 
 def _iso(value: datetime | None) -> str | None:
@@ -182,6 +188,8 @@ def campaign_header(session: Session, campaign_id: int) -> dict[str, Any]:
         "evaluators": list(c.evaluators),
         "max_failures": c.max_failures,
         "results_fidelity": c.results_fidelity,
+        "sim_trials_per_robot": c.sim_trials_per_robot,
+        "mixed_fidelity": _mixed(c.evaluators),
         "seed": c.seed,
         "created_at": c.created_at,
         "morphology_space": list(c.morphology_space),
@@ -202,12 +210,31 @@ def _running_best(values: Sequence[tuple[int, float]]) -> list[list[float]]:
     return out
 
 
+def models_fresh(data: dict[str, Any]) -> bool:
+    """Whether the display models of a :func:`campaign_data` answer are fitted for its state (the GP
+    slices, and the learned correlation when the campaign has one): only then may it be cached."""
+    correlation = data.get("correlation") or {}
+    return bool(data["gp"].get("fresh", True) and correlation.get("fresh", True))
+
+
 def campaign_data(
-    session: Session, campaign_id: int, *, tag: str, slices: SliceCache = SLICES, gp_wait_s: float = 0.0
+    session: Session,
+    campaign_id: int,
+    *,
+    tag: str,
+    slices: SliceCache = SLICES,
+    gp_wait_s: float = 0.0,
+    correlations: CorrelationCache = CORRELATIONS,
 ) -> dict[str, Any]:
     """Everything the campaign page draws: the to-do strip, wafer cards, Fig. 3 curves, Fig. 4 slices,
     learning curves, the best robot (its gait and controller), Table I, the order sheet and the choices
     of the staff forms (the last three and the counters from :mod:`service.dashboard.todo`).
+
+    A mixed-fidelity campaign (it admits ``sim`` and a physical kind) also gets each robot's trials of
+    each fidelity (``n_simulated``, ``n_physical``), its sim pass progress when the campaign has one
+    (``sim_pass``: ``done`` of ``budget``, docs/runbook.md "A mixed-fidelity campaign"), and the learned
+    correlation of its simulated and physical rewards (``correlation``,
+    :mod:`service.dashboard.correlation`; ``None`` on a campaign of one fidelity).
 
     Raises:
         CampaignNotFound.
@@ -269,7 +296,18 @@ def campaign_data(
     for t in trials:
         if fidelity_of(t[3]) == "simulated":
             n_simulated[t[0]] += 1
-    mixed = "sim" in c.evaluators and any(k in PHYSICAL_EVALUATORS for k in c.evaluators)
+    mixed = _mixed(c.evaluators)
+    correlation = None
+    if mixed:
+        total_simulated = sum(n_simulated.values())
+        correlation = correlations.lookup(
+            session,
+            campaign_id,
+            [*c.morphology_space, *c.controller_space],
+            n_simulated=total_simulated,
+            n_physical=len(trials) - total_simulated,
+            wait_s=gp_wait_s,
+        )
     gaits = {
         r.robot_id: r
         for r in session.execute(
@@ -287,7 +325,13 @@ def campaign_data(
         by_wafer[r.wafer_id].append(r)
     params = list(c.morphology_space)
 
+    sim_budget = c.sim_trials_per_robot
+
     def robot_json(r: Any) -> dict[str, Any]:
+        simulated = n_simulated.get(r.id, 0)
+        sim_pass = None
+        if sim_budget > 0:
+            sim_pass = {"done": min(simulated, sim_budget), "budget": sim_budget}
         return {
             "id": r.id,
             "slot": r.slot,
@@ -295,7 +339,9 @@ def campaign_data(
             "status": r.status,
             "claimed_by": r.claimed_by,
             "n_trials": r.n_trials,
-            "n_simulated": n_simulated.get(r.id, 0),
+            "n_simulated": simulated,
+            "n_physical": r.n_trials - simulated,
+            "sim_pass": sim_pass,
             "best_reward": _f(r.best_reward),
             "best_reward_any": _f(r.best_reward_any),
             "attempts": r.attempts,
@@ -423,6 +469,7 @@ def campaign_data(
             "trials": len(trials),
             "results_fidelity": c.results_fidelity,
             "mixed_fidelity": mixed,
+            "sim_trials_per_robot": sim_budget,
             "best": best_json,
             "reward_unit": REWARD_UNIT,
             "completed_at": _iso(c.completed_at),
@@ -432,6 +479,7 @@ def campaign_data(
         "progress": {"cycles": cycles, "morphologies": morphologies, "experiments": experiments},
         "curves": curves,
         "gp": gp,
+        "correlation": correlation,
         "gait": (
             {"robot_id": best_robot.id, "url": robot_json(best_robot)["gait_url"]}
             if best_robot is not None

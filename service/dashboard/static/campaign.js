@@ -55,6 +55,21 @@ function renderSummary(data) {
   byId("stat-robots-note").textContent = notes.join(" · ");
   byId("stat-trials").textContent = String(c.trials);
   byId("stat-best").textContent = c.best ? `${reward(c.best.reward)} (robot ${c.best.wafer_index}·${c.best.slot}${c.mixed_fidelity && c.best.fidelity ? `, ${c.best.fidelity}` : ""})` : "—";
+  renderCorrelation(data.correlation);
+}
+
+// A mixed-fidelity campaign's learned correlation of simulated and physical rewards (or why not yet).
+function renderCorrelation(corr) {
+  const value = document.getElementById("stat-correlation");
+  if (!value || !corr) return;
+  const note = byId("stat-correlation-note");
+  if (!corr.available) {
+    value.textContent = corr.pending ? "fitting…" : "not enough data";
+    note.textContent = corr.reason || "";
+    return;
+  }
+  value.textContent = `ρ = ${corr.rho.toFixed(2)}`;
+  note.textContent = `from ${corr.n_simulated} simulated and ${corr.n_physical} physical trials${corr.fresh === false ? " · updating…" : ""}`;
 }
 
 function robotRow(robot, trialsPerRobot, bestId, fidelity = {}) {
@@ -71,20 +86,39 @@ function robotRow(robot, trialsPerRobot, bestId, fidelity = {}) {
     el("td", { class: "morph" }, morphologyText(robot.morphology)),
     status,
     el("td", { class: "worker" }, el("span", { title: robot.claimed_by || "" }, robot.claimed_by || (robot.status === "claimed" ? "?" : ""))),
-    el(
-      "td",
-      { class: "num" },
-      el("span", { class: "trials" }, `${robot.n_trials}/${trialsPerRobot}`),
-      el("progress", { max: trialsPerRobot, value: Math.min(robot.n_trials, trialsPerRobot) }),
-    ),
+    trialsCell(robot, trialsPerRobot),
     el("td", { class: "num best-reward" }, defective ? "—" : fmt(robot.best_reward ?? robot.best_reward_any), simBadge(robot, fidelity)),
   );
   return row;
 }
 
+// The trials of a robot against its budget; with a sim pass, its physical trials against the stand's
+// budget and its sim pass's progress beside them (the two fidelities apart).
+function trialsCell(robot, trialsPerRobot) {
+  const pass = robot.sim_pass;
+  const n = pass ? robot.n_physical : robot.n_trials;
+  const cell = el(
+    "td",
+    { class: "num" },
+    el("span", { class: "trials", title: pass ? "physical trials on the stand" : "trials" }, `${n}/${trialsPerRobot}`),
+    el("progress", { max: trialsPerRobot, value: Math.min(n, trialsPerRobot) }),
+  );
+  if (pass) {
+    const state = pass.done >= pass.budget ? "done" : "running";
+    cell.append(
+      el(
+        "span",
+        { class: `badge fidelity-sim sim-pass sim-pass-${state}`, title: `sim pass: ${pass.done} of ${pass.budget} simulated trials before the stand` },
+        `sim pass ${pass.done}/${pass.budget}`,
+      ),
+    );
+  }
+  return cell;
+}
+
 // A mixed-fidelity campaign's robot with simulated trials: how many, and whether they count.
 function simBadge(robot, fidelity) {
-  if (!fidelity.mixed || !robot.n_simulated) return null;
+  if (!fidelity.mixed || !robot.n_simulated || robot.sim_pass) return null;
   const counted = fidelity.results === "physical" ? "not counted toward the best (physical results only)" : "counted toward the best";
   return el("span", { class: "badge fidelity-sim", title: `${robot.n_simulated} simulated trials, ${counted}` }, `sim ${robot.n_simulated}`);
 }
