@@ -408,13 +408,12 @@ def check_sim_pass(sim_trials_per_robot: int, evaluators: Iterable[str], results
         return
     if "sim" in kinds and any(k in PHYSICAL_EVALUATORS for k in kinds) and results_fidelity == "physical":
         return
-    raise PydanticCustomError(
-        "sim_pass_not_applicable",
-        "sim_trials_per_robot ({n}) needs a campaign that admits sim and a physical evaluator (manual or "
-        "command) with results_fidelity 'physical'; this one admits {kinds} with results_fidelity "
-        "{fidelity!r}: use 0, or admit both kinds",
-        {"n": sim_trials_per_robot, "kinds": ", ".join(kinds), "fidelity": results_fidelity},
+    message = (
+        f"sim_trials_per_robot ({sim_trials_per_robot}) needs a campaign that admits sim and a physical "
+        f"evaluator (manual or command) with results_fidelity 'physical'; this one admits "
+        f"{', '.join(kinds)} with results_fidelity {results_fidelity!r}: use 0, or admit both kinds"
     )
+    raise PydanticCustomError("sim_pass_not_applicable", message.replace("{", "(").replace("}", ")"))
 
 
 def counts_toward_results(provenance_kind: str, results_fidelity: str) -> bool:
