@@ -75,6 +75,7 @@ class Lab:
             "evaluators": _has_field("CampaignCreate", "evaluators"),
             "fabrication_settings": _has_field("CampaignCreate", "nominal_dimensions_mm"),
             "po": _has_field("WaferOrder", "po"),
+            "results_fidelity": _has_field("CampaignCreate", "results_fidelity"),
         }
 
     # ------------------------------------------------------------------ plumbing
@@ -143,6 +144,8 @@ class Lab:
         }
         if self.features["evaluators"]:  # this lab's one worker runs every campaign, as before policies
             body["evaluators"] = ["sim", "manual", "command"]
+        if self.features["results_fidelity"]:  # its worker posts simulated trials, which count
+            body["results_fidelity"] = "any"
         body.update(overrides)
         return int(self.call("POST", "/campaigns", "staff", body, expect=201)["id"])
 

@@ -59,6 +59,8 @@ NEW_COLUMNS: dict[tuple[str, str], Any] = {
     ("campaign", "results_fidelity"): lambda old: (
         "any" if "sim" in old.get("evaluators", ["sim", "manual", "command"]) else "physical"
     ),
+    ("campaign", "sim_trials_per_robot"): 0,  # no sim pass: one budget every trial counts toward
+    ("claim", "sim_pass"): False,  # no claim was a robot's sim pass
 }
 #: Tables a migration created and filled from existing rows (none so far): table -> expected row count
 #: as a function of the fixture. Any other new table must come out empty.
