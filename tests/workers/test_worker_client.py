@@ -119,6 +119,20 @@ def test_a_policy_409_is_a_rejection_not_a_lost_lease(tmp_path: Path) -> None:
     assert not isinstance(rejected.value, LeaseLost)
 
 
+@pytest.mark.parametrize("code", ["sim_budget_spent", "physical_budget_spent"])
+def test_a_spent_budget_is_a_rejection_not_a_lost_lease(code: str) -> None:
+    """A campaign with a sim pass refuses a trial past its fidelity's budget: the claim still holds, so
+    the worker gives the robot back (a rejection), rather than dropping it as lost."""
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(409, json={"code": code, "message": "robot 1 already has its 2 trials"})
+
+    c = ServiceClient(httpx.Client(transport=httpx.MockTransport(handler), base_url="http://x"), token="t")
+    with pytest.raises(RequestRejected) as rejected:
+        c.post_trial(1, _report(1))
+    assert rejected.value.code == code and not isinstance(rejected.value, LeaseLost)
+
+
 def test_timeouts_are_server_unavailable() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
         raise httpx.ReadTimeout("slow", request=request)

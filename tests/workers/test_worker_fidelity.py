@@ -150,6 +150,35 @@ def test_without_a_target_the_tuner_is_fidelity_blind(service: FakeService, clie
     assert tuner.target is None and tuner.search.n_own == 3 and tuner.best_reward == 0.5
 
 
+def _with_sim_pass(grant: ClaimGranted, sim_budget: int, *, sim_pass: bool) -> ClaimGranted:
+    campaign = grant.campaign.model_copy(update={"sim_trials_per_robot": sim_budget})
+    return grant.model_copy(update={"campaign": campaign, "sim_pass": sim_pass})
+
+
+def test_on_a_campaign_with_a_sim_pass_each_claim_counts_its_own_fidelity(
+    service: FakeService, client: ServiceClient
+) -> None:
+    """The sim pass (``sim_trials_per_robot``): a sim-pass claim runs the simulated budget, the stand's
+    claim the physical one (``trials_per_robot`` = 4 here), each counting only its fidelity's trials."""
+    own = [_trial(1, 0, 0.2, 0.3, "sim"), _trial(1, 1, 0.6, 0.5, "sim"), _trial(1, 2, 0.4, 0.2, "real")]
+    grant = _grant(client, own)
+    sim = RobotTuner(_with_sim_pass(grant, 3, sim_pass=True), target="simulated")
+    assert (sim.sim_pass, sim.budget, sim.n_done, sim.remaining, sim.next_index) == (True, 3, 2, 1, 3)
+    stand = RobotTuner(_with_sim_pass(grant, 3, sim_pass=False), target="physical")
+    assert (stand.sim_pass, stand.budget, stand.n_done, stand.remaining, stand.next_index) == (
+        False,
+        4,
+        1,
+        3,
+        3,
+    )
+    stand.tell_posted(_trial(1, 3, 0.5, 0.4, "real"))
+    assert stand.n_done == 2 and stand.next_index == 4
+    # without a sim pass every trial counts toward the one budget, as before
+    plain = RobotTuner(grant, target="physical")
+    assert (plain.budget, plain.n_done, plain.remaining) == (4, 3, 1)
+
+
 # ------------------------------------------------------------------------------------------ one fidelity
 
 
