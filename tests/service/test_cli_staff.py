@@ -251,6 +251,36 @@ def test_campaign_create_and_list_every_page(api: Api, url: str, monkeypatch) ->
     assert len(api.get("/api/v1/campaigns").json()["items"]) == 3
 
 
+def test_campaign_create_with_a_sim_pass(api: Api, url: str) -> None:
+    """``--sim-trials-per-robot``: the sim pass of a mixed campaign (docs/runbook.md), shown by ``show``;
+    on a campaign that cannot have one, the server's 422 in one line and nothing created."""
+    argv = [
+        "campaign",
+        "create",
+        "--name",
+        "pretuned",
+        "--trials-per-robot",
+        "3",
+        "--n-init-controllers",
+        "1",
+    ]
+    mixed = ["--evaluators", "sim,command", "--results-fidelity", "physical"]
+    r = run(api, url, *argv, *mixed, "--sim-trials-per-robot", "4")
+    assert r.exit_code == 0, r.output
+    assert "sim pass of 4 simulated trials per robot before the stand" in r.output
+    (created,) = api.get("/api/v1/campaigns").json()["items"]
+    assert created["sim_trials_per_robot"] == 4 and created["trials_per_robot"] == 3
+    r = run(api, url, "campaign", "show", "pretuned")
+    assert r.exit_code == 0 and "3 per robot on the stand after a sim pass of 4" in r.output, r.output
+    one_line(
+        run(api, url, *argv, "--evaluators", "command", "--sim-trials-per-robot", "4"),
+        1,
+        "422",
+        "sim_pass_not_applicable",
+    )
+    assert len(api.get("/api/v1/campaigns").json()["items"]) == 1
+
+
 def test_no_token_is_one_line(api: Api, url: str) -> None:
     campaign = physical(api)
     r = CliRunner().invoke(app, ["wafer", "order", NAME, "0", "--server", url], env={"FABLOOP_TOKEN": ""})
