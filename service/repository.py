@@ -40,6 +40,7 @@ from service.models import (
     Worker,
 )
 from service.schemas import (
+    FIDELITY_OF,
     CampaignStatus,
     ClaimStatus,
     RobotStatus,
@@ -529,17 +530,21 @@ def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid
     )
 
 
+#: The provenance kind of each fidelity (``schemas.FIDELITY_OF`` read backwards).
+_KIND_OF = {fidelity: kind for kind, fidelity in FIDELITY_OF.items()}
+
+
 def _sim_pass_pending() -> Any:
     """SQL: the robot's sim pass is still to run: its campaign has one, the robot has fewer simulated
     trials than ``sim_trials_per_robot``, and no physical trial yet (the stand has not started it)."""
     simulated = (
         select(func.count())
-        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == "sim")
+        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == _KIND_OF["simulated"])
         .scalar_subquery()
     )
     physical = (
         select(ControllerTrial.id)
-        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == "real")
+        .where(ControllerTrial.robot_id == Robot.id, ControllerTrial.provenance_kind == _KIND_OF["physical"])
         .exists()
     )
     return (Campaign.sim_trials_per_robot > 0) & (simulated < Campaign.sim_trials_per_robot) & ~physical
