@@ -501,6 +501,7 @@ class RobotRun:
             campaign_name=claim.campaign_name,
             wafer_index=claim.wafer_index,
             slot=claim.robot.slot,
+            number=tuner.n_done + 1,
         )
         # After a graceful stop request the trial in progress still finishes; only an abort cancels it.
         outcome = self.evaluator.evaluate(spec, cancel=self.cancel)

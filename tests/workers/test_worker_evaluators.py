@@ -65,7 +65,7 @@ elif mode == "sleep":
     import time
     time.sleep(30)
 elif mode == "echo":
-    print(json.dumps({"reward": 1.0, "n": len(job["controller"]) + len(job["morphology"]), "index": job["trial"]["index"]}))
+    print(json.dumps({"reward": 1.0, "n": len(job["controller"]) + len(job["morphology"]), "index": job["trial"]["index"], "number": job["trial"]["number"]}))
 """
 
 
@@ -94,7 +94,12 @@ def test_command_reads_a_bare_number_and_gets_named_parameters(driver: str) -> N
         TRIAL, cancel=threading.Event()
     ).reward == pytest.approx(1.0)
     echo = CommandEvaluator(f"{driver} echo").evaluate(TRIAL, cancel=threading.Event())
-    assert echo.metrics == {"n": 11.0, "index": 3.0}
+    assert echo.metrics == {"n": 11.0, "index": 3.0, "number": 4.0}
+    # after a sim pass of 5 trials, the stand's first trial is at index 5 and is number 1 of its budget
+    stand = dataclasses.replace(TRIAL, index=5, number=1)
+    assert stand.position == 1 and TRIAL.position == 4
+    echo = CommandEvaluator(f"{driver} echo").evaluate(stand, cancel=threading.Event())
+    assert echo.metrics == {"n": 11.0, "index": 5.0, "number": 1.0}
 
 
 @pytest.mark.parametrize(

@@ -73,7 +73,8 @@ class TrialSpec:
         campaign_id: Campaign of the robot.
         robot_id: Robot being tuned.
         index: 0-based trial index within the robot.
-        n_trials: The robot's trial budget.
+        n_trials: The claim's trial budget (on a campaign with a sim pass, the budget of the claim's
+            fidelity: the robot's indices then run past it, its simulated trials first).
         morphology: ``(d_m,)`` physical values, ``morphology_space`` order.
         controller: ``(d_c,)`` physical values, ``controller_space`` order.
         morphology_space: Names, bounds and units of the morphology parameters.
@@ -81,6 +82,8 @@ class TrialSpec:
         campaign_name: The campaign's name (``None`` from servers that do not send it).
         wafer_index: Index of the robot's wafer in its campaign (``None`` likewise).
         slot: The robot's slot on its wafer (``None`` likewise).
+        number: 1-based position of this trial in ``n_trials`` (``None``: ``index + 1``, the same
+            without a sim pass).
     """
 
     campaign_id: int
@@ -94,6 +97,12 @@ class TrialSpec:
     campaign_name: str | None = None
     wafer_index: int | None = None
     slot: int | None = None
+    number: int | None = None
+
+    @property
+    def position(self) -> int:
+        """1-based position of this trial in the claim's budget (``trial 3 of 12``)."""
+        return self.index + 1 if self.number is None else self.number
 
     def label(self) -> str:
         """The part as the lab knows it, e.g. ``hexa-2 · wafer 1 · slot 3``."""

@@ -102,6 +102,7 @@ class CommandEvaluator:
                     "robot_id": trial.robot_id,
                     "index": trial.index,
                     "n_trials": trial.n_trials,
+                    "number": trial.position,
                 },
             }
         )

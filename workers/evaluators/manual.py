@@ -300,7 +300,7 @@ class ManualEvaluator:
 
     def _hold(self, trial: TrialSpec, reward: float, cancel: threading.Event) -> bool:
         """The trial is kept here, unsent, until the operator goes on; True to send, False to undo."""
-        n = trial.index + 1
+        n = trial.position
         then = "send it and finish this robot" if n == trial.n_trials else f"send it and show trial {n + 1}"
         self._say(
             f"  Trial {n} (reward {_fmt(reward)} m) is kept here, NOT sent yet. Put the robot back on its "
@@ -323,7 +323,7 @@ class ManualEvaluator:
         station = f" on stand {self.station}" if self.station else ""
         label = trial.label()
         self._say("")
-        self._say(f"=== {label}: trial {trial.index + 1} of {trial.n_trials}{station} ===")
+        self._say(f"=== {label}: trial {trial.position} of {trial.n_trials}{station} ===")
         self._say(f"  (robot id {trial.robot_id}, campaign id {trial.campaign_id})")
         self._say(f"  Mount the part labelled  {label}  (morphology, ratio = × the nominal leg length):")
         for line in _describe(trial.morphology_space, trial.morphology):
