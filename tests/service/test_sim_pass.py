@@ -149,11 +149,14 @@ def test_a_sim_worker_stops_at_the_sim_budget(api: Api) -> None:
 
 def test_the_stand_counts_physical_trials_only_and_prefers_pre_tuned_robots(api: Api) -> None:
     c = _campaign(api)
-    first = _grant(api, c["id"], "sim")
-    _sim_pass(api, first)
+    oldest, second = _grant(api, c["id"], "sim"), _grant(api, c["id"], "sim")
+    assert oldest["robot"]["id"] < second["robot"]["id"]
+    r = api.post(f"/api/v1/claims/{oldest['claim_id']}/release", {"epoch": oldest["epoch"]}, role="worker")
+    assert r.status_code == 200 and r.json()["status"] == "ready", r.text
+    _sim_pass(api, second)
     # the stand gets the pre-tuned robot first, though it is not the oldest ready one
     stand = _grant(api, c["id"], "command")
-    assert stand["robot"]["id"] == first["robot"]["id"]
+    assert stand["robot"]["id"] == second["robot"]["id"]
     assert [t["fidelity"] for t in stand["trials"]] == ["simulated", "simulated"]
     for i in range(3):  # 3 physical trials, at indices after the simulated ones
         assert _post(api, stand, 2 + i, 1.0 + i, real=True).status_code == 201
