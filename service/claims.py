@@ -400,7 +400,13 @@ def record_trial(
         else:
             trials.check_provenance(ctx, session, claim.campaign_id, body.provenance.kind)
             trials.check_worker_budget(
-                ctx, session, claim.campaign_id, claim.robot_id, body.index, body.provenance.kind
+                ctx,
+                session,
+                claim.campaign_id,
+                claim.robot_id,
+                body.index,
+                body.provenance.kind,
+                body.trial_id,
             )
             counts = trials.counts(ctx, session, claim.campaign_id, body.provenance.kind)
             row, morphology = trials.insert_trial(session, fields, counts=counts)

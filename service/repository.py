@@ -305,11 +305,16 @@ def sim_trials_per_robot(session: Session, campaign_id: int) -> int:
     return int(_fixed_campaign_field(session, campaign_id, Campaign.sim_trials_per_robot))
 
 
-def robot_trial_count(session: Session, robot_id: int, provenance_kind: str) -> int:
-    """How many trials of ``provenance_kind`` (``sim`` or ``real``) the robot has."""
+def robot_trial_count(
+    session: Session, robot_id: int, provenance_kind: str, *, besides: uuid.UUID | None = None
+) -> int:
+    """How many trials of ``provenance_kind`` (``sim`` or ``real``) the robot has, leaving out the trial
+    ``besides`` (a retried post's own row must not count against it)."""
     stmt = select(func.count()).where(
         ControllerTrial.robot_id == robot_id, ControllerTrial.provenance_kind == provenance_kind
     )
+    if besides is not None:
+        stmt = stmt.where(ControllerTrial.trial_id != besides)
     return int(session.scalar(stmt) or 0)
 
 

@@ -7,6 +7,7 @@ unique-key collision here is a retry, a conflict or a taken index, never a race.
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Callable
 from typing import Any
 
@@ -59,15 +60,22 @@ def _cached(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) 
 
 
 def check_worker_budget(
-    ctx: ServiceContext, session: Session, campaign_id: int, robot_id: int, index: int, provenance_kind: str
+    ctx: ServiceContext,
+    session: Session,
+    campaign_id: int,
+    robot_id: int,
+    index: int,
+    provenance_kind: str,
+    trial_id: uuid.UUID,
 ) -> None:
     """Refuse a worker's trial past the robot's budget (the campaign's budgets are cached per process,
     fixed when the campaign is made). Staff manual trials are not checked (docs/reliability.md).
 
     The index must be below ``trials_per_robot`` plus ``sim_trials_per_robot`` (the robot's indices are
     shared by its two fidelities). On a campaign with a sim pass each fidelity also has its own budget
-    (``schemas.trial_budget``): the robot's trials of this one's fidelity, counted under the claim's
-    lock, must be fewer than it.
+    (``schemas.trial_budget``): the robot's other trials of this one's fidelity, counted under the
+    claim's lock, must be fewer than it (a retry of a stored post, same ``trial_id``, is not counted
+    against itself, so it still gets the stored row).
 
     Raises:
         TrialIndexOutOfBudget: ``detail`` holds the index and the budgets.
@@ -94,7 +102,7 @@ def check_worker_budget(
         return
     fidelity = fidelity_of(provenance_kind)
     limit, _counted = trial_budget(budget, sim_budget, fidelity)
-    count = repository.robot_trial_count(session, robot_id, provenance_kind)
+    count = repository.robot_trial_count(session, robot_id, provenance_kind, besides=trial_id)
     if count < limit:
         return
     setting = "sim_trials_per_robot" if fidelity == "simulated" else "trials_per_robot"

@@ -133,8 +133,13 @@ def test_a_sim_worker_claims_only_robots_whose_sim_pass_is_to_run(api: Api) -> N
 def test_a_sim_worker_stops_at_the_sim_budget(api: Api) -> None:
     c = _campaign(api)
     g = _grant(api, c["id"], "sim")
-    for i in range(2):
-        assert _post(api, g, i, 1.0).status_code == 201
+    assert _post(api, g, 0, 1.0).status_code == 201
+    last = trial_body(g, 1, 1.0)
+    url = f"/api/v1/claims/{g['claim_id']}/trials"
+    assert api.post(url, last, role="worker").status_code == 201
+    # the last trial of the pass retried (its answer lost): the stored row, not a spent budget
+    again = api.post(url, last, role="worker")
+    assert again.status_code == 200 and again.json()["trial_id"] == last["trial_id"], again.text
     before = every_row(api)
     r = _post(api, g, 2, 1.0)
     assert r.status_code == 409 and r.json()["code"] == "sim_budget_spent", r.text
