@@ -168,6 +168,15 @@ class Database:
                 session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
             yield session
 
+    def warm(self) -> None:
+        """Open the PostgreSQL pool's ``pool_size`` connections now (a no-op on SQLite, whose connections
+        are files): a server that starts under load would otherwise open one per concurrent request."""
+        if self.dialect != "postgresql":
+            return
+        connections = [self.write_engine.connect() for _ in range(self.settings.pool_size)]
+        for connection in connections:
+            connection.close()
+
     def dispose(self) -> None:
         """Close every pooled connection."""
         self.write_engine.dispose()

@@ -303,7 +303,7 @@ def create_app(
     *,
     clock: Clock | None = None,
     rate_clock: Callable[[], float] | None = None,
-    freeze_gc: bool = False,
+    warm_start: bool = False,
 ) -> FastAPI:
     """Build the fabloop server app.
 
@@ -312,18 +312,14 @@ def create_app(
         clock: Time source (default: the system clock; tests pass a ``FakeClock``).
         rate_clock: Monotonic seconds of the per-token rate limit (default :func:`time.monotonic`;
             tests pass their own, since lease tests freeze ``clock``).
-        freeze_gc: At start-up, collect once and move every object then alive out of the garbage
-            collector's reach (:func:`gc.freeze`), so that a full collection scans only what the
-            server allocated since, not the ~150 000 objects of its imports (``fabloop serve`` does;
-            see :func:`create_served_app`). Without it, each full collection of a serving process
-            paused every request for 50-200 ms (docs/results/benchmarks/README.md, "100 workers").
-
-    Returns:
-        The ASGI app. ``app.state.ctx`` is its :class:`~service.context.ServiceContext` and
-        ``app.state.reaper`` its :class:`~service.reaper.Reaper` and ``app.state.planner`` its
-        :class:`~service.planner.Planner` (each running while the app is served when
-        ``settings.reaper_enabled`` / ``settings.planner_enabled``); ``app.state.rate_limiter`` the
-        per-token :class:`~service.ratelimit.TokenBuckets` of this process.
+        warm_start: Prepare the process for serving at start-up (``fabloop serve`` does; see
+            :func:`create_served_app`): open the database pool's connections
+            (:meth:`~service.db.Database.warm`) so the first requests do not each pay for a new
+            PostgreSQL session, then collect once and move every object then alive out of the garbage
+            collector's reach (:func:`gc.freeze`), so that a full collection scans only what the server
+            allocated since, not the ~150 000 objects of its imports. Without the freeze, each full
+            collection of a serving process paused every request for 50-200 ms
+            (docs/results/benchmarks/README.md, "100 workers").
     """
     settings = settings or get_settings()
     log_redaction.install()
@@ -333,7 +329,8 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
-        if freeze_gc:
+        if warm_start:
+            ctx.db.warm()
             gc.collect()
             gc.freeze()
         if settings.reaper_enabled:
@@ -385,5 +382,6 @@ def create_app(
 
 def create_served_app() -> FastAPI:
     """The app ``fabloop serve`` runs (also uvicorn's factory for ``--processes`` > 1): settings from the
-    environment, the garbage collector frozen at start-up (``create_app(freeze_gc=True)``)."""
-    return create_app(Settings(), freeze_gc=True)
+    environment, the pool opened and the garbage collector frozen at start-up
+    (``create_app(warm_start=True)``)."""
+    return create_app(Settings(), warm_start=True)
