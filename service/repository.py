@@ -160,6 +160,8 @@ def robot_trials(
     session: Session, robot_id: int, *, start: int = 0, limit: int | None = None
 ) -> Sequence[ControllerTrial]:
     """A robot's trials by index (from index ``start``; at most ``limit`` of them, all by default)."""
+    if start == 0 and limit is None:
+        return session.scalars(_ROBOT_TRIALS, {"robot_id": robot_id}).all()
     stmt = (
         select(ControllerTrial)
         .where(ControllerTrial.robot_id == robot_id, ControllerTrial.index >= start)
@@ -167,6 +169,13 @@ def robot_trials(
         .limit(limit)
     )
     return session.scalars(stmt).all()
+
+
+_ROBOT_TRIALS = (
+    select(ControllerTrial)
+    .where(ControllerTrial.robot_id == bindparam("robot_id"))
+    .order_by(ControllerTrial.index)
+)
 
 
 def campaign_trials(
@@ -400,14 +409,15 @@ class Admitting(NamedTuple):
     sim_pass: list[int]
 
 
+_ACTIVE_CAMPAIGNS = select(Campaign.id, Campaign.evaluators, Campaign.sim_trials_per_robot).where(
+    Campaign.status == CampaignStatus.ACTIVE.value
+)
+
+
 def active_campaigns_admitting(session: Session, evaluator: str) -> Admitting:
     """The active campaigns: the ids of those that admit ``evaluator``, every one's evaluators, and
     which of the admitting ones have a sim pass."""
-    rows = session.execute(
-        select(Campaign.id, Campaign.evaluators, Campaign.sim_trials_per_robot).where(
-            Campaign.status == CampaignStatus.ACTIVE.value
-        )
-    ).all()
+    rows = session.execute(_ACTIVE_CAMPAIGNS).all()
     kinds = {int(cid): list(evs) for cid, evs, _n in rows}
     ids = [cid for cid, evs in kinds.items() if evaluator in evs]
     with_pass = {int(cid) for cid, _evs, n in rows if n > 0}
@@ -537,7 +547,7 @@ def claims_of_token(
     session: Session, token_id: int, *, abandoned_since: datetime | None
 ) -> tuple[int, int, datetime | None]:
     """How many active claims a token holds; and, with ``abandoned_since``, how many claims it abandoned
-    since then and when the latest of those ended (one statement over the token's claims).
+    since then and when the latest of those ended (one prebuilt statement over the token's claims).
 
     The active count sees committed claims: on PostgreSQL, claims of the same token in flight at the same
     instant are not counted, so a burst can pass a cap by that many. An abandoned claim ended by lapsing
@@ -547,25 +557,32 @@ def claims_of_token(
     Returns:
         ``(active, abandoned, latest_abandoned_at)``; ``(active, 0, None)`` without ``abandoned_since``.
     """
-    active = Claim.status == ClaimStatus.ACTIVE.value
     if abandoned_since is None:
-        stmt = select(func.count()).select_from(Claim).where(Claim.token_id == token_id, active)
-        return int(session.scalar(stmt) or 0), 0, None
-    no_trial = ~(
-        select(ControllerTrial.id)
+        return int(session.scalar(_ACTIVE_CLAIMS_OF_TOKEN, {"token_id": token_id}) or 0), 0, None
+    held, count, latest = session.execute(
+        _CLAIMS_OF_TOKEN, {"token_id": token_id, "since": abandoned_since}
+    ).one()
+    return int(held or 0), int(count or 0), latest
+
+
+_ACTIVE_CLAIM = Claim.status == ClaimStatus.ACTIVE.value
+_ACTIVE_CLAIMS_OF_TOKEN = (
+    select(func.count()).select_from(Claim).where(Claim.token_id == bindparam("token_id"), _ACTIVE_CLAIM)
+)
+_ABANDONED_CLAIM = (Claim.ended_at >= bindparam("since")) & (
+    ((Claim.status == ClaimStatus.EXPIRED.value) & ~Claim.end_reason.startswith("quarantined"))  # lapsed
+    | (
+        (Claim.status == ClaimStatus.RELEASED.value)  # released with no trial posted on it
+        & ~select(ControllerTrial.id)
         .where(ControllerTrial.robot_id == Claim.robot_id, ControllerTrial.claim_id == Claim.id)
         .exists()
     )
-    lapsed = (Claim.status == ClaimStatus.EXPIRED.value) & ~Claim.end_reason.startswith("quarantined")
-    released = (Claim.status == ClaimStatus.RELEASED.value) & no_trial
-    abandoned = (Claim.ended_at >= abandoned_since) & (lapsed | released)
-    history = select(
-        func.count().filter(active),
-        func.count().filter(abandoned),
-        func.max(Claim.ended_at).filter(abandoned),
-    ).where(Claim.token_id == token_id, active | (Claim.ended_at >= abandoned_since))
-    held, count, latest = session.execute(history).one()
-    return int(held or 0), int(count or 0), latest
+)
+_CLAIMS_OF_TOKEN = select(
+    func.count().filter(_ACTIVE_CLAIM),
+    func.count().filter(_ABANDONED_CLAIM),
+    func.max(Claim.ended_at).filter(_ABANDONED_CLAIM),
+).where(Claim.token_id == bindparam("token_id"), _ACTIVE_CLAIM | (Claim.ended_at >= bindparam("since")))
 
 
 def latest_claim(session: Session, robot_id: int) -> Claim | None:
@@ -579,12 +596,15 @@ def claim_of_request(session: Session, *, token_id: int | None, request_id: uuid
     """The claim a token made with this request id, locked (``None``: no such request yet)."""
     if token_id is None:
         return None
-    return session.scalar(
-        select(Claim)
-        .where(Claim.token_id == token_id, Claim.request_id == request_id)
-        .with_for_update(key_share=True)
-        .execution_options(populate_existing=True)
-    )
+    return session.scalar(_CLAIM_OF_REQUEST, {"token_id": token_id, "request_id": request_id})
+
+
+_CLAIM_OF_REQUEST = (
+    select(Claim)
+    .where(Claim.token_id == bindparam("token_id"), Claim.request_id == bindparam("request_id"))
+    .with_for_update(key_share=True)
+    .execution_options(populate_existing=True)
+)
 
 
 #: The provenance kind of each fidelity (``schemas.FIDELITY_OF`` read backwards).
@@ -721,6 +741,25 @@ def best_of_trials(
     return float(best.reward), best.trial_id, float(max(t.reward for t in trials))
 
 
+_WORKER = Worker.metadata.tables[Worker.__tablename__]
+_TOKEN = ApiToken.metadata.tables[ApiToken.__tablename__]
+#: A worker seen again: its row, if the name is free or this token's (prebuilt: see _FENCE_CLAIM).
+_TOUCH_WORKER = (
+    update(_WORKER)
+    .where(
+        _WORKER.c.name == bindparam("worker_name"),
+        (_WORKER.c.token_id == bindparam("worker_token_id"))
+        | _WORKER.c.token_id.is_(None)
+        | _WORKER.c.token_id.in_(
+            select(_TOKEN.c.id).where(
+                _TOKEN.c.revoked_at.is_not(None) | (_TOKEN.c.expires_at <= bindparam("seen_at"))
+            )
+        ),
+    )
+    .values(last_seen_at=bindparam("seen_at"), token_id=bindparam("worker_token_id"))
+)
+
+
 def touch_worker(session: Session, *, name: str, token_id: int | None, now: datetime) -> None:
     """Record that worker ``name`` was seen now, under ``token_id`` (insert it the first time).
 
@@ -730,16 +769,7 @@ def touch_worker(session: Session, *, name: str, token_id: int | None, now: date
     Raises:
         WorkerNameTaken: another live token holds the name; nothing is written.
     """
-    stale = select(ApiToken.id).where((ApiToken.revoked_at.is_not(None)) | (ApiToken.expires_at <= now))
-    stmt = (
-        update(Worker)
-        .where(
-            Worker.name == name,
-            (Worker.token_id == token_id) | Worker.token_id.is_(None) | Worker.token_id.in_(stale),
-        )
-        .values(last_seen_at=now, token_id=token_id)
-    )
-    if _rowcount(session.execute(stmt.execution_options(synchronize_session=False))):
+    if _rowcount(session.execute(_TOUCH_WORKER, {"worker_name": name, "worker_token_id": token_id, "seen_at": now})):
         return
     try:
         with session.begin_nested():
