@@ -16,7 +16,6 @@ from typing import Any, NamedTuple, TypeVar
 
 from sqlalchemy import CursorResult, bindparam, case, func, select, text, update
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.errors import (
@@ -743,21 +742,41 @@ def best_of_trials(
 
 _WORKER = Worker.metadata.tables[Worker.__tablename__]
 _TOKEN = ApiToken.metadata.tables[ApiToken.__tablename__]
+#: A worker row this token may write: its own, nobody's, or a revoked or expired token's.
+_FREE_NAME = (
+    (_WORKER.c.token_id == bindparam("worker_token_id"))
+    | _WORKER.c.token_id.is_(None)
+    | _WORKER.c.token_id.in_(
+        select(_TOKEN.c.id).where(
+            _TOKEN.c.revoked_at.is_not(None) | (_TOKEN.c.expires_at <= bindparam("seen_at"))
+        )
+    )
+)
 #: A worker seen again: its row, if the name is free or this token's (prebuilt: see _FENCE_CLAIM).
 _TOUCH_WORKER = (
     update(_WORKER)
-    .where(
-        _WORKER.c.name == bindparam("worker_name"),
-        (_WORKER.c.token_id == bindparam("worker_token_id"))
-        | _WORKER.c.token_id.is_(None)
-        | _WORKER.c.token_id.in_(
-            select(_TOKEN.c.id).where(
-                _TOKEN.c.revoked_at.is_not(None) | (_TOKEN.c.expires_at <= bindparam("seen_at"))
-            )
-        ),
-    )
+    .where(_WORKER.c.name == bindparam("worker_name"), _FREE_NAME)
     .values(last_seen_at=bindparam("seen_at"), token_id=bindparam("worker_token_id"))
 )
+
+
+def _insert_worker(insert: Any) -> Any:
+    """``INSERT`` a worker row; on a name taken, ``UPDATE`` it only where it is free (:data:`_FREE_NAME`),
+    returning its id either way (no row: another live token holds the name)."""
+    stmt = insert(_WORKER).values(
+        name=bindparam("worker_name"),
+        token_id=bindparam("worker_token_id"),
+        created_at=bindparam("seen_at"),
+        last_seen_at=bindparam("seen_at"),
+    )
+    return stmt.on_conflict_do_update(
+        index_elements=[_WORKER.c.name],
+        set_={"token_id": stmt.excluded.token_id, "last_seen_at": stmt.excluded.last_seen_at},
+        where=_FREE_NAME,
+    ).returning(_WORKER.c.id)
+
+
+_INSERT_WORKER = {"postgresql": _insert_worker(postgresql.insert), "sqlite": _insert_worker(sqlite.insert)}
 
 
 def touch_worker(session: Session, *, name: str, token_id: int | None, now: datetime) -> None:
@@ -769,17 +788,14 @@ def touch_worker(session: Session, *, name: str, token_id: int | None, now: date
     Raises:
         WorkerNameTaken: another live token holds the name; nothing is written.
     """
-    if _rowcount(session.execute(_TOUCH_WORKER, {"worker_name": name, "worker_token_id": token_id, "seen_at": now})):
+    params = {"worker_name": name, "worker_token_id": token_id, "seen_at": now}
+    if _rowcount(session.execute(_TOUCH_WORKER, params)):
         return
-    try:
-        with session.begin_nested():
-            session.add(Worker(name=name, token_id=token_id, created_at=now, last_seen_at=now))
-    except IntegrityError:
-        holder = session.scalar(select(Worker.token_id).where(Worker.name == name))
-        if holder is not None and holder != token_id:
-            raise WorkerNameTaken(
-                f"worker name {name!r} belongs to another token; give this worker its own --name"
-            ) from None
+    # A new name (or a race with its first use): insert it, or take it over if free; one statement.
+    if session.execute(_INSERT_WORKER[session.get_bind().dialect.name], params).first() is None:
+        raise WorkerNameTaken(
+            f"worker name {name!r} belongs to another token; give this worker its own --name"
+        )
 
 
 def add_event(
