@@ -180,7 +180,11 @@ class ControllerSearchSettings:
         face_snap_prob: Probability that such a coordinate of a face candidate is set onto its face.
         trust_region: Maximise the acquisition inside a trust region around the robot's incumbent
             (:mod:`optimizer.trust_region`) instead of the whole box.
-        tr_length_init: Starting side length of the trust region, unit-cube units.
+        tr_length_init: Starting side length of the trust region, unit-cube units. 0.4 rather than
+            TuRBO's 0.8: with a dozen trials per robot in 6-8 controller dimensions a region of 0.8
+            halves at most once, so the robot's search stayed nearly global; on the suite's
+            ``multimodal`` family 0.4 took the median regret after wafers 1 / 2 from 0.649 / 0.540
+            to 0.556 / 0.443 (docs/robust-search.md).
         tr_length_min: Below this side length the region starts over at ``tr_length_init``.
         tr_length_max: Cap on the side length.
         tr_success_tol: Improvements in a row that double the region.
@@ -225,7 +229,7 @@ class ControllerSearchSettings:
     face_snap_distance: float = 0.1
     face_snap_prob: float = 0.5
     trust_region: bool = True
-    tr_length_init: float = 0.8
+    tr_length_init: float = 0.4
     tr_length_min: float = 2.0**-7
     tr_length_max: float = 1.6
     tr_success_tol: int = 3
