@@ -34,6 +34,10 @@ def compare(
         ),
     ] = "all",
     seeds: Annotated[int | None, typer.Option(help="Seeds 0..N-1 (default: the preset's).", min=1)] = None,
+    wafers: Annotated[
+        int | None,
+        typer.Option(help="HPC-BBO wafers (fabrication cycles) per run (default: the preset's).", min=1),
+    ] = None,
     jobs: Annotated[int, typer.Option(help="Worker processes, one (method, seed) run each.", min=1)] = 1,
     out: Annotated[Path | None, typer.Option(help="Run directory (default runs/<preset>).")] = None,
     resume: Annotated[
@@ -43,6 +47,8 @@ def compare(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the paper's comparison of HPC-BBO against standard BO, CMA-ES and random search."""
+    import dataclasses
+
     from fabloop.bench.compare_presets import PRESETS
     from fabloop.bench.compare_run import parse_methods, run_compare
 
@@ -51,6 +57,9 @@ def compare(
             f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}", param_hint="--preset"
         )
     p = PRESETS[preset]
+    if wafers is not None:
+        # A shorter campaign: the same runs cut after `wafers` cycles (the manifest records n_wafers).
+        p = dataclasses.replace(p, n_wafers=wafers)
     try:
         method_list = parse_methods(methods)
     except ValueError as exc:
@@ -70,6 +79,7 @@ def compare(
                 f"--preset {preset}",
                 f"--methods {','.join(method_list)}",
                 f"--seeds {n_seeds}",
+                *([f"--wafers {wafers}"] if wafers is not None else []),
                 f"--jobs {jobs}",
                 f"--out {out_dir}",
                 *(["--resume"] if resume else []),

@@ -8,6 +8,7 @@ a bound and the share of near-duplicate proposals (definitions: :mod:`fabloop.be
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -29,6 +30,12 @@ def suite(
         ),
     ] = "quick",
     seeds: Annotated[int | None, typer.Option(help="Seeds 0..N-1 (default: the preset's).", min=1)] = None,
+    wafers: Annotated[
+        int | None,
+        typer.Option(
+            help="Wafers per campaign (default: the preset's; the first wafers are the same).", min=1
+        ),
+    ] = None,
     jobs: Annotated[int, typer.Option(help="Worker processes, one (family, method, seed) each.", min=1)] = 1,
     families: Annotated[
         str | None, typer.Option(help="Comma-separated families, or 'all' (default: the preset's).")
@@ -56,6 +63,9 @@ def suite(
             f"unknown preset {preset!r}; choose from {', '.join(SUITE_PRESETS)}", param_hint="--preset"
         )
     p = SUITE_PRESETS[preset]
+    if wafers is not None:
+        # Campaigns run wafer after wafer, so a shorter one gives the same numbers for its wafers.
+        p = dataclasses.replace(p, campaign=dataclasses.replace(p.campaign, n_wafers=wafers))
     try:
         fam_list = parse_list(families, tuple(FAMILIES), p.families, "families")
         method_list = parse_list(methods, SUITE_METHODS, DEFAULT_METHODS, "methods")
@@ -66,6 +76,7 @@ def suite(
         "fabloop bench suite",
         f"--preset {preset}",
         f"--seeds {n_seeds}",
+        *([f"--wafers {wafers}"] if wafers is not None else []),
         f"--jobs {jobs}",
         f"--families {','.join(fam_list)}",
         f"--methods {','.join(method_list)}",

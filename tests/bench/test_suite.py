@@ -46,6 +46,20 @@ def test_quick_preset_end_to_end(tmp_path: Path) -> None:
     assert set(summary["acceptance"]) == set(p.families)
 
 
+def test_wafers_option_cuts_the_campaign(tmp_path: Path) -> None:
+    from fabloop.cli import app
+
+    args = ["bench", "suite", "--families", "smooth", "--methods", "random", "--seeds", "1", "--json"]
+    res = CliRunner().invoke(app, [*args, "--wafers", "1"])
+    assert res.exit_code == 0, res.output
+    one = json.loads(res.stdout)
+    full = json.loads(CliRunner().invoke(app, args).stdout)
+    c = SUITE_PRESETS["quick"].campaign
+    assert one["budgets"] == [c.wafer_size * c.trials]
+    assert "--wafers 1" in one["manifest"]["command"]
+    assert one["runs"][0]["regret"] == full["runs"][0]["regret"][:1]  # the same first wafer
+
+
 @pytest.mark.parametrize("method", SUITE_METHODS)
 def test_same_seed_same_rows_and_the_accounting(method: str) -> None:
     rows_a, _ = run_task("noisy", method, 3, TINY)
