@@ -74,7 +74,10 @@ def _golden_run(contextual, how):
     """8 proposals of a search told 12 trials of two other robots, then its own; ``how`` passes the
     fidelity: not at all, as the name, as per-trial codes; ``"sim_elsewhere"`` also tells simulated
     trials of another morphology (a non-contextual search drops them)."""
-    settings = ControllerSearchSettings(n_restarts_start=1, n_restarts_refit=0, n_thompson_candidates=128)
+    # tr_length_init as it was at 21f8536 (the default became 0.4 later): GOLDEN is that commit's search
+    settings = ControllerSearchSettings(
+        n_restarts_start=1, n_restarts_refit=0, n_thompson_candidates=128, tr_length_init=0.8
+    )
     s = ControllerSearch(
         controller_space=CTRL2,
         morphology_space=MORPH,
