@@ -336,8 +336,8 @@ def heartbeat(ctx: ServiceContext, principal: Principal, claim_id: int, body: He
         claim = repository.fence_claim(session, claim_id)  # the fencing fields, the row locked
         _check_owner(session, claim, principal, "heartbeat", now)
         _check_live(claim, body.epoch, now)
-        lease_s = trials.cached_setting(
-            ctx, ("lease_s", claim.campaign_id), lambda: repository.lease_s(session, claim.campaign_id)
+        lease_s = ctx.campaign_setting(
+            ("lease_s", claim.campaign_id), lambda: repository.lease_s(session, claim.campaign_id)
         )
         expires_at = now + timedelta(seconds=lease_s)
         repository.extend_lease(session, claim.id, now=now, expires_at=expires_at)

@@ -24,7 +24,8 @@ class ServiceContext:
         db: Transaction runner over the (write, read) engines.
         clock: Time source (a :class:`~service.clock.FakeClock` in lease tests).
         settings: The process settings.
-        cache: Process-local cache (resolved tokens, for ``auth.TOKEN_CACHE_TTL_S``; controller spaces).
+        cache: Process-local cache (resolved tokens, for ``auth.TOKEN_CACHE_TTL_S``; campaigns' fixed
+            settings, :meth:`campaign_setting`).
         planner_wakeup: Set by a use case whose write ended a wafer, so this process's planner plans the
             next one at once instead of at its next sweep.
     """
@@ -34,6 +35,14 @@ class ServiceContext:
     settings: Settings
     cache: dict[Any, Any] = field(default_factory=dict)
     planner_wakeup: threading.Event = field(default_factory=threading.Event)
+
+    def campaign_setting(self, key: tuple[str, int], load: Callable[[], T]) -> T:
+        """A campaign's fixed setting (one that cannot change after the campaign is created), from this
+        process's cache, loaded once with ``load``; ``key`` is (setting name, campaign id)."""
+        value = self.cache.get(key)
+        if value is None:
+            value = self.cache[key] = load()
+        return value
 
     def wake_planner(self) -> None:
         """Ask this process's planner for a pass now (the write that needs it has committed)."""

@@ -8,7 +8,6 @@ unique-key collision here is a retry, a conflict or a taken index, never a race.
 from __future__ import annotations
 
 import uuid
-from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -44,20 +43,10 @@ def controller_space(ctx: ServiceContext, session: Session, campaign_id: int) ->
     Raises:
         CampaignNotFound: if there is no such campaign.
     """
-    return cached_setting(
-        ctx,
+    return ctx.campaign_setting(
         ("controller_space", campaign_id),
         lambda: optimizer_space(repository.controller_space(session, campaign_id)),
     )
-
-
-def cached_setting(ctx: ServiceContext, key: tuple[str, int], load: Callable[[], Any]) -> Any:
-    """A campaign's fixed setting (one that cannot change after the campaign is created) from the process
-    cache, loaded once."""
-    value = ctx.cache.get(key)
-    if value is None:
-        value = ctx.cache[key] = load()
-    return value
 
 
 def check_worker_budget(
@@ -83,11 +72,10 @@ def check_worker_budget(
         TrialBudgetSpent: ``sim_budget_spent`` or ``physical_budget_spent``; ``detail`` holds the
             fidelity, the budget and the robot's count.
     """
-    budget = cached_setting(
-        ctx, ("trials_per_robot", campaign_id), lambda: repository.trials_per_robot(session, campaign_id)
+    budget = ctx.campaign_setting(
+        ("trials_per_robot", campaign_id), lambda: repository.trials_per_robot(session, campaign_id)
     )
-    sim_budget = cached_setting(
-        ctx,
+    sim_budget = ctx.campaign_setting(
         ("sim_trials_per_robot", campaign_id),
         lambda: repository.sim_trials_per_robot(session, campaign_id),
     )
@@ -127,8 +115,8 @@ def check_provenance(ctx: ServiceContext, session: Session, campaign_id: int, pr
     Raises:
         EvaluatorNotAdmitted: ``detail`` holds the provenance and the admitted kinds.
     """
-    admitted = cached_setting(
-        ctx, ("evaluators", campaign_id), lambda: repository.evaluators(session, campaign_id)
+    admitted = ctx.campaign_setting(
+        ("evaluators", campaign_id), lambda: repository.evaluators(session, campaign_id)
     )
     if any(PROVENANCE_OF[kind] == provenance_kind for kind in admitted):
         return
@@ -147,8 +135,7 @@ def results_fidelity(ctx: ServiceContext, session: Session, campaign_id: int) ->
         CampaignNotFound: if there is no such campaign.
     """
     return str(
-        cached_setting(
-            ctx,
+        ctx.campaign_setting(
             ("results_fidelity", campaign_id),
             lambda: repository.results_fidelity(session, campaign_id),
         )
