@@ -21,7 +21,8 @@ and 20 experiments (running maximum); per run, the best robot after its experime
 seeds (of the per-seed medians over robots), both arms in one run on the same morphologies and seeds.
 
 This is a robot-level measurement: the morphologies are fixed, not proposed wafer by wafer, so "the
-campaign's best" here is the best of the run's robots.
+campaign's best" here is the best of the run's robots. With ``--wafers N`` the benchmark runs whole
+campaigns instead, with the morphology loop (:mod:`fabloop.bench.transfer_campaign`).
 """
 
 from __future__ import annotations
@@ -56,10 +57,14 @@ class Preset:
     simulated: int
     #: Control steps of an episode (``None``: the simulator's default 401, 20.05 s).
     n_control_steps: int | None = None
+    #: Robots per wafer of a campaign run (``--wafers``).
+    wafer_size: int = 5
 
 
 PRESETS = {
-    "quick": Preset(("moderate",), seeds=1, robots=1, physical=4, simulated=4, n_control_steps=20),
+    "quick": Preset(
+        ("moderate",), seeds=1, robots=1, physical=4, simulated=4, n_control_steps=20, wafer_size=2
+    ),
     "reduced": Preset(("moderate", "large"), seeds=5, robots=2, physical=20, simulated=30),
     "full": Preset(("mild", "moderate", "large"), seeds=5, robots=3, physical=20, simulated=40),
 }
@@ -74,6 +79,21 @@ def register(app: typer.Typer) -> None:
         realities: str = typer.Option("", "--realities", help="Comma-separated, overriding the preset's."),
         seeds: int = typer.Option(0, "--seeds", min=0, help="Seeds (0: the preset's)."),
         jobs: int = typer.Option(1, "--jobs", min=1, max=8, help="Processes (one (reality, seed) each)."),
+        wafers: int = typer.Option(
+            0,
+            "--wafers",
+            min=0,
+            max=50,
+            help="0: the robot-level run; N: two campaigns of N wafers per (reality, seed), with the "
+            "morphology loop, with and without the sim pre-tune.",
+        ),
+        wafer_size: int = typer.Option(0, "--wafer-size", min=0, max=20, help="Robots per wafer (0: 5)."),
+        physical: int = typer.Option(
+            0, "--physical", min=0, max=200, help="Physical experiments per robot (0: the preset's)."
+        ),
+        simulated: int = typer.Option(
+            0, "--simulated", min=0, max=200, help="Sim pre-tune trials per robot (0: the preset's)."
+        ),
         out: Path | None = typer.Option(None, "--out", help="Write summary.json and table.md here."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object and nothing else."),
     ) -> None:
@@ -87,13 +107,37 @@ def register(app: typer.Typer) -> None:
         unknown = [n for n in names if n not in REALITIES]
         if unknown:
             raise typer.BadParameter(f"unknown reality {unknown[0]!r}; one of {', '.join(REALITIES)}")
-        p = Preset(names, seeds or p.seeds, p.robots, p.physical, p.simulated, p.n_control_steps)
-        result = run(p, preset=preset, jobs=jobs, progress=not json_out)
+        p = Preset(
+            names,
+            seeds or p.seeds,
+            p.robots,
+            physical or p.physical,
+            simulated or p.simulated,
+            p.n_control_steps,
+            wafer_size or p.wafer_size,
+        )
+        if wafers:
+            from fabloop.bench import transfer_campaign as campaign
+
+            sizes = campaign.CampaignSizes(wafers, p.wafer_size, p.physical, p.simulated)
+            result = campaign.run(
+                names,
+                p.seeds,
+                sizes,
+                preset=preset,
+                n_control_steps=p.n_control_steps,
+                jobs=jobs,
+                progress=not json_out,
+            )
+            text = campaign.report(result)
+        else:
+            result = run(p, preset=preset, jobs=jobs, progress=not json_out)
+            text = report(result)
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             (out / "summary.json").write_text(json.dumps(result, indent=1))
-            (out / "table.md").write_text(report(result) + "\n")
-        typer.echo(json.dumps(result) if json_out else report(result))
+            (out / "table.md").write_text(text + "\n")
+        typer.echo(json.dumps(result) if json_out else text)
 
 
 # ----------------------------------------------------------------------------- one task
