@@ -16,9 +16,12 @@ network error, 5xx    :class:`ServerUnavailable` (also 429, 408): safe to retry 
 401                   :class:`Unauthorized`
 403                   :class:`Forbidden`
 404                   :class:`NotFound`
-409                   :class:`LeaseLost`: the claim's lease or epoch is gone; stop the robot
-409 of a policy       :class:`RequestRejected` (``evaluator_not_admitted``, ``sim_budget_spent``,
-                      ``physical_budget_spent``): never retried; the robot is given back
+409 of the lease      :class:`LeaseLost` (``stale_epoch``, ``lease_expired``, ``claim_not_active``,
+                      ``claim_request_ended``, ``campaign_closed``, or no code): the claim's lease or
+                      epoch is gone; stop the robot, send nothing more for it
+other 409             :class:`RequestRejected` (a policy such as ``evaluator_not_admitted``, a spent
+                      budget, a taken trial index, ``no_physical_trials``, ...): the claim still holds;
+                      never retried; the robot is given back (released), not left to lapse
 other 4xx             :class:`RequestRejected`: the request itself is wrong; never retried
 ====================  ==========================================================================
 """
@@ -48,9 +51,14 @@ from service.schemas import (
 )
 
 API = "/api/v1"
-#: 409 codes that refuse the request itself (a campaign's policy, a spent budget of a campaign with a
-#: sim pass), not a lost lease: the claim still holds, so the worker gives the robot back.
-_POLICY_409 = frozenset({"evaluator_not_admitted", "sim_budget_spent", "physical_budget_spent"})
+#: 409 codes that say the claim itself is gone (ended, re-claimed at a later epoch, lapsed, or its
+#: campaign closed): stop the robot. Every other 409 refuses the request while the claim still holds
+#: (a campaign's policy, a spent budget, a taken trial index, a robot with no physical trial to
+#: complete), so the worker gives the robot back with a reason instead of letting its lease lapse and
+#: burn an attempt. A 409 without a code (an older server) is taken as a lost lease.
+_LEASE_409 = frozenset(
+    {"stale_epoch", "lease_expired", "claim_not_active", "claim_request_ended", "campaign_closed"}
+)
 
 
 class ClientError(Exception):
@@ -138,7 +146,7 @@ def _error_for(response: httpx.Response) -> ClientError:
     cls: type[ClientError] = {401: Unauthorized, 403: Forbidden, 404: NotFound, 409: LeaseLost}.get(
         status, RequestRejected
     )
-    if status == 409 and code in _POLICY_409:
+    if status == 409 and code is not None and code not in _LEASE_409:
         cls = RequestRejected
     return cls(text, status=status, code=code)
 

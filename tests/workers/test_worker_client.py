@@ -153,9 +153,10 @@ def test_post_is_idempotent_across_a_lost_answer(service: Service, client: Servi
     assert stored.trial_id == report.trial_id
     assert len(service.trials) == 1  # three attempts, one row
     assert service.count("POST", "/trials") == 3
-    # The same key with a different payload is refused (409: the worker stops the robot), never stored.
+    # The same key with a different payload is refused (409, never stored; the claim still holds, so it
+    # is a rejection: the worker gives the robot back rather than dropping it as a lost lease).
     changed = report.model_copy(update={"reward": 9.0})
-    with pytest.raises(LeaseLost) as conflict:
+    with pytest.raises(RequestRejected) as conflict:
         client.post_trial(grant.claim_id, changed)
     assert conflict.value.status == 409 and conflict.value.code == "idempotency_conflict"
     assert len(service.trials) == 1
