@@ -180,15 +180,27 @@ def claim_robot(ctx: ServiceContext, principal: Principal, body: ClaimRequest | 
                 detail={"active_claims": held, "max_active_claims": cap},
             )
         _check_abandons(ctx, held=held, abandoned=abandoned, latest=latest, now=now)
-        admitting = repository.active_campaigns_admitting(session, body.evaluator)
+        simulated = fidelity_of(PROVENANCE_OF[body.evaluator]) == "simulated"
+        admitting = repository.active_campaigns_admitting(session, body.evaluator, simulated=simulated)
         kinds = admitting.kinds
+        if body.campaign_id in admitting.unfinishable:
+            raise EvaluatorNotAdmitted(
+                f"campaign {body.campaign_id} counts physical trials only and has no sim pass: a "
+                f"{body.evaluator!r} worker's trials could never complete its robots (run it at a stand, "
+                "or give the campaign a sim pass when it is created)",
+                detail={
+                    "evaluator": body.evaluator,
+                    "evaluators": kinds[body.campaign_id],
+                    "results_fidelity": "physical",
+                    "sim_trials_per_robot": 0,
+                },
+            )
         if body.campaign_id in kinds and body.campaign_id not in admitting.ids:
             raise EvaluatorNotAdmitted(
                 f"campaign {body.campaign_id} admits {', '.join(kinds[body.campaign_id])} evaluators, "
                 f"not this worker's {body.evaluator!r}",
                 detail={"evaluator": body.evaluator, "evaluators": kinds[body.campaign_id]},
             )
-        simulated = fidelity_of(PROVENANCE_OF[body.evaluator]) == "simulated"
         found = repository.claim_next_robot(
             session,
             campaign_ids=admitting.ids,

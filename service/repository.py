@@ -400,27 +400,41 @@ def results_fidelity(session: Session, campaign_id: int) -> str:
 class Admitting(NamedTuple):
     """The active campaigns as a claim of one evaluator kind sees them."""
 
-    #: Ids of those that admit the evaluator.
+    #: Ids of those that admit the evaluator and whose robots its trials can complete.
     ids: list[int]
     #: Every active campaign's evaluator kinds, by id.
     kinds: dict[int, list[str]]
     #: Of ``ids``, those with a sim pass (``sim_trials_per_robot > 0``).
     sim_pass: list[int]
+    #: Ids of those that admit the evaluator but whose robots it could never complete: a simulated
+    #: evaluator on a campaign whose results use physical trials only and that has no sim pass.
+    unfinishable: list[int]
 
 
-_ACTIVE_CAMPAIGNS = select(Campaign.id, Campaign.evaluators, Campaign.sim_trials_per_robot).where(
-    Campaign.status == CampaignStatus.ACTIVE.value
-)
+_ACTIVE_CAMPAIGNS = select(
+    Campaign.id, Campaign.evaluators, Campaign.sim_trials_per_robot, Campaign.results_fidelity
+).where(Campaign.status == CampaignStatus.ACTIVE.value)
 
 
-def active_campaigns_admitting(session: Session, evaluator: str) -> Admitting:
-    """The active campaigns: the ids of those that admit ``evaluator``, every one's evaluators, and
-    which of the admitting ones have a sim pass."""
+def active_campaigns_admitting(session: Session, evaluator: str, *, simulated: bool) -> Admitting:
+    """The active campaigns: the ids of those that admit ``evaluator`` (of a ``simulated`` fidelity or
+    not) and can be finished by it, every one's evaluators, which of the admitting ones have a sim
+    pass, and which admit it but could not be finished by it."""
     rows = session.execute(_ACTIVE_CAMPAIGNS).all()
-    kinds = {int(cid): list(evs) for cid, evs, _n in rows}
-    ids = [cid for cid, evs in kinds.items() if evaluator in evs]
-    with_pass = {int(cid) for cid, _evs, n in rows if n > 0}
-    return Admitting(ids=ids, kinds=kinds, sim_pass=[cid for cid in ids if cid in with_pass])
+    kinds = {int(cid): list(evs) for cid, evs, _n, _f in rows}
+    with_pass = {int(cid) for cid, _evs, n, _f in rows if n > 0}
+    physical = {int(cid) for cid, _evs, _n, f in rows if f == "physical"}
+    admitted = [cid for cid, evs in kinds.items() if evaluator in evs]
+    unfinishable = (
+        [cid for cid in admitted if cid in physical and cid not in with_pass] if simulated else []
+    )
+    ids = [cid for cid in admitted if cid not in unfinishable]
+    return Admitting(
+        ids=ids,
+        kinds=kinds,
+        sim_pass=[cid for cid in ids if cid in with_pass],
+        unfinishable=unfinishable,
+    )
 
 
 def insert_trial_if_new(session: Session, fields: dict[str, Any]) -> int | None:

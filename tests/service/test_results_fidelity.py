@@ -52,9 +52,11 @@ def _complete(api: Api, grant: dict[str, Any]) -> Any:
 
 
 def _sim_pass_then_stand(api: Api, campaign_id: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A sim worker's pass on a robot (two trials of reward 100, then released), then a stand's two
-    physical trials (1 and 2) and its complete; returns the stand's grant and the completed robot."""
-    sim = _claim(api, campaign_id, "sim")
+    """A stand's driver first runs the simulator on a robot (two trials of provenance ``sim``, reward
+    100; completing then is refused, so the stand releases it), then the stand's two physical trials (1
+    and 2) and its complete; returns the stand's second grant and the completed robot. (A sim *worker*
+    may not claim here: the campaign counts physical trials only and has no sim pass.)"""
+    sim = _claim(api, campaign_id, "command")
     assert sim["campaign"]["results_fidelity"] == "physical"
     for i in range(2):
         assert _post(api, sim, i, 100.0)["fidelity"] == "simulated"
@@ -66,7 +68,7 @@ def _sim_pass_then_stand(api: Api, campaign_id: int) -> tuple[dict[str, Any], di
     assert every_row(api) == before  # refused: nothing written
     r = api.post(
         f"/api/v1/claims/{sim['claim_id']}/release",
-        {"epoch": sim["epoch"], "reason": "sim pass"},
+        {"epoch": sim["epoch"], "reason": "simulated first"},
         role="worker",
     )
     assert r.status_code == 200 and r.json()["best_reward_any"] is None, r.text
@@ -78,6 +80,26 @@ def _sim_pass_then_stand(api: Api, campaign_id: int) -> tuple[dict[str, Any], di
     r = _complete(api, stand)
     assert r.status_code == 200, r.text
     return stand, dict(r.json())
+
+
+def test_a_sim_worker_is_not_given_robots_it_could_never_complete(api: Api) -> None:
+    """A campaign that counts physical trials only and has no sim pass: a sim worker's trials would
+    spend each robot's budget and its complete would be refused (``no_physical_trials``), robot after
+    robot. Named, the claim is refused (409 ``evaluator_not_admitted``, saying why; nothing written);
+    unnamed, that campaign is skipped (204, no claim). A stand still claims."""
+    c = _campaign(api)
+    assert c["results_fidelity"] == "physical" and c["sim_trials_per_robot"] == 0
+    before = every_row(api)
+    body = {"worker_name": "rig-sim", "campaign_id": c["id"], "evaluator": "sim"}
+    r = api.post("/api/v1/claims", body, role="worker")
+    assert r.status_code == 409 and r.json()["code"] == "evaluator_not_admitted", r.text
+    assert "counts physical trials only and has no sim pass" in r.json()["message"]
+    assert r.json()["detail"]["results_fidelity"] == "physical"
+    assert every_row(api) == before
+    r = api.post("/api/v1/claims", {"worker_name": "rig-sim", "evaluator": "sim"}, role="worker")
+    assert r.status_code == 204, r.text  # the poll is seen (the worker's row), no claim is made
+    assert every_row(api)["claim"] == before["claim"] and every_row(api)["robot"] == before["robot"]
+    assert _claim(api, c["id"], "command")["campaign"]["id"] == c["id"]
 
 
 def test_a_physical_campaign_counts_physical_trials_only_and_shows_every_fidelity(api: Api) -> None:
