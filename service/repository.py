@@ -425,9 +425,7 @@ def active_campaigns_admitting(session: Session, evaluator: str, *, simulated: b
     with_pass = {int(cid) for cid, _evs, n, _f in rows if n > 0}
     physical = {int(cid) for cid, _evs, _n, f in rows if f == "physical"}
     admitted = [cid for cid, evs in kinds.items() if evaluator in evs]
-    unfinishable = (
-        [cid for cid in admitted if cid in physical and cid not in with_pass] if simulated else []
-    )
+    unfinishable = [cid for cid in admitted if cid in physical and cid not in with_pass] if simulated else []
     ids = [cid for cid in admitted if cid not in unfinishable]
     return Admitting(
         ids=ids,
