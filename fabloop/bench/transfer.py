@@ -137,6 +137,8 @@ def register(app: typer.Typer) -> None:
             out.mkdir(parents=True, exist_ok=True)
             (out / "summary.json").write_text(json.dumps(result, indent=1))
             (out / "table.md").write_text(text + "\n")
+            if wafers:
+                campaign.plot(result, out / "campaign_best.png")
         typer.echo(json.dumps(result) if json_out else text)
 
 

@@ -272,3 +272,44 @@ def report(r: dict[str, Any]) -> str:
                 f"{robots * r['physical']} | {sim} |"
             )
     return "\n".join(lines)
+
+
+def plot(r: dict[str, Any], path: Any) -> None:
+    """The campaign's best after each wafer, one panel per reality: each seed's campaign as a thin line,
+    the median over seeds as a thick one, per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(r["summary"])
+    fig, axes = plt.subplots(1, len(names), figsize=(max(7.0, 5.5 * len(names)), 4.6), squeeze=False)
+    colours = {"sim_prior": "tab:blue", "physical_only": "tab:orange"}
+    wafers = np.arange(1, r["wafers"] + 1)
+    for ax, name in zip(axes[0], names, strict=True):
+        for arm in ARMS:
+            a = r["summary"][name][arm]
+            for seed_curve in a["per_seed"]:
+                ax.plot(wafers, seed_curve, color=colours[arm], alpha=0.25, lw=1)
+            ax.plot(
+                wafers,
+                a["best_after_wafer"],
+                color=colours[arm],
+                lw=2.5,
+                marker="o",
+                label=f"{arm.replace('_', ' ')} (median of {len(a['per_seed'])} seeds)",
+            )
+        ax.set_title(f"reality: {name}")
+        ax.set_xlabel("wafers")
+        ax.set_xticks(wafers)
+        ax.set_ylabel("campaign's best physical reward (m, noise-free)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(
+        f"{r['wafer_size']} robots per wafer, {r['physical']} physical experiments per robot\n"
+        f"sim prior: {r['simulated']} simulated trials of each robot first",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -114,3 +114,4 @@ def test_quick_campaign_run_reports_the_campaigns_best_per_wafer(tmp_path) -> No
         assert len(best) == 2 and best[0] <= best[1]  # a running best
         assert [len(w) for w in task["campaigns"][arm]["wafers"]] == [2, 2]
     assert "| moderate | sim prior |" in (tmp_path / "table.md").read_text()
+    assert (tmp_path / "campaign_best.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
