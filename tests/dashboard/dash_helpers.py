@@ -52,6 +52,9 @@ class ScriptedWorker:
     grant: dict[str, Any] | None = None
     #: The evaluator kind it claims as (the campaign must admit it).
     evaluator: str = "sim"
+    #: Provenance of its trials (default: ``sim`` for a sim worker, a stand's ``real`` otherwise); a
+    #: stand's driver that runs the simulator first posts ``{"kind": "sim", ...}`` on its claim.
+    provenance: dict[str, Any] | None = None
     posted: int = 0
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
@@ -99,7 +102,8 @@ class ScriptedWorker:
             "controller": controller_at(self.grant["campaign"], u),
             "reward": reward_of(self.grant["robot"]["morphology"], u, index),
             "phase": "init" if index < self.grant["campaign"]["n_init_controllers"] else "bo",
-            "provenance": (
+            "provenance": self.provenance
+            or (
                 {"kind": "sim", "config_hash": "dashboard-test"}
                 if self.evaluator == "sim"
                 else {"kind": "real", "station": "stand-1", "operator": "A. Liao"}

@@ -207,7 +207,16 @@ def test_a_mixed_fidelity_campaign_marks_simulated_trials_and_plots_physical_res
     r = dash.client.post("/api/v1/campaigns", json=body, headers=dash.h())
     assert r.status_code == 201 and r.json()["results_fidelity"] == "physical", r.text
     cid = r.json()["id"]
-    sim = ScriptedWorker(dash.client, dash.tokens["worker"], plan=dash.plan, name="sim-1")
+    # The stand's driver runs the simulator first (a sim *worker* is given no robot here: the campaign
+    # counts physical trials only and has no sim pass), then gives the robot back.
+    sim = ScriptedWorker(
+        dash.client,
+        dash.tokens["worker"],
+        plan=dash.plan,
+        name="stand-1",
+        evaluator="command",
+        provenance={"kind": "sim", "config_hash": "dashboard-test"},
+    )
     grant = sim.claim(cid)
     sim.post_trial()
     sim.post_trial()

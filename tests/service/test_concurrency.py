@@ -135,6 +135,9 @@ def test_reaper_thread_reclaims_within_lease_plus_interval(db_url: str) -> None:
         client.post(
             "/api/v1/campaigns", json=small_campaign(), headers={"Authorization": f"Bearer {tokens['staff']}"}
         )
+        # The lease starts somewhere inside the claim request: the lower bound is measured from before
+        # it was sent, the upper bound from after its answer (a slow answer must not shift either).
+        sent = time.monotonic()
         g = client.post("/api/v1/claims", json={}, headers=h).json()
         t0 = time.monotonic()
         while True:
@@ -143,8 +146,9 @@ def test_reaper_thread_reclaims_within_lease_plus_interval(db_url: str) -> None:
                 break
             assert time.monotonic() - t0 < 2.0 + 0.5 + 1.0 + 0.5, "not reclaimed in time"
             time.sleep(0.05)
-        latency = time.monotonic() - t0
-        assert 2.0 <= latency + 0.1 <= 3.5, latency
+        ready = time.monotonic()
+        assert ready - sent + 0.1 >= 2.0, ready - sent  # never before the lease lapsed
+        assert ready - t0 <= 3.5, ready - t0  # within L + S + 1 s of the lease's start
         r = client.post(f"/api/v1/claims/{g['claim_id']}/heartbeat", json={"epoch": g["epoch"]}, headers=h)
         assert r.status_code == 409 and r.json()["code"] == "claim_not_active"
 
