@@ -27,10 +27,13 @@ campaigns instead, with the morphology loop (:mod:`fabloop.bench.transfer_campai
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import multiprocessing
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -145,7 +148,8 @@ def register(app: typer.Typer) -> None:
 # ----------------------------------------------------------------------------- one task
 
 
-def _search(morphology: np.ndarray, rng: np.random.Generator) -> Any:
+def robot_search(morphology: np.ndarray, rng: np.random.Generator) -> Any:
+    """The controller search of every robot of a transfer run (non-contextual, ``N_INIT`` random starts)."""
     from optimizer import PAPER_CONTROLLER_SPACE, PAPER_MORPHOLOGY_SPACE, ControllerSearch
 
     return ControllerSearch(
@@ -203,16 +207,16 @@ def run_task(reality_name: str, seed: int, p: Preset) -> dict[str, Any]:
         for r in range(p.robots):
             morphology = PAPER_MORPHOLOGY_SPACE.from_unit(morph_rng.random(PAPER_MORPHOLOGY_SPACE.dim))
             X_sim, y_sim = _pretune(
-                _search(morphology, np.random.default_rng([seed, r, 1])), morphology, sim, p.simulated
+                robot_search(morphology, np.random.default_rng([seed, r, 1])), morphology, sim, p.simulated
             )
-            prior = _search(morphology, np.random.default_rng([seed, r, 2]))
+            prior = robot_search(morphology, np.random.default_rng([seed, r, 2]))
             prior.tell(X_sim, y_sim, fidelity="simulated")
             arms = {
                 "sim_prior": _tune_physical(
                     prior, morphology, reality, p.physical, np.random.default_rng([seed, r, 3])
                 ),
                 "physical_only": _tune_physical(
-                    _search(morphology, np.random.default_rng([seed, r, 4])),
+                    robot_search(morphology, np.random.default_rng([seed, r, 4])),
                     morphology,
                     reality,
                     p.physical,
@@ -285,20 +289,38 @@ def summarise(tasks: list[dict[str, Any]], p: Preset) -> dict[str, Any]:
     return out
 
 
+def run_tasks(
+    task: Callable[..., dict[str, Any]], work: list[tuple[Any, ...]], *, jobs: int, progress: bool
+) -> list[dict[str, Any]]:
+    """``task(*w)`` for every ``w`` of ``work`` (in ``jobs`` spawned processes when ``jobs`` > 1), in
+    order; with ``progress``, one line per finished (reality, seed) on stderr."""
+    tasks: list[dict[str, Any]] = []
+    with contextlib.ExitStack() as stack:
+        if jobs == 1:
+            results: Iterable[dict[str, Any]] = (task(*w) for w in work)
+        else:
+            pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(jobs))
+            results = pool.imap(functools.partial(_unpacked, task), work)
+        for result in results:
+            tasks.append(result)
+            if progress:
+                print(
+                    f"{result['reality']} seed {result['seed']}: {result['wall_s']} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    return tasks
+
+
+def _unpacked(task: Callable[..., dict[str, Any]], args: tuple[Any, ...]) -> dict[str, Any]:
+    return task(*args)
+
+
 def run(p: Preset, *, preset: str, jobs: int = 1, progress: bool = True) -> dict[str, Any]:
     """Every (reality, seed) task, then the summary."""
     t0 = time.perf_counter()
     work = [(name, seed, p) for name in p.realities for seed in range(p.seeds)]
-    tasks: list[dict[str, Any]] = []
-    if jobs == 1:
-        for w in work:
-            tasks.append(run_task(*w))
-            if progress:
-                print(f"{w[0]} seed {w[1]}: {tasks[-1]['wall_s']} s", file=sys.stderr, flush=True)
-    else:
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            for task in pool.starmap(run_task, work):
-                tasks.append(task)
+    tasks = run_tasks(run_task, work, jobs=jobs, progress=progress)
     return {
         "benchmark": "transfer",
         "preset": preset,

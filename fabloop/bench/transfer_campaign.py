@@ -20,14 +20,14 @@ the non-contextual one of the robot-level run (5 random start controllers, then 
 
 from __future__ import annotations
 
-import multiprocessing
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from fabloop.bench.transfer import robot_search, run_tasks
 
 #: A (morphology, controller) -> reward function: the nominal simulator, or a reality without noise.
 Evaluate = Callable[[np.ndarray, np.ndarray], float]
@@ -44,12 +44,6 @@ class CampaignSizes:
     simulated: int
 
 
-def _search(morphology: np.ndarray, rng: np.random.Generator) -> Any:
-    from fabloop.bench.transfer import _search as robot_search
-
-    return robot_search(morphology, rng)
-
-
 def _tune_robot(
     arm: str,
     morphology: np.ndarray,
@@ -63,7 +57,7 @@ def _tune_robot(
     """One robot of a campaign: the arm's search, ``sizes.physical`` experiments against the reality."""
     record: dict[str, Any] = {"morphology": [float(v) for v in morphology]}
     if arm == "sim_prior":
-        pre = _search(morphology, np.random.default_rng([*key, 1]))
+        pre = robot_search(morphology, np.random.default_rng([*key, 1]))
         X_sim, y_sim = [], []
         for _ in range(sizes.simulated):
             x = np.asarray(pre.ask(), dtype=float)
@@ -71,12 +65,12 @@ def _tune_robot(
             pre.tell(x, r)
             X_sim.append(x)
             y_sim.append(r)
-        search = _search(morphology, np.random.default_rng([*key, 2]))
+        search = robot_search(morphology, np.random.default_rng([*key, 2]))
         search.tell(np.asarray(X_sim), np.asarray(y_sim), fidelity="simulated")
         record["sim_best"] = float(max(y_sim))
         noise_rng = np.random.default_rng([*key, 3])
     else:
-        search = _search(morphology, np.random.default_rng([*key, 4]))
+        search = robot_search(morphology, np.random.default_rng([*key, 4]))
         noise_rng = np.random.default_rng([*key, 5])
     measured, true = [], []
     for _ in range(sizes.physical):
@@ -212,22 +206,7 @@ def run(
     """Every (reality, seed) pair of campaigns, then the summary."""
     t0 = time.perf_counter()
     work = [(name, seed, sizes, n_control_steps) for name in realities for seed in range(seeds)]
-    tasks: list[dict[str, Any]] = []
-    if jobs == 1:
-        for w in work:
-            tasks.append(run_task(*w))
-            if progress:
-                print(f"{w[0]} seed {w[1]}: {tasks[-1]['wall_s']} s", file=sys.stderr, flush=True)
-    else:
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            for task in pool.imap(_run_packed, work):
-                tasks.append(task)
-                if progress:
-                    print(
-                        f"{task['reality']} seed {task['seed']}: {task['wall_s']} s",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+    tasks = run_tasks(run_task, work, jobs=jobs, progress=progress)
     return {
         "benchmark": "transfer-campaign",
         "preset": preset,
@@ -242,10 +221,6 @@ def run(
         "tasks": tasks,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-
-
-def _run_packed(args: tuple[Any, ...]) -> dict[str, Any]:
-    return run_task(*args)
 
 
 def report(r: dict[str, Any]) -> str:
