@@ -8,13 +8,12 @@ from pathlib import Path
 import httpx
 import pytest
 from real_service import RealService
-from worker_fakes import FakeEvaluator, make_settings
+from worker_fakes import FakeEvaluator, robot_run
 
 from fabloop.local import create_tokens
 from workers.client import LeaseLost, RequestRejected, ServiceClient
 from workers.evaluators import TrialSpec
-from workers.loop import RobotOutcome, RobotRun, SlotStats, StopSignal
-from workers.progress import SlotProgress
+from workers.loop import RobotOutcome
 
 CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
 
@@ -78,22 +77,8 @@ def test_a_taken_trial_index_releases_the_robot_instead_of_letting_its_lease_lap
                 r = c.post(f"/api/v1/claims/{grant.claim_id}/trials", json=body, headers=headers)
             assert r.status_code == 201, r.text
 
-        stop = StopSignal(2.0)
-        run = RobotRun(
-            client=client,
-            claim=grant,
-            evaluator=FakeEvaluator(before=before),
-            settings=make_settings(),
-            stop=stop,
-            worker_name="w",
-            progress=SlotProgress(1, enabled=False),
-            slot=0,
-            stats=SlotStats(),
-        )
-        try:
+        with robot_run(client, grant, FakeEvaluator(before=before)) as run:
             outcome = run.run()
-        finally:
-            stop.cancel_timer()
         assert outcome is RobotOutcome.RELEASED
         assert real.count("POST", "/trials", 409) == 1  # refused once, not retried
         assert real.count("POST", "/release", 200) == 1

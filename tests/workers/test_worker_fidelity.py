@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from worker_fakes import FakeEvaluator, FakeService, make_settings
+from worker_fakes import FakeEvaluator, FakeService, robot_run
 
 from optimizer import ControllerSearch
 from service.schemas import ClaimGranted, Provenance, TrialPublic, optimizer_space, ucb_settings
@@ -32,8 +32,7 @@ from workers.controller_search import (
 )
 from workers.evaluators import TrialOutcome, TrialSpec
 from workers.logs import LOGGER_NAME
-from workers.loop import RobotOutcome, RobotRun, SlotStats, StopSignal
-from workers.progress import SlotProgress
+from workers.loop import RobotOutcome, RobotRun
 
 _ids = itertools.count(1000)
 MORPH = {1: [1.0, 1.1, 0.9], 2: [0.8, 1.2, 1.0], 3: [1.3, 0.9, 1.1]}
@@ -307,22 +306,8 @@ def events() -> Iterator[list[dict[str, Any]]]:
 def _run(client: ServiceClient, fake: FakeEvaluator, **settings: object) -> RobotRun:
     grant = client.claim(worker_name="w")
     assert grant is not None
-    stop = StopSignal(2.0)
-    run = RobotRun(
-        client=client,
-        claim=grant,
-        evaluator=fake,
-        settings=make_settings(**settings),
-        stop=stop,
-        worker_name="w",
-        progress=SlotProgress(1, enabled=False),
-        slot=0,
-        stats=SlotStats(),
-    )
-    try:
+    with robot_run(client, grant, fake, **settings) as run:
         assert run.run() is RobotOutcome.COMPLETED
-    finally:
-        stop.cancel_timer()
     return run
 
 

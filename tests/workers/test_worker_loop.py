@@ -6,12 +6,11 @@ import threading
 import time
 
 import pytest
-from worker_fakes import FakeEvaluator, FakeService, make_settings
+from worker_fakes import FakeEvaluator, FakeService, make_settings, robot_run
 
 from workers.client import ServiceClient
 from workers.evaluators import EvaluationFailed, TrialSpec
 from workers.loop import EXIT_FATAL, RobotOutcome, RobotRun, SlotStats, StopSignal, Worker
-from workers.progress import SlotProgress
 
 CTRL = [20.0, 0.5, 0.1, 0.1, 0.05, 0.05, 0.8, 0.8]
 
@@ -27,22 +26,8 @@ def _run_one(
     grant = client.claim(worker_name="w")
     assert grant is not None
     stats = SlotStats()
-    stop = stop or StopSignal(2.0)
-    run = RobotRun(
-        client=client,
-        claim=grant,
-        evaluator=evaluator,
-        settings=make_settings(**settings),
-        stop=stop,
-        worker_name="w",
-        progress=SlotProgress(1, enabled=False),
-        slot=0,
-        stats=stats,
-    )
-    try:
+    with robot_run(client, grant, evaluator, stop=stop, stats=stats, **settings) as run:
         return run.run(), stats
-    finally:
-        stop.cancel_timer()
 
 
 def test_a_robot_is_tuned_to_its_budget_and_completed(service: FakeService, client: ServiceClient) -> None:
@@ -162,19 +147,9 @@ def test_contextual_robot_takes_in_sibling_trials(service: FakeService, client: 
             service.add_trial(2, 4, CTRL, 0.9)  # the sibling posts while robot 1 is tuned
 
     run_ref: dict[str, RobotRun] = {}
-    run = RobotRun(
-        client=client,
-        claim=grant,
-        evaluator=FakeEvaluator(before=before),
-        settings=make_settings(sync_every=2),
-        stop=StopSignal(2.0),
-        worker_name="w",
-        progress=SlotProgress(1, enabled=False),
-        slot=0,
-        stats=SlotStats(),
-    )
-    run_ref["run"] = run
-    assert run.run() is RobotOutcome.COMPLETED
+    with robot_run(client, grant, FakeEvaluator(before=before), sync_every=2) as run:
+        run_ref["run"] = run
+        assert run.run() is RobotOutcome.COMPLETED
     trials = service.robot_trials(1)
     # With 4 sibling trials told at claim, robot 1 skips the random phase entirely.
     assert [t["phase"] for t in trials] == ["bo"] * 6

@@ -12,7 +12,8 @@ import json
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -21,7 +22,9 @@ import httpx
 
 from service.schemas import PAPER_CONTROLLER_SPEC, PAPER_MORPHOLOGY_SPEC, Provenance, TrialReport
 from workers.config import WorkerSettings
-from workers.evaluators import TrialAborted, TrialOutcome, TrialSpec
+from workers.evaluators import TrialAborted, TrialEvaluator, TrialOutcome, TrialSpec
+from workers.loop import RobotRun, SlotStats, StopSignal
+from workers.progress import SlotProgress
 
 
 def _now() -> datetime:
@@ -402,3 +405,34 @@ def make_settings(**overrides: object) -> WorkerSettings:
     )
     base.update(overrides)
     return WorkerSettings(**base)  # type: ignore[arg-type]
+
+
+@contextmanager
+def robot_run(
+    client: Any,
+    grant: Any,
+    evaluator: TrialEvaluator,
+    /,
+    *,
+    stop: StopSignal | None = None,
+    stats: SlotStats | None = None,
+    **settings: object,
+) -> Iterator[RobotRun]:
+    """One slot's :class:`RobotRun` of the claim ``grant`` (worker name ``w``, slot 0, no progress bar,
+    a 2 s stop signal unless ``stop``; ``settings`` override :func:`make_settings`), its stop timer
+    cancelled on exit."""
+    stop = stop or StopSignal(2.0)
+    try:
+        yield RobotRun(
+            client=client,
+            claim=grant,
+            evaluator=evaluator,
+            settings=make_settings(**settings),
+            stop=stop,
+            worker_name="w",
+            progress=SlotProgress(1, enabled=False),
+            slot=0,
+            stats=stats if stats is not None else SlotStats(),
+        )
+    finally:
+        stop.cancel_timer()
