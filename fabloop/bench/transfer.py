@@ -68,8 +68,10 @@ PRESETS = {
     "quick": Preset(
         ("moderate",), seeds=1, robots=1, physical=4, simulated=4, n_control_steps=20, wafer_size=2
     ),
-    "reduced": Preset(("moderate", "large"), seeds=5, robots=2, physical=20, simulated=30),
-    "full": Preset(("mild", "moderate", "large"), seeds=5, robots=3, physical=20, simulated=40),
+    # 50 physical experiments per robot: the paper's budget. With 20, most physical-only robots never
+    # reached 90 % of their best known (counted as 21), so that arm's figure was the cap, not the arm.
+    "reduced": Preset(("moderate", "large"), seeds=5, robots=2, physical=50, simulated=30),
+    "full": Preset(("mild", "moderate", "large"), seeds=5, robots=3, physical=50, simulated=40),
 }
 
 

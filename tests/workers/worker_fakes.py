@@ -52,9 +52,14 @@ class FakeClaim:
 
 @dataclass
 class FakeService:
-    """The server side of the protocol, in memory and thread-safe."""
+    """The server side of the protocol, in memory and thread-safe.
 
-    lease_s: float = 2.0
+    The lease is a wall-clock one, long by default: a test of expiry or heartbeats sets a short
+    ``lease_s`` itself. (At 2 s, ``test_contextual_robot_takes_in_sibling_trials`` lost its lease in 4 of
+    6 runs on a loaded machine: a niced test process beside two busy ones went 2 s without a heartbeat.)
+    """
+
+    lease_s: float = 30.0
     trials_per_robot: int = 4
     n_init: int = 2
     contextual: bool = False
