@@ -1,12 +1,16 @@
 """Scratch (issue 15, 2026-12-17): the prior arm with 0, 1, 2 or 4 random physical controllers after the
 simulated start, seeds 5-9 of the reduced preset at 20 physical experiments. Run from the project root:
 ``.venv/bin/python docs/results/transfer/fewer_random_starts/run.py 5,6,7,8,9`` (writes task_*.json
-in the current directory)."""
+in the current directory). ``seeds5-9/`` was made with the same script and ``4 50`` after the seeds
+(the shipped rule only, 50 physical experiments)."""
 import json, sys, time
 from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
-VARIANTS = [0, 1, 2, 4]  # random physical controllers after the simulated start (4 = shipped)
+#: Random physical controllers after the simulated start (4 = shipped), and physical experiments;
+#: argv[2] (e.g. "4") and argv[3] (e.g. "50") override them.
+VARIANTS = [int(v) for v in sys.argv[2].split(",")] if len(sys.argv) > 2 else [0, 1, 2, 4]
+PHYSICAL = int(sys.argv[3]) if len(sys.argv) > 3 else 20
 
 
 def task(args):
@@ -31,7 +35,7 @@ def task(args):
 
     eng.ControllerSearch.in_random_phase = patched
     import dataclasses
-    p = dataclasses.replace(T.PRESETS["reduced"], physical=20)
+    p = dataclasses.replace(T.PRESETS["reduced"], physical=PHYSICAL)
     t0 = time.perf_counter()
     robots = []
     base = SimConfig()
