@@ -302,7 +302,10 @@ def _check_abandons(
 def _grant(session: Session, claim: Claim, robot: Robot, campaign: Campaign, *, cap: int) -> ClaimGranted:
     """The answer to a claim (first or repeated): the lease, the robot, its campaign, its trials, and
     the token's cap on active claims."""
-    trials = [views.trial_public(t, robot.morphology) for t in repository.robot_trials(session, robot.id)]
+    # A fresh robot (most claims) has no trials to send: no query. The robot row is locked by the claim,
+    # so no trial can be added between this read of its count and the commit.
+    rows = repository.robot_trials(session, robot.id) if robot.n_trials else []
+    trials = [views.trial_public(t, robot.morphology) for t in rows]
     return ClaimGranted(
         claim_id=claim.id,
         epoch=claim.epoch,

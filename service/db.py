@@ -4,7 +4,8 @@ SQLite (embedded default) gets WAL, ``busy_timeout``, ``foreign_keys=ON`` on eve
 engines on the same file: writes begin with ``BEGIN IMMEDIATE`` (the write lock is taken at once, so a
 claim is one serialised write transaction and no transaction upgrades from read to write mid-way),
 reads begin with a deferred ``BEGIN`` (WAL readers never block the writer). PostgreSQL runs at READ
-COMMITTED with ``pool_pre_ping``; one engine serves both, and a transaction that fails with a
+COMMITTED with ``pool_pre_ping``; one pool serves both (reads in autocommit: one statement, one
+snapshot, no BEGIN or ROLLBACK round trips), and a transaction that fails with a
 serialization failure (40001) or a deadlock (40P01) is retried, up to ``Settings.db_retries`` times.
 Every engine hides bound parameters from its error messages and logs (``hide_parameters``): a failing
 statement's values (token hashes, CSRF tokens, names) never reach the server log.
@@ -33,6 +34,10 @@ T = TypeVar("T")
 
 #: SQLSTATEs after which the whole transaction may simply be run again.
 RETRYABLE_SQLSTATES = frozenset({"40001", "40P01"})
+
+
+class ReadOnlyViolation(RuntimeError):
+    """A statement other than a SELECT on :meth:`Database.read`'s PostgreSQL connection (a bug)."""
 
 
 def create_private_sqlite_file(url: str) -> None:
@@ -81,7 +86,8 @@ def make_engines(settings: Settings) -> tuple[Engine, Engine]:
     """Build the (write, read) engines for ``settings.database_url``.
 
     Returns:
-        The write engine and the read engine (the same object on PostgreSQL).
+        The write engine and the read engine (on PostgreSQL the same engine and pool, its reads in
+        autocommit).
     """
     url = settings.url
     if settings.is_sqlite:
@@ -98,7 +104,18 @@ def make_engines(settings: Settings) -> tuple[Engine, Engine]:
         isolation_level="READ COMMITTED",
         hide_parameters=True,
     )
-    return engine, engine
+    # Reads run in autocommit: at READ COMMITTED every statement takes its own snapshot anyway, so a
+    # read transaction's BEGIN and ROLLBACK (two round trips) bought nothing. ``snapshot()`` still opens
+    # a REPEATABLE READ transaction where one consistent view is needed. Same pool as the writes.
+    reads = engine.execution_options(isolation_level="AUTOCOMMIT")
+
+    @event.listens_for(reads, "before_cursor_execute")
+    def _reads_only(_conn: Any, _cursor: Any, statement: str, *_args: Any) -> None:
+        # In autocommit a write would stick (it is rolled back in a read transaction): refuse it.
+        if not statement.lstrip()[:6].upper().startswith(("SELECT", "WITH", "SHOW")):
+            raise ReadOnlyViolation(f"a read session may not run {statement.split(None, 1)[0]!r}")
+
+    return engine, reads
 
 
 def _retryable(exc: DBAPIError) -> bool:
@@ -153,7 +170,9 @@ class Database:
         raise AssertionError("unreachable")  # pragma: no cover
 
     def read(self, fn: Callable[[Session], T]) -> T:
-        """Run ``fn(session)`` in one read transaction (rolled back at the end: it writes nothing)."""
+        """Run ``fn(session)`` for reading: on SQLite in one read transaction, rolled back at the end; on
+        PostgreSQL in autocommit, each statement on its own snapshot (as at READ COMMITTED). Use
+        :meth:`snapshot` where several statements must see one state."""
         # Closing the session ends (rolls back) the transaction without expiring loaded objects.
         with self._reader() as session:
             return fn(session)
@@ -180,5 +199,5 @@ class Database:
     def dispose(self) -> None:
         """Close every pooled connection."""
         self.write_engine.dispose()
-        if self.read_engine is not self.write_engine:
+        if self.settings.is_sqlite:  # on PostgreSQL the read engine shares the write engine's pool
             self.read_engine.dispose()
