@@ -37,7 +37,8 @@ RETRYABLE_SQLSTATES = frozenset({"40001", "40P01"})
 
 
 class ReadOnlyViolation(RuntimeError):
-    """A statement other than a SELECT on :meth:`Database.read`'s PostgreSQL connection (a bug)."""
+    """A statement other than SELECT, WITH or SHOW on :meth:`Database.read`'s PostgreSQL connection
+    (a bug: in autocommit it would not be rolled back)."""
 
 
 def create_private_sqlite_file(url: str) -> None:

@@ -78,9 +78,8 @@ def test_a_fresh_robot_is_granted_with_no_trial_read_and_a_reclaimed_one_with_it
         assert r.status_code == 201, r.text
         grant = r.json()
         assert grant["trials"] == []
-        assert not [
-            s for s in statements if "FROM controller_trial" in s and "robot_id" in s.split("WHERE")[-1]
-        ]
+        # The robot's trial list is the only statement that selects trial rows (``robot_trials``).
+        assert not [s for s in statements if s.lstrip().startswith("SELECT controller_trial.")]
         body = trial_body(grant, 0, 1.5)
         r = api.post(f"/api/v1/claims/{grant['claim_id']}/trials", body, role="worker")
         assert r.status_code == 201, r.text

@@ -1,8 +1,10 @@
 """Best-so-far per wafer of both arms, seeds 0-9, and the share of model-based controller coordinates on
 a bound (seeds 5-9). Extract first, from this directory: mkdir runs; tar xzf runs.tar.gz -C runs;
-tar xzf ../run_contextual_tr04_w6.tar.gz -C runs; tar xzf ../run_contextual_paper_ucb.tar.gz -C runs"""
+tar xzf ../run_contextual_tr04_w6.tar.gz -C runs; tar xzf ../run_contextual_paper_ucb.tar.gz -C runs; then, with the repository first on PYTHONPATH,
+.venv/bin/python analyse.py (the controller bounds come from sim.cpg)."""
 import json, os, statistics, sys
-LO=[1.0,-3.141592653589793,0,0,0,0,0.5,0.5]; HI=[45.0,3.141592653589793,0.4,0.4,0.4,0.4,1.0,1.0]
+from sim.cpg import CONTROLLER_PARAMS
+LO=[p.low for p in CONTROLLER_PARAMS]; HI=[p.high for p in CONTROLLER_PARAMS]
 def rows(p):
     if not os.path.exists(p): p=p+'.part'
     return [json.loads(l) for l in open(p)]
